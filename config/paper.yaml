@@ -1,0 +1,52 @@
+# The paper's two-link example (Sec. V) in the reading that reproduces its figures
+# (READING.md B1, B2): gains applied as torques, observer with the known input term,
+# controller at 10 kHz. Start inside the constraints: |zeta(0)| ~ 0.1 on both joints.
+name: paper
+description: Paper two-link example, gains as torques, observer with input term, 10 kHz, start inside
+model:
+  m1: 0.2
+  m2: 0.6
+  l1: 0.6
+  l2: 0.3
+  g: 9.8
+  m12: corrected        # A1: v2 + v3 cos(beta)
+  coriolis: sin         # A2: v3 sin(beta) [...]
+  upsilon5: m2_g_l2     # A3: v5 = m2 g l2
+plant:
+  rate_hz: 10000
+  # q*(0) = [0, 0], q*'(0) = [0.9, 1.0]. D1(0) = [0.03, 0.015], D2(0) = [0.0425, 0.018]
+  # -> s(0) = [0.0875, 0.0405] = 0.1 Ks.
+  q0: [0.03, 0.015]
+  dq0: [0.9425, 1.018]
+  torque_limit: [50.0, 50.0]
+  disturbance:
+    joint1: [{amp: 0.5, omega: 30.0}]
+    joint2: [{amp: 0.8, omega: 15.0}]
+sensors:
+  encoder_cpr: 16777216   # 24 bit/rev: 0.37 urad, negligible at this scale
+  delay_up_s: 0.0
+  delay_down_s: 0.0
+  jitter_s: 0.0
+reference:
+  amp: [1.0, 1.0]
+  omega: [0.9, 1.0]
+controller:
+  law: bsm
+  rate_hz: 10000
+  rho: [1.5, 1.5]
+  kb1: [0.25, 0.15]
+  kb2: [0.5, 0.18]
+  epsilon: [13.0, 6.0]
+  xi0: 1.0              # A8
+  xi1: 0.0
+  h_mode: "off"         # A6: h0 = h1 = 0
+  smc_gain: [5.0, 3.0]
+  input_map: torque     # B1: gains as torques
+  zeta_max: 0.999       # A11
+  torque_limit: [30.0, 30.0]
+  torque_lsb: 0.001
+observer:
+  input_term: input     # B2: + [G(q) u]_j
+run:
+  duration_s: 20.0
+  seed: 0

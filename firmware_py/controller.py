@@ -1,0 +1,168 @@
+"""The control core: one pure call per tick, measured positions in, torque out.
+
+No I/O, no clocks, no globals: the caller passes the tick time (tick index times the
+period, never the wall clock), so the same object runs in the real-time firmware loop,
+in the lockstep simulator and in tests.
+
+Barrier sliding mode (eqs. 29-33) per joint j, in READING.md's reading:
+    D1 = q - q*, D2 = x2_hat - q*', s = rho D1 + D2, zeta = s / Ks
+    u1 = -h - rho D2 + q*''                               (A6: h per `h_mode`)
+    k  = eps / (2 (1 - |zeta|)) (Xi0 + Xi1 |x|^2 + Ks sqrt(0.5 |zeta|))   (A7, A8)
+    u2 = -k sign(s)            (SMC: u2 = -K sign(s), constant K)
+    tau = map(u1 + u2)         (A10/B1: "torque" tau = v, "printed" tau = M v,
+                                "decentralized" tau_j = v_j / [M^-1]_jj)
+|zeta| is clipped to zeta_max inside k (A11); each clipped tick is a barrier hit. The
+torque is clipped to the limits and rounded to the bus LSB; a non-finite measurement is
+rejected before it reaches the observer, and a non-finite value anywhere yields zero
+torque and the `fault` flag, never NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from firmware_py.observer import SuperTwistingObserver
+from firmware_py.params import ControllerParams
+from firmware_py.reference import Reference
+from plant_emulator.dynamics import ArmDynamics
+
+
+@dataclass(slots=True)
+class TickRecord:
+    """Everything one tick computed, overwritten in place each tick (log it, don't keep it)."""
+
+    t: float = 0.0
+    q: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    q_ref: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    dq_ref: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    q_hat: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    dq_hat: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    s: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    zeta: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    k: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    lam1: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    lam2: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    tau_cmd: list[float] = field(default_factory=lambda: [0.0, 0.0])   # before limits and LSB
+    tau: list[float] = field(default_factory=lambda: [0.0, 0.0])       # what is sent
+    barrier_hit: list[bool] = field(default_factory=lambda: [False, False])
+    fault: bool = False
+
+
+class Controller:
+    """Observer + BSM/SMC law for the two-link arm."""
+
+    __slots__ = ("p", "dt", "ref", "obs", "dyn", "rec", "barrier_hits", "_ks", "_bsm", "_lsb",
+                 "_inv_lsb")
+
+    def __init__(self, p: ControllerParams) -> None:
+        self.p = p
+        self.dt = 1.0 / p.rate_hz
+        self.ref = Reference(p.reference)
+        self.obs = SuperTwistingObserver(p.observer, self.dt)
+        self.dyn = ArmDynamics(p.model)
+        self.rec = TickRecord()
+        self.barrier_hits = [0, 0]
+        self._ks = p.ks
+        self._bsm = p.law == "bsm"
+        self._lsb = p.torque_lsb
+        self._inv_lsb = 1.0 / p.torque_lsb if p.torque_lsb > 0.0 else 0.0
+
+    def reset(self, t0: float, q1: float, q2: float) -> None:
+        """Initialise the observer on the first measurement (velocity per `x2_init`)."""
+        r = self.ref.at(t0)
+        x2 = self.p.observer.x2_init
+        self.obs.reset((q1, q2), (r[2], r[3]) if x2 is None else x2)
+        self.barrier_hits = [0, 0]
+
+    def update(self, t: float, q1: float, q2: float) -> tuple[float, float]:
+        """One tick: measured joint positions at tick time t -> torque to send [N m]."""
+        p, rec, obs = self.p, self.rec, self.obs
+        if not (math.isfinite(q1) and math.isfinite(q2)):
+            return self._reject(t)  # a bad measurement never reaches the observer
+        r = self.ref.at(t)
+        x2 = obs.x2
+        xh1, xh2 = x2
+        xnorm2 = q1 * q1 + q2 * q2 + xh1 * xh1 + xh2 * xh2
+        h = p.h0 + p.h1 * xnorm2
+        xi = p.xi0 + p.xi1 * xnorm2
+        v1 = self._joint(0, q1 - r[0], xh1 - r[2], r[4], h, xi)
+        v2 = self._joint(1, q2 - r[1], xh2 - r[3], r[5], h, xi)
+        tau1, tau2 = self._input_map(q2, v1, v2)
+        rec.tau_cmd[0], rec.tau_cmd[1] = tau1, tau2
+        fault = not (math.isfinite(tau1) and math.isfinite(tau2))
+        if fault:
+            tau1 = tau2 = 0.0
+        else:
+            tau1, tau2 = self._limit(tau1, 0), self._limit(tau2, 1)
+        rec.t, rec.fault = t, fault
+        rec.q[0], rec.q[1] = q1, q2
+        rec.q_ref[0], rec.q_ref[1], rec.dq_ref[0], rec.dq_ref[1] = r[0], r[1], r[2], r[3]
+        rec.q_hat[0], rec.q_hat[1] = obs.x1
+        rec.dq_hat[0], rec.dq_hat[1] = xh1, xh2
+        rec.tau[0], rec.tau[1] = tau1, tau2
+        self._observe(q1, q2, tau1, tau2)
+        rec.lam1[0], rec.lam1[1] = obs.lam1
+        rec.lam2[0], rec.lam2[1] = obs.lam2
+        return tau1, tau2
+
+    def _reject(self, t: float) -> tuple[float, float]:
+        rec = self.rec
+        rec.t, rec.fault = t, True
+        rec.tau[0] = rec.tau[1] = 0.0
+        return 0.0, 0.0
+
+    def _joint(self, j: int, d1: float, d2: float, ddq_ref: float, h: float, xi: float) -> float:
+        """u1 + u2 of joint j (eqs. 29-33) from its errors; records s, zeta, k."""
+        p, rec = self.p, self.rec
+        ks = self._ks[j]
+        s = p.rho[j] * d1 + d2
+        zeta = s / ks
+        sgn = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
+        hit = False
+        if self._bsm:
+            az = abs(zeta)
+            if not az < p.zeta_max:  # also true for NaN: the gain stays finite
+                hit = True
+                az = p.zeta_max
+                self.barrier_hits[j] += 1
+            k = p.epsilon[j] / (2.0 * (1.0 - az)) * (xi + ks * math.sqrt(0.5 * az))
+        else:
+            k = p.smc_gain[j]
+        mode = p.h_mode
+        hterm = 0.0 if mode == "off" else (h if mode == "printed" else h * sgn)
+        rec.s[j], rec.zeta[j], rec.k[j], rec.barrier_hit[j] = s, zeta, k, hit
+        return -hterm - p.rho[j] * d2 + ddq_ref - k * sgn
+
+    def _input_map(self, b: float, v1: float, v2: float) -> tuple[float, float]:
+        m = self.p.input_map
+        if m == "torque":
+            return v1, v2
+        if m == "printed":  # u = G^-1 v with G = M^-1
+            m11, m12, m22 = self.dyn.mass_matrix(b)
+            return m11 * v1 + m12 * v2, m12 * v1 + m22 * v2
+        g11, _, g22 = self.dyn.inverse_mass(b)  # decentralized: u_j = v_j / G_jj
+        return v1 / g11, v2 / g22
+
+    def _limit(self, tau: float, j: int) -> float:
+        lim = self.p.torque_limit[j]
+        tau = lim if tau > lim else (-lim if tau < -lim else tau)
+        if self._inv_lsb:
+            tau = round(tau * self._inv_lsb) * self._lsb
+        return tau
+
+    def _observe(self, q1: float, q2: float, tau1: float, tau2: float) -> None:
+        """Propagate the observer over the coming period with the torque just decided."""
+        term = self.p.observer.input_term
+        if term == "none":
+            f1 = f2 = 0.0
+        else:
+            dyn = self.dyn
+            if term == "input":  # [G(q) u]_j
+                g11, g12, g22 = dyn.inverse_mass(q2)
+                f1, f2 = g11 * tau1 + g12 * tau2, g12 * tau1 + g22 * tau2
+            else:  # full nominal model: M^-1 (u - C q_hat' - P)
+                x2 = self.obs.x2
+                f1, f2 = dyn.accel(q1, q2, x2[0], x2[1], tau1, tau2)
+        self.obs.update(0, q1, f1)
+        self.obs.update(1, q2, f2)

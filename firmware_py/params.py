@@ -1,0 +1,69 @@
+"""Typed parameters of the control core: plain frozen data, validated by tools.config."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from plant_emulator.dynamics import ArmModel
+
+LAWS = ("bsm", "smc")
+# A10 / B1: how u1 + u2 becomes a torque.
+INPUT_MAPS = ("torque", "printed", "decentralized")
+# B2: what the observer knows of the input.
+OBSERVER_INPUT_TERMS = ("none", "input", "model")
+# A6: the h-term of u1.
+H_MODES = ("off", "printed", "sign")
+
+
+@dataclass(frozen=True, slots=True)
+class ReferenceParams:
+    """q*_j(t) = offset_j + amp_j sin(omega_j t + phase_j)."""
+
+    amp: tuple[float, float] = (1.0, 1.0)
+    omega: tuple[float, float] = (0.9, 1.0)
+    phase: tuple[float, float] = (0.0, 0.0)
+    offset: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class ObserverParams:
+    """Adaptive super-twisting observer (eqs. 18-21); constants chosen by us (A5)."""
+
+    input_term: str = "input"
+    lambda2_init: float = 400.0
+    lambda2_min: float = 100.0       # nu
+    lambda2_max: float = 2000.0      # lambda+
+    gamma: float = 5.0               # adaptation rate [1/s]
+    big_lambda: float = 20000.0      # Lambda > gamma * lambda+
+    alpha_eq: float = 0.6            # target of |[sign e]_eq|
+    filter_tau: float = 0.005        # [s] low-pass giving [sign e]_eq
+    levant_ratio: float = 1.5        # lambda1 = ratio * sqrt(lambda2)
+    x2_init: tuple[float, float] | None = None  # None: the reference velocity at t0
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerParams:
+    law: str = "bsm"
+    rate_hz: float = 10000.0
+    rho: tuple[float, float] = (1.5, 1.5)
+    kb1: tuple[float, float] = (0.25, 0.15)
+    kb2: tuple[float, float] = (0.5, 0.18)
+    epsilon: tuple[float, float] = (13.0, 6.0)
+    xi0: float = 1.0                 # A8
+    xi1: float = 0.0                 # A8
+    h0: float = 0.0                  # A6
+    h1: float = 0.0                  # A6
+    h_mode: str = "off"              # A6
+    smc_gain: tuple[float, float] = (5.0, 3.0)
+    input_map: str = "torque"        # A10 / B1
+    zeta_max: float = 0.999          # A11: |zeta| is clipped here inside the gain
+    torque_limit: tuple[float, float] = (30.0, 30.0)
+    torque_lsb: float = 0.001        # the bus' torque resolution [N m]
+    model: ArmModel = field(default_factory=ArmModel)  # nominal model known to the controller
+    reference: ReferenceParams = field(default_factory=ReferenceParams)
+    observer: ObserverParams = field(default_factory=ObserverParams)
+
+    @property
+    def ks(self) -> tuple[float, float]:
+        """Ks = rho Kb1 + Kb2 (eq. 30)."""
+        return tuple(r * a + b for r, a, b in zip(self.rho, self.kb1, self.kb2, strict=True))

@@ -1,0 +1,131 @@
+"""Fixed-step RK4 integration of the arm with piecewise-constant torque and exact event times.
+
+The integrator steps on a fixed grid t_n = n*h (n integer, so no drift from summing h).
+A torque change or a sensor sample that falls between grid points splits that step, so
+zero-order hold and transport delays are exact instead of being rounded to the grid.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from plant_emulator.dynamics import ArmDynamics
+
+
+@dataclass(frozen=True, slots=True)
+class Sinusoid:
+    """One term amp * sin(omega t + phase) of the disturbance xi(t) [N m]."""
+
+    amp: float
+    omega: float
+    phase: float = 0.0
+
+
+class Disturbance:
+    """xi(t) = sum of sinusoids per joint (paper eq. 43: [0.5 sin 30t, 0.8 sin 15t]).
+
+    `fn` is a closure specialised for the common one-term-per-joint case (hot path of RK4).
+    """
+
+    __slots__ = ("terms1", "terms2", "fn")
+
+    def __init__(self, joint1: tuple[Sinusoid, ...], joint2: tuple[Sinusoid, ...]) -> None:
+        self.terms1 = tuple((s.amp, s.omega, s.phase) for s in joint1)
+        self.terms2 = tuple((s.amp, s.omega, s.phase) for s in joint2)
+        self.fn = self._specialise()
+
+    def __call__(self, t: float) -> tuple[float, float]:
+        return self.fn(t)
+
+    def _specialise(self):  # noqa: ANN202
+        sin = math.sin
+        t1, t2 = self.terms1, self.terms2
+        if len(t1) == 1 and len(t2) == 1:
+            (a1, w1, p1), (a2, w2, p2) = t1[0], t2[0]
+            return lambda t: (a1 * sin(w1 * t + p1), a2 * sin(w2 * t + p2))
+
+        def general(t: float) -> tuple[float, float]:
+            return (sum(a * sin(w * t + p) for a, w, p in t1), sum(a * sin(w * t + p) for a, w, p in t2))
+
+        return general
+
+
+class ArmPlant:
+    """True plant state and its integration; torque saturation is the drive's, applied here."""
+
+    __slots__ = ("dyn", "xi", "h", "n", "t", "a", "b", "da", "db", "tau1", "tau2",
+                 "limit1", "limit2", "_torque_queue")
+
+    def __init__(self, dyn: ArmDynamics, xi: Disturbance, rate_hz: float,
+                 q0: tuple[float, float], dq0: tuple[float, float],
+                 torque_limit: tuple[float, float]) -> None:
+        self.dyn = dyn
+        self.xi = xi
+        self.h = 1.0 / rate_hz
+        self.n = 0  # index of the last grid point reached or passed
+        self.t = 0.0
+        self.a, self.b = float(q0[0]), float(q0[1])
+        self.da, self.db = float(dq0[0]), float(dq0[1])
+        self.tau1 = self.tau2 = 0.0
+        self.limit1, self.limit2 = float(torque_limit[0]), float(torque_limit[1])
+        self._torque_queue: deque[tuple[float, float, float]] = deque()
+
+    @property
+    def state(self) -> tuple[float, float, float, float]:
+        return self.a, self.b, self.da, self.db
+
+    def schedule_torque(self, t_apply: float, tau1: float, tau2: float) -> None:
+        """Torque reaching the drive at t_apply (non-decreasing times); saturated by the drive."""
+        lim1, lim2 = self.limit1, self.limit2
+        tau1 = lim1 if tau1 > lim1 else (-lim1 if tau1 < -lim1 else tau1)
+        tau2 = lim2 if tau2 > lim2 else (-lim2 if tau2 < -lim2 else tau2)
+        if t_apply <= self.t:
+            self.tau1, self.tau2 = tau1, tau2
+        else:
+            self._torque_queue.append((t_apply, tau1, tau2))
+
+    def _rk4(self, dt: float) -> None:
+        acc = self.dyn._accel
+        xi = self.xi.fn
+        t, a, b, da, db = self.t, self.a, self.b, self.da, self.db
+        u1, u2 = self.tau1, self.tau2
+        hh = 0.5 * dt
+        x1, x2 = xi(t)
+        k1a, k1b = acc(a, b, da, db, u1 - x1, u2 - x2)
+        x1, x2 = xi(t + hh)
+        r1, r2 = u1 - x1, u2 - x2
+        da2, db2 = da + hh * k1a, db + hh * k1b
+        k2a, k2b = acc(a + hh * da, b + hh * db, da2, db2, r1, r2)
+        da3, db3 = da + hh * k2a, db + hh * k2b
+        k3a, k3b = acc(a + hh * da2, b + hh * db2, da3, db3, r1, r2)
+        x1, x2 = xi(t + dt)
+        da4, db4 = da + dt * k3a, db + dt * k3b
+        k4a, k4b = acc(a + dt * da3, b + dt * db3, da4, db4, u1 - x1, u2 - x2)
+        s = dt / 6.0
+        self.a = a + s * (da + 2.0 * da2 + 2.0 * da3 + da4)
+        self.b = b + s * (db + 2.0 * db2 + 2.0 * db3 + db4)
+        self.da = da + s * (k1a + 2.0 * k2a + 2.0 * k3a + k4a)
+        self.db = db + s * (k1b + 2.0 * k2b + 2.0 * k3b + k4b)
+
+    def advance_to(self, t_end: float) -> None:
+        """Integrate to t_end on the fixed grid, splitting steps at queued torque changes."""
+        h = self.h
+        queue = self._torque_queue
+        eps = 1e-9 * h
+        while t_end - self.t > eps:
+            t_grid = (self.n + 1) * h
+            if t_grid - self.t < 1e-12 * h:  # already on this grid point (after a split)
+                self.n += 1
+                continue
+            t_next = t_grid if t_grid < t_end else t_end
+            if queue and queue[0][0] < t_next:
+                t_next = queue[0][0]
+            if t_next > self.t:
+                self._rk4(t_next - self.t)
+                self.t = t_next
+            if t_next == t_grid:
+                self.n += 1
+            while queue and queue[0][0] <= self.t:
+                _, self.tau1, self.tau2 = queue.popleft()

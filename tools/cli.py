@@ -1,0 +1,107 @@
+"""`bsm-hil` command line: one entry point, one subcommand per job.
+
+Exit codes: 0 success, 1 the run completed but a check failed (e.g. constraints violated
+with --check), 2 bad input (config, arguments), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from tools.config import ConfigError, Scenario, load_scenario
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "paper.yaml"
+
+
+class Progress:
+    """A one-line progress display on stderr for runs longer than ~2 s; silent when quiet."""
+
+    def __init__(self, label: str, quiet: bool) -> None:
+        self.label, self.quiet = label, quiet
+        self.t0 = time.monotonic()
+        self.shown = False
+        self.last = 0.0
+
+    def __call__(self, frac: float) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        if frac >= 1.0 and not self.shown:
+            return  # finished before the display was worth starting
+        if frac < 1.0 and (now - self.t0 < 2.0 or now - self.last < 0.25):
+            return
+        self.last = now
+        self.shown = True
+        sys.stderr.write(f"\r{self.label}: {100 * frac:5.1f}%  ({now - self.t0:5.1f} s)")
+        if frac >= 1.0:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    sc = load_scenario(args.config)
+    return sc.with_overrides(law=getattr(args, "law", None), ctrl_hz=getattr(args, "ctrl_hz", None),
+                             seed=getattr(args, "seed", None), duration_s=getattr(args, "duration", None))
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from tools.report import write_sim_outputs
+    from tools.sim import simulate
+
+    sc = _scenario(args)
+    out = Path(args.out)
+    results = {sc.controller.law: simulate(sc, Progress(f"sim {sc.name} {sc.controller.law}", args.quiet))}
+    if args.compare:
+        other = "smc" if sc.controller.law == "bsm" else "bsm"
+        results[other] = simulate(sc.with_overrides(law=other), Progress(f"sim {sc.name} {other}", args.quiet))
+    summary = write_sim_outputs(out, results, plots=not args.no_plots)
+    if not args.quiet:
+        print(summary)
+    primary = json.loads((out / "metrics.json").read_text())
+    if args.check and not primary["all_constraints_held"]:
+        return 1
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bsm-hil", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="deterministic in-process closed-loop simulation")
+    _sim_arguments(s)
+    s.add_argument("--out", default="out/sim", help="output directory (default: out/sim)")
+    s.add_argument("--no-compare", dest="compare", action="store_false",
+                   help="do not also run the other law for the comparison figures")
+    s.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    s.add_argument("--check", action="store_true", help="exit 1 unless all constraints held")
+    s.add_argument("--quiet", action="store_true", help="no progress display, no summary")
+    s.set_defaults(func=cmd_sim)
+    return p
+
+
+def _sim_arguments(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--config", default=str(DEFAULT_CONFIG), help="scenario YAML (default: config/paper.yaml)")
+    s.add_argument("--law", choices=("bsm", "smc"), help="override controller.law")
+    s.add_argument("--ctrl-hz", type=float, help="override controller.rate_hz")
+    s.add_argument("--seed", type=int, help="override run.seed")
+    s.add_argument("--duration", type=float, help="override run.duration_s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"bsm-hil: config error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("bsm-hil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""Scenario configuration: YAML (safe_load only) -> validated, frozen dataclasses.
+
+Everything is checked before anything runs. Errors are one line naming the key path,
+e.g. ``controller.kb1[0]: must be > 0 (got -0.25)``; the CLI turns them into exit code 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from firmware_py.params import (
+    H_MODES,
+    INPUT_MAPS,
+    LAWS,
+    OBSERVER_INPUT_TERMS,
+    ControllerParams,
+    ObserverParams,
+    ReferenceParams,
+)
+from plant_emulator.dynamics import CORIOLIS_READINGS, M12_READINGS, UPSILON5_READINGS, ArmModel
+from plant_emulator.params import PlantConfig, SensorConfig
+from plant_emulator.plant import Sinusoid
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; str() is the one-line message naming the key path."""
+
+
+@dataclass(frozen=True, slots=True)
+class RunConfig:
+    duration_s: float = 20.0
+    seed: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    name: str
+    description: str
+    model: ArmModel
+    plant: PlantConfig
+    sensors: SensorConfig
+    controller: ControllerParams
+    run: RunConfig
+    source: str = ""
+
+    @property
+    def plant_model(self) -> ArmModel:
+        """The true plant: the nominal model with `plant.perturb` factors applied."""
+        scaled = {k: getattr(self.model, k) * f for k, f in self.plant.perturb.items()}
+        return dataclasses.replace(self.model, **scaled)
+
+    def with_overrides(self, *, law: str | None = None, ctrl_hz: float | None = None,
+                       seed: int | None = None, duration_s: float | None = None) -> Scenario:
+        """Command-line overrides, validated like the file."""
+        c, r = self.controller, self.run
+        if law is not None:
+            _enum("--law", law, LAWS)
+            c = dataclasses.replace(c, law=law)
+        if ctrl_hz is not None:
+            c = dataclasses.replace(c, rate_hz=_positive("--ctrl-hz", ctrl_hz))
+        if seed is not None:
+            r = dataclasses.replace(r, seed=int(seed))
+        if duration_s is not None:
+            r = dataclasses.replace(r, duration_s=_positive("--duration", duration_s))
+        out = dataclasses.replace(self, controller=c, run=r)
+        _cross_checks(out)
+        return out
+
+
+# --- field checks -------------------------------------------------------------------------
+
+def _num(path: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{path}: expected a number (got {v!r})")
+    v = float(v)
+    if not math.isfinite(v):
+        raise ConfigError(f"{path}: must be finite (got {v!r})")
+    return v
+
+
+def _positive(path: str, v: Any) -> float:
+    v = _num(path, v)
+    if v <= 0.0:
+        raise ConfigError(f"{path}: must be > 0 (got {v:g})")
+    return v
+
+
+def _nonneg(path: str, v: Any) -> float:
+    v = _num(path, v)
+    if v < 0.0:
+        raise ConfigError(f"{path}: must be >= 0 (got {v:g})")
+    return v
+
+
+def _int(path: str, v: Any, lo: int, hi: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(f"{path}: expected an integer (got {v!r})")
+    if not lo <= v <= hi:
+        raise ConfigError(f"{path}: must be in [{lo}, {hi}] (got {v})")
+    return v
+
+
+def _str(path: str, v: Any) -> str:
+    if not isinstance(v, str):
+        raise ConfigError(f"{path}: expected a string (got {v!r})")
+    return v
+
+
+def _enum(path: str, v: Any, allowed: tuple[str, ...]) -> str:
+    if not isinstance(v, str) or v not in allowed:
+        raise ConfigError(f"{path}: must be one of {', '.join(allowed)} (got {v!r})")
+    return v
+
+
+def _pair(check: Callable[[str, Any], float]) -> Callable[[str, Any], tuple[float, float]]:
+    def parse(path: str, v: Any) -> tuple[float, float]:
+        if not isinstance(v, list) or len(v) != 2:
+            raise ConfigError(f"{path}: expected a list of 2 numbers, one per joint (got {v!r})")
+        return (check(f"{path}[0]", v[0]), check(f"{path}[1]", v[1]))
+    return parse
+
+
+def _section(path: str, v: Any, known: set[str]) -> dict[str, Any]:
+    if v is None:
+        return {}
+    if not isinstance(v, dict):
+        raise ConfigError(f"{path or 'config'}: expected a mapping (got {type(v).__name__})")
+    for key in v:
+        if not isinstance(key, str) or key not in known:
+            where = f"{path}.{key}" if path else str(key)
+            raise ConfigError(f"{where}: unknown key (known: {', '.join(sorted(known))})")
+    return v
+
+
+def _fields(path: str, raw: Any, spec: dict[str, Callable[[str, Any], Any]]) -> dict[str, Any]:
+    """Parse the keys present in `raw` with their checks; absent keys keep dataclass defaults."""
+    sec = _section(path, raw, set(spec))
+    return {k: spec[k](f"{path}.{k}", v) for k, v in sec.items()}
+
+
+def _sinusoids(path: str, v: Any) -> tuple[Sinusoid, ...]:
+    if not isinstance(v, list):
+        raise ConfigError(f"{path}: expected a list of {{amp, omega, phase}} terms (got {v!r})")
+    spec = {"amp": _num, "omega": _num, "phase": _num}
+    out = []
+    for i, term in enumerate(v):
+        f = _fields(f"{path}[{i}]", term, spec)
+        if "amp" not in f or "omega" not in f:
+            raise ConfigError(f"{path}[{i}]: needs both amp and omega")
+        out.append(Sinusoid(**f))
+    return tuple(out)
+
+
+def _perturb(path: str, v: Any) -> dict[str, float]:
+    sec = _section(path, v, {"m1", "m2", "l1", "l2", "g"})
+    return {k: _positive(f"{path}.{k}", x) for k, x in sec.items()}
+
+
+def _x2_init(path: str, v: Any) -> tuple[float, float] | None:
+    if v == "reference" or v is None:
+        return None
+    return _pair(_num)(path, v)
+
+
+_MODEL = {"m1": _positive, "m2": _positive, "l1": _positive, "l2": _positive, "g": _nonneg,
+          "m12": lambda p, v: _enum(p, v, M12_READINGS),
+          "coriolis": lambda p, v: _enum(p, v, CORIOLIS_READINGS),
+          "upsilon5": lambda p, v: _enum(p, v, UPSILON5_READINGS)}
+_PLANT = {"rate_hz": _positive, "perturb": _perturb, "q0": _pair(_num), "dq0": _pair(_num),
+          "torque_limit": _pair(_positive)}
+_SENSORS = {"encoder_cpr": lambda p, v: _int(p, v, 16, 1 << 30), "delay_up_s": _nonneg,
+            "delay_down_s": _nonneg, "jitter_s": _nonneg}
+_REFERENCE = {"amp": _pair(_num), "omega": _pair(_num), "phase": _pair(_num), "offset": _pair(_num)}
+_OBSERVER = {"input_term": lambda p, v: _enum(p, v, OBSERVER_INPUT_TERMS),
+             "lambda2_init": _positive, "lambda2_min": _positive, "lambda2_max": _positive,
+             "gamma": _nonneg, "big_lambda": _nonneg, "alpha_eq": _positive, "filter_tau": _positive,
+             "levant_ratio": _positive, "x2_init": _x2_init}
+_CONTROLLER = {"law": lambda p, v: _enum(p, v, LAWS), "rate_hz": _positive, "rho": _pair(_positive),
+               "kb1": _pair(_positive), "kb2": _pair(_positive), "epsilon": _pair(_positive),
+               "xi0": _nonneg, "xi1": _nonneg, "h0": _nonneg, "h1": _nonneg,
+               "h_mode": lambda p, v: _enum(p, v, H_MODES), "smc_gain": _pair(_positive),
+               "input_map": lambda p, v: _enum(p, v, INPUT_MAPS), "zeta_max": _positive,
+               "torque_limit": _pair(_positive), "torque_lsb": _positive}
+_RUN = {"duration_s": _positive, "seed": lambda p, v: _int(p, v, 0, 2**63 - 1)}
+_TOP = {"name", "description", "model", "plant", "sensors", "reference", "controller", "observer", "run"}
+
+
+def parse_scenario(raw: Any, source: str = "") -> Scenario:
+    """Validate a parsed YAML document and build the scenario."""
+    top = _section("", raw, _TOP)
+    name = _str("name", top.get("name", Path(source).stem or "scenario"))
+    description = _str("description", top.get("description", ""))
+    model = ArmModel(**_fields("model", top.get("model"), _MODEL))
+    plant_raw = _section("plant", top.get("plant"), set(_PLANT) | {"disturbance"})
+    plant_kw = _fields("plant", {k: v for k, v in plant_raw.items() if k != "disturbance"}, _PLANT)
+    if "disturbance" in plant_raw:
+        d = _section("plant.disturbance", plant_raw["disturbance"], {"joint1", "joint2"})
+        plant_kw["disturbance"] = (_sinusoids("plant.disturbance.joint1", d.get("joint1", [])),
+                                   _sinusoids("plant.disturbance.joint2", d.get("joint2", [])))
+    plant = PlantConfig(**plant_kw)
+    sensors = SensorConfig(**_fields("sensors", top.get("sensors"), _SENSORS))
+    reference = ReferenceParams(**_fields("reference", top.get("reference"), _REFERENCE))
+    observer = ObserverParams(**_fields("observer", top.get("observer"), _OBSERVER))
+    controller = ControllerParams(model=model, reference=reference, observer=observer,
+                                  **_fields("controller", top.get("controller"), _CONTROLLER))
+    run = RunConfig(**_fields("run", top.get("run"), _RUN))
+    sc = Scenario(name, description, model, plant, sensors, controller, run, source)
+    _cross_checks(sc)
+    return sc
+
+
+def _cross_checks(sc: Scenario) -> None:
+    c, o, s = sc.controller, sc.controller.observer, sc.sensors
+    if not c.zeta_max < 1.0:
+        raise ConfigError(f"controller.zeta_max: must be < 1 (got {c.zeta_max:g})")
+    if not o.lambda2_min <= o.lambda2_init <= o.lambda2_max:
+        raise ConfigError("observer.lambda2_init: must lie in [lambda2_min, lambda2_max] "
+                          f"(got {o.lambda2_init:g} not in [{o.lambda2_min:g}, {o.lambda2_max:g}])")
+    if not o.alpha_eq < 1.0:
+        raise ConfigError(f"observer.alpha_eq: must be in (0, 1) (got {o.alpha_eq:g})")
+    period = 1.0 / c.rate_hz
+    if s.jitter_s >= period:
+        raise ConfigError(f"sensors.jitter_s: must be shorter than the control period {period:g} s "
+                          f"(got {s.jitter_s:g})")
+    if c.rate_hz > sc.plant.rate_hz:
+        raise ConfigError(f"controller.rate_hz: must not exceed plant.rate_hz {sc.plant.rate_hz:g} "
+                          f"(got {c.rate_hz:g})")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; every problem is a one-line ConfigError."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read ({e.strerror or e})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not UTF-8 text") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{p}:{where} invalid YAML ({getattr(e, 'problem', None) or e})") from None
+    return parse_scenario(raw, str(p))

@@ -1,0 +1,88 @@
+"""Constraint verdicts and torque figures of a run (schema: docs/metrics.md).
+
+Evaluated on the controller's tick grid (the rows of timeseries.csv). The constraint
+variables are the paper's (READING.md): D1 = q - q* (true position), D2 = q_hat' - q*'
+(the observer's velocity estimate), s = the controller's rho D1 + D2. The same quantities
+on the TRUE velocity are reported beside them as *_true fields with their own verdicts,
+because the physical arm is what a user cares about.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from firmware_py.reference import Reference
+from tools.sim import SimResult
+
+
+def _r(x: float) -> float:
+    """Round for a stable, readable JSON (12 significant digits)."""
+    return float(f"{float(x):.12g}")
+
+
+def compute_metrics(res: SimResult) -> dict[str, Any]:
+    sc = res.scenario
+    c = sc.controller
+    ref = Reference(c.reference)
+    t = res.column("t")
+    ref_v = np.array([ref.at(x)[2:4] for x in t]) if len(t) else np.zeros((0, 2))
+    joints = []
+    held = held_true = True
+    ks = c.ks
+    for j in range(2):
+        n = str(j + 1)
+        q, dq, qd = res.column("q" + n), res.column("dq" + n), res.column("qd" + n)
+        dq_hat, s_hat, tau = res.column(f"dq{n}_hat"), res.column("s" + n), res.column("tau" + n)
+        d1 = q - qd
+        d2 = dq_hat - ref_v[:, j]
+        d2_true = dq - ref_v[:, j]
+        s_true = c.rho[j] * d1 + d2_true
+        a_d1, a_d2, a_s = float(np.max(np.abs(d1))), float(np.max(np.abs(d2))), float(np.max(np.abs(s_hat)))
+        a_d2t, a_st = float(np.max(np.abs(d2_true))), float(np.max(np.abs(s_true)))
+        m = {
+            "max_abs_delta1": _r(a_d1),
+            "max_abs_delta2": _r(a_d2),
+            "max_abs_s": _r(a_s),
+            "rms_delta1": _r(np.sqrt(np.mean(d1 * d1))),
+            "max_abs_delta2_true": _r(a_d2t),
+            "max_abs_s_true": _r(a_st),
+            "kb1": c.kb1[j], "kb2": c.kb2[j], "ks": _r(ks[j]),
+            "margin_delta1": _r(a_d1 / c.kb1[j]),
+            "margin_delta2": _r(a_d2 / c.kb2[j]),
+            "margin_s": _r(a_s / ks[j]),
+            "margin_delta2_true": _r(a_d2t / c.kb2[j]),
+            "margin_s_true": _r(a_st / ks[j]),
+            "peak_torque": _r(np.max(np.abs(tau))),
+            "rms_torque": _r(np.sqrt(np.mean(tau * tau))),
+            "torque_total_variation": _r(np.sum(np.abs(np.diff(tau)))),
+            "barrier_hits": int(res.barrier_hits[j]),
+            "observer_rms_error": _r(np.sqrt(np.mean((dq_hat - dq) ** 2))),
+        }
+        m["holds"] = {"delta1": a_d1 <= c.kb1[j], "delta2": a_d2 <= c.kb2[j], "s": a_s <= ks[j]}
+        m["holds_true"] = {"delta1": a_d1 <= c.kb1[j], "delta2": a_d2t <= c.kb2[j], "s": a_st <= ks[j]}
+        finite = bool(np.all(np.isfinite(res.series[:, 1:])))
+        for key in ("holds", "holds_true"):
+            m[key] = {k: bool(v and finite) for k, v in m[key].items()}
+        held = held and all(m["holds"].values())
+        held_true = held_true and all(m["holds_true"].values())
+        joints.append(m)
+    return {"law": c.law, "joints": joints, "all_constraints_held": held,
+            "all_true_constraints_held": held_true, "controller_faults": res.faults}
+
+
+def settings(res: SimResult) -> dict[str, Any]:
+    """The run settings recorded beside the metrics (no wall-clock values: byte-identical reruns)."""
+    sc = res.scenario
+    c, s = sc.controller, sc.sensors
+    return {
+        "scenario": sc.name, "config": sc.source, "law": c.law, "seed": sc.run.seed,
+        "duration_s": sc.run.duration_s, "controller_hz": c.rate_hz, "plant_hz": sc.plant.rate_hz,
+        "input_map": c.input_map, "observer_input_term": c.observer.input_term,
+        "readings": {"m12": sc.model.m12, "coriolis": sc.model.coriolis, "upsilon5": sc.model.upsilon5,
+                     "h_mode": c.h_mode},
+        "sensors": {"encoder_cpr": s.encoder_cpr, "torque_lsb": c.torque_lsb, "delay_up_s": s.delay_up_s,
+                    "delay_down_s": s.delay_down_s, "jitter_s": s.jitter_s},
+        "plant_perturb": dict(sc.plant.perturb), "ticks": int(res.series.shape[0]),
+    }

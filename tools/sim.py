@@ -1,0 +1,68 @@
+"""Deterministic in-process closed loop: EmulatedDrive <-> Controller, tick by tick.
+
+The controller runs at its own rate; its torque is held (zero-order hold) on the plant's
+fixed RK4 grid, with steps split exactly at delayed torque arrivals (plant_emulator.plant).
+Torque goes through the same LSB quantisation as the bus codec, so an over-the-bus lockstep
+run of the same scenario and seed is bit-identical.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_py.controller import Controller
+from plant_emulator.emulator import EmulatedDrive
+from tools.config import Scenario
+
+COLUMNS = ("t", "q1", "q2", "dq1", "dq2", "qd1", "qd2", "dq1_hat", "dq2_hat", "s1", "s2", "tau1", "tau2")
+
+
+@dataclass
+class SimResult:
+    scenario: Scenario
+    series: np.ndarray          # one row per controller tick, columns COLUMNS
+    barrier_hits: tuple[int, int]
+    faults: int
+    wall_s: float
+
+    def column(self, name: str) -> np.ndarray:
+        return self.series[:, COLUMNS.index(name)]
+
+
+def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> SimResult:
+    """Run the scenario for run.duration_s; `progress(fraction)` is called now and then."""
+    c = sc.controller
+    period = 1.0 / c.rate_hz
+    n_ticks = int(round(sc.run.duration_s * c.rate_hz)) + 1
+    drive = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, period, sc.run.seed)
+    ctrl = Controller(c)
+    enc = drive.encoder
+    plant = drive.plant
+    rec = ctrl.rec
+    rows: list[tuple[float, ...]] = []
+    append = rows.append
+    faults = 0
+    t0 = time.perf_counter()
+    every = max(1, n_ticks // 100)
+    for k in range(n_ticks):
+        c1, c2, _ = drive.encoder_for_tick(k)
+        q1, q2 = enc.to_rad(c1), enc.to_rad(c2)
+        t_k = k * period
+        if k == 0:
+            ctrl.reset(t_k, q1, q2)
+        a, b, da, db = plant.a, plant.b, plant.da, plant.db  # truth at the tick
+        tau1, tau2 = ctrl.update(t_k, q1, q2)
+        faults += rec.fault
+        drive.command(k, tau1, tau2)
+        append((t_k, a, b, da, db, rec.q_ref[0], rec.q_ref[1], rec.dq_hat[0], rec.dq_hat[1], rec.s[0], rec.s[1],
+                plant.tau1, plant.tau2))
+        if progress is not None and k % every == 0:
+            progress(k / n_ticks)
+    if progress is not None:
+        progress(1.0)
+    series = np.array(rows, dtype=float)
+    return SimResult(sc, series, tuple(ctrl.barrier_hits), faults, time.perf_counter() - t0)
