@@ -23,7 +23,7 @@ plant:
     joint1: [{amp: 0.5, omega: 30.0}]
     joint2: [{amp: 0.8, omega: 15.0}]
 sensors:
-  encoder_cpr: 16777216   # 24 bit/rev: 0.37 urad, negligible at this scale
+  encoder_cpr: 4194304    # 22 bit/rev (1.5 urad, negligible here); int24 on the bus covers +-2 rev
   delay_up_s: 0.0
   delay_down_s: 0.0
   jitter_s: 0.0

@@ -78,8 +78,9 @@ class Controller:
     def update(self, t: float, q1: float, q2: float) -> tuple[float, float]:
         """One tick: measured joint positions at tick time t -> torque to send [N m]."""
         p, rec, obs = self.p, self.rec, self.obs
-        if not (math.isfinite(q1) and math.isfinite(q2)):
-            return self._reject(t)  # a bad measurement never reaches the observer
+        qmax = p.measurement_abs_max
+        if not (-qmax <= q1 <= qmax and -qmax <= q2 <= qmax):  # also catches NaN and inf
+            return self._reject(t)  # an implausible measurement never reaches the observer
         r = self.ref.at(t)
         x2 = obs.x2
         xh1, xh2 = x2

@@ -59,6 +59,7 @@ class ControllerParams:
     zeta_max: float = 0.999          # A11: |zeta| is clipped here inside the gain
     torque_limit: tuple[float, float] = (30.0, 30.0)
     torque_lsb: float = 0.001        # the bus' torque resolution [N m]
+    measurement_abs_max: float = 100.0  # [rad] a measured |q| beyond this is rejected as a fault
     model: ArmModel = field(default_factory=ArmModel)  # nominal model known to the controller
     reference: ReferenceParams = field(default_factory=ReferenceParams)
     observer: ObserverParams = field(default_factory=ObserverParams)

@@ -43,7 +43,7 @@ def test_torque_always_finite_and_within_limits(qs, law, input_map, term):
         for j in range(2):
             assert math.isfinite(tau[j])
             assert abs(tau[j]) <= c.p.torque_limit[j]
-        if not (math.isfinite(q1) and math.isfinite(q2)):
+        if not (abs(q1) <= 100.0 and abs(q2) <= 100.0):  # non-finite or implausible
             assert c.rec.fault and tau == (0.0, 0.0)
 
 

@@ -54,7 +54,7 @@ def test_same_config_and_seed_give_byte_identical_metrics(tmp_path):
     cfg = tmp_path / "noisy.yaml"
     text = (CONFIG / "paper.yaml").read_text()
     text = text.replace("delay_up_s: 0.0", "delay_up_s: 0.00015").replace("jitter_s: 0.0", "jitter_s: 0.00003")
-    text = text.replace("encoder_cpr: 16777216", "encoder_cpr: 131072").replace("rate_hz: 10000\n  rho",
+    text = text.replace("encoder_cpr: 4194304", "encoder_cpr: 131072").replace("rate_hz: 10000\n  rho",
                                                                                   "rate_hz: 5000\n  rho")
     cfg.write_text(text)
     args = ("--config", str(cfg), "--duration", "1.5", "--no-plots", "--no-compare")

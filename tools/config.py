@@ -187,7 +187,7 @@ _CONTROLLER = {"law": lambda p, v: _enum(p, v, LAWS), "rate_hz": _positive, "rho
                "xi0": _nonneg, "xi1": _nonneg, "h0": _nonneg, "h1": _nonneg,
                "h_mode": lambda p, v: _enum(p, v, H_MODES), "smc_gain": _pair(_positive),
                "input_map": lambda p, v: _enum(p, v, INPUT_MAPS), "zeta_max": _positive,
-               "torque_limit": _pair(_positive), "torque_lsb": _positive}
+               "torque_limit": _pair(_positive), "torque_lsb": _positive, "measurement_abs_max": _positive}
 _RUN = {"duration_s": _positive, "seed": lambda p, v: _int(p, v, 0, 2**63 - 1)}
 _TOP = {"name", "description", "model", "plant", "sensors", "reference", "controller", "observer", "run"}
 
