@@ -47,7 +47,10 @@ class SampleSchedule:
         self.jitter_max = jitter_max
         self._rng = random.Random(f"bsm-hil/jitter/{seed}")
 
+    def next_jitter(self) -> float:
+        """The next sample's jitter j_m in [0, jitter_max] (draws from the seeded stream)."""
+        return self._rng.uniform(0.0, self.jitter_max) if self.jitter_max > 0.0 else 0.0
+
     def sample_time(self, m: int) -> float:
         """Call with m = 0, 1, 2, ... in order: each call draws the next jitter value."""
-        j = self._rng.uniform(0.0, self.jitter_max) if self.jitter_max > 0.0 else 0.0
-        return m * self.period - self.delay_up - j
+        return m * self.period - self.delay_up - self.next_jitter()

@@ -67,6 +67,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from tools.hil import run_hil
+
+    return run_hil(args, _scenario(args))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bsm-hil", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -80,6 +86,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--check", action="store_true", help="exit 1 unless all constraints held")
     s.add_argument("--quiet", action="store_true", help="no progress display, no summary")
     s.set_defaults(func=cmd_sim)
+
+    r = sub.add_parser("run", help="closed-loop HIL run: controller and emulator processes over CAN")
+    _sim_arguments(r)
+    r.add_argument("--bus", default="auto", help="auto | socketcan:CHANNEL | udp-netns | env (default: auto)")
+    r.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
+    r.add_argument("--out", default="out/run", help="output directory (default: out/run)")
+    r.add_argument("--cpu", type=int, help="pin the controller to this CPU (realtime)")
+    r.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    r.add_argument("--check", action="store_true", help="exit 1 unless all constraints held")
+    r.add_argument("--quiet", action="store_true", help="no progress, no summary")
+    r.set_defaults(func=cmd_run)
     return p
 
 

@@ -1,0 +1,109 @@
+"""Opening the CAN bus: one spec string -> a python-can `BusABC`, whatever the transport.
+
+Spec strings (command line `--bus`, config, or python-can's CAN_INTERFACE/CAN_CHANNEL):
+    auto                    socketcan:vcan0 when SocketCAN works here, else udp-netns
+    socketcan:CHANNEL       real SocketCAN (vcan0, can0)
+    udp-netns[:GROUP]       python-can udp_multicast, ONLY inside a private network
+                            namespace made by the launcher (tools.netns); refused elsewhere
+    virtual[:CHANNEL]       python-can's in-process virtual bus (unit tests)
+    env                     python-can's own configuration (CAN_INTERFACE, CAN_CHANNEL, ~/can.ini)
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+
+DEFAULT_UDP_GROUP = "239.74.163.2"  # IPv4 multicast, routed to lo inside the private namespace
+NETNS_ENV = "BSM_HIL_PRIVATE_NETNS"   # set by tools.netns to the namespace it created
+HOST_NETNS_ENV = "BSM_HIL_HOST_NETNS"  # the namespace the launcher started in
+
+
+class BusSpecError(ValueError):
+    """A bus spec that cannot be used here; str() is a one-line explanation."""
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    kind: str      # socketcan | udp-netns | virtual | env
+    channel: str
+
+    def __str__(self) -> str:
+        return f"{self.kind}:{self.channel}" if self.channel else self.kind
+
+
+def current_netns() -> str:
+    try:
+        return os.readlink("/proc/self/ns/net")
+    except OSError:
+        return ""
+
+
+def in_private_netns() -> bool:
+    """True only inside a namespace that tools.netns created (never the host's own)."""
+    mine, marked, host = current_netns(), os.environ.get(NETNS_ENV, ""), os.environ.get(HOST_NETNS_ENV, "")
+    return bool(mine) and mine == marked and mine != host
+
+
+def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
+    """Can this process open a raw CAN socket on `channel`? (False, reason) otherwise."""
+    if not hasattr(socket, "AF_CAN"):
+        return False, "this Python has no AF_CAN"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as e:
+        return False, f"the kernel refuses AF_CAN ({e.strerror})"
+    s.close()
+    if not Path(f"/sys/class/net/{channel}").exists():
+        return False, f"no interface {channel}"
+    return True, ""
+
+
+def parse_bus_spec(spec: str) -> BusSpec:
+    kind, _, channel = spec.partition(":")
+    if kind == "auto":
+        ok, _ = socketcan_available("vcan0")
+        return BusSpec("socketcan", "vcan0") if ok else BusSpec("udp-netns", DEFAULT_UDP_GROUP)
+    if kind == "socketcan":
+        return BusSpec(kind, channel or "vcan0")
+    if kind in ("udp-netns", "udp_multicast"):
+        return BusSpec("udp-netns", channel or DEFAULT_UDP_GROUP)
+    if kind == "virtual":
+        return BusSpec(kind, channel or "bsm-hil")
+    if kind == "env":
+        return BusSpec(kind, "")
+    raise BusSpecError(f"--bus: unknown bus {spec!r} (auto, socketcan:CHANNEL, udp-netns, virtual, env)")
+
+
+def open_bus(spec: BusSpec | str, receive_own_messages: bool = False) -> can.BusABC:
+    """Open the bus; every failure is a one-line BusSpecError."""
+    if isinstance(spec, str):
+        spec = parse_bus_spec(spec)
+    try:
+        if spec.kind == "socketcan":
+            ok, why = socketcan_available(spec.channel)
+            if not ok:
+                raise BusSpecError(f"socketcan:{spec.channel}: not available here ({why})")
+            return can.Bus(interface="socketcan", channel=spec.channel,
+                           receive_own_messages=receive_own_messages)
+        if spec.kind == "udp-netns":
+            if not in_private_netns():
+                raise BusSpecError("udp-netns: refusing to send multicast from this network namespace; "
+                                   "run through `bsm-hil run`, which makes a private one")
+            return can.Bus(interface="udp_multicast", channel=spec.channel, receive_own_messages=False)
+        if spec.kind == "virtual":
+            return can.Bus(interface="virtual", channel=spec.channel,
+                           receive_own_messages=receive_own_messages)
+        bus = can.Bus()  # python-can's own configuration
+        if getattr(bus, "channel_info", "").startswith("udp_multicast") and not in_private_netns():
+            bus.shutdown()
+            raise BusSpecError("env: python-can config selects udp_multicast outside a private namespace")
+        return bus
+    except BusSpecError:
+        raise
+    except (can.CanError, OSError, ValueError, ImportError) as e:
+        raise BusSpecError(f"{spec}: cannot open ({e})") from None

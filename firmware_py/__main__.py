@@ -1,0 +1,44 @@
+"""`python -m firmware_py`: the controller firmware process (started by `bsm-hil run`)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from firmware_py.rt import setup_realtime
+from firmware_py.runtime import STATE_NAMES, TICK_COLUMNS, Firmware, FirmwareConfig
+from tools.proc_common import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
+
+
+def run() -> int:
+    p = process_parser("firmware_py", __doc__)
+    p.add_argument("--cpu", type=int, help="pin to this CPU")
+    p.add_argument("--max-missed", type=int, default=2)
+    args = p.parse_args()
+    sc = load(args)
+    bus = open_process_bus(args.bus)
+    fw = Firmware(sc.controller, sc.sensors.encoder_cpr, bus, FirmwareConfig(max_missed=args.max_missed))
+    on_stop_signals(fw)
+    rt = setup_realtime(cpu=args.cpu) if args.timing == "realtime" else ["lockstep: no real-time setup needed"]
+    for line in rt:
+        print(f"firmware: rt: {line}", flush=True)
+    print(f"firmware: bus {args.bus}, {args.timing}, {sc.controller.rate_hz:g} Hz, law {sc.controller.law}", flush=True)
+    print("READY", flush=True)
+    t0 = time.time()
+    try:
+        if args.timing == "realtime":
+            fw.run_realtime()
+        else:
+            fw.run_lockstep()
+    finally:
+        bus.shutdown()
+        write_outputs(Path(args.out), "controller", fw.tick_rows(), TICK_COLUMNS, {
+            "counters": fw.counters.as_dict(), "overruns": fw.clock.overruns if fw.clock else 0,
+            "final_state": STATE_NAMES[fw.state], "fault_bits": fw.fault_bits, "events": fw.events,
+            "rt_setup": rt, "started": t0, "barrier_hits": fw.ctrl.barrier_hits, "period_s": fw.period})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main_guard(run))

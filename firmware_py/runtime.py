@@ -1,0 +1,333 @@
+"""The controller "firmware": read() -> update() -> write() once per tick, as on a drive controller.
+
+Hardware interface (`BusIO`: frames in, frames out, counting every rejection) is kept apart
+from the control core (`firmware_py.controller`, pure). States:
+    INIT -> WAITING_ENCODER -> ENABLED -> FAULT | ESTOPPED
+Only an explicit Enable frame with CLEAR_FAULT_AND_ENABLE leaves FAULT; ESTOPPED is final.
+
+Never stale: the law runs only on an encoder sample that is new this tick, passed its CRC and
+counter checks and is younger than `max_age_s`. Each tick without one is a miss; after
+`max_missed` misses in a row the controller sends zero torque and faults. While not ENABLED
+it sends zero torque with the enabled flag clear.
+
+Timing modes: `realtime` ticks on a FixedRateClock; `lockstep` ticks on each encoder frame
+(the emulator advances one period per torque frame), so the loop is deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from array import array
+from dataclasses import dataclass
+
+import can
+
+from can_dbc import codec
+from firmware_py.controller import Controller
+from firmware_py.params import ControllerParams
+from firmware_py.rt import FixedRateClock
+
+INIT, WAITING_ENCODER, ENABLED, FAULT, ESTOPPED = (codec.STATE_INIT, codec.STATE_WAITING_ENCODER,
+                                                   codec.STATE_ENABLED, codec.STATE_FAULT, codec.STATE_ESTOPPED)
+STATE_NAMES = {INIT: "INIT", WAITING_ENCODER: "WAITING_ENCODER", ENABLED: "ENABLED", FAULT: "FAULT",
+               ESTOPPED: "ESTOPPED"}
+
+MAX_COUNTER_GAP = 8  # a counter jump beyond this is rejected as out of sequence (replay), not counted as loss
+
+# columns of the per-tick log (preallocated, flat array of doubles)
+TICK_COLUMNS = ("k", "t", "deadline_ns", "lateness_ns", "work_ns", "state", "sample_index", "q1", "q2",
+                "dq1_hat", "dq2_hat", "qd1", "qd2", "s1", "s2", "tau1", "tau2", "missed_in_row", "rx_age_s")
+
+
+@dataclass
+class FirmwareConfig:
+    max_missed: int = 2          # misses in a row before FAULT
+    max_age_s: float = 0.002     # an encoder frame older than this at the tick is stale
+    status_every: int = 10       # ticks between CtrlStatus frames
+    max_ticks: int = 3_600_000   # log capacity (1 h at 1 kHz); the loop keeps running past it
+
+
+class Counters:
+    """Every frame is counted once: accepted, or rejected for one reason."""
+
+    __slots__ = ("encoder_ok", "encoder_bad_crc", "encoder_bad_length", "encoder_repeat", "encoder_out_of_window",
+                 "encoder_lost",
+                 "encoder_superseded", "encoder_stale", "unknown_id", "own_or_ignored", "enable", "estop",
+                 "misses", "torque_sent", "status_sent", "send_errors")
+
+    def __init__(self) -> None:
+        for name in self.__slots__:
+            setattr(self, name, 0)
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in self.__slots__}
+
+
+class BusIO:
+    """The hardware interface: drains the bus, validates frames, sends torque and status."""
+
+    RX_IGNORED = frozenset({codec.TORQUE_ID, codec.CTRL_STATUS_ID, codec.EMU_STATUS_ID})
+
+    def __init__(self, bus: can.BusABC, counters: Counters) -> None:
+        self.bus = bus
+        self.c = counters
+        self.last_counter = -1            # last accepted encoder SampleCounter (u8)
+        self.sample_index = -1            # unwrapped sample index of the last accepted frame
+        self.fresh = False                # a new accepted sample since the last take()
+        self.counts = (0, 0)
+        self.rx_time = 0.0                # kernel receive time of that frame (epoch seconds)
+        self.enable_request = -1
+        self.enable_wanted = False        # an Enable request is pending or in force
+        self.estop = False
+        self._torque_counter = 0
+        self._status_counter = 0
+
+    def handle(self, msg: can.Message) -> None:
+        """Classify one received frame; never raises."""
+        fid = msg.arbitration_id
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.c.unknown_id += 1
+            return
+        if fid == codec.ENCODER_ID:
+            self._encoder(msg)
+        elif fid == codec.ENABLE_ID:
+            req = codec.decode_enable(msg.data)
+            if req is None:
+                self.c.unknown_id += 1
+            else:
+                self.c.enable += 1
+                self.enable_request = req[0]
+        elif fid == codec.ESTOP_ID:
+            if codec.decode_estop(msg.data) is not None:
+                self.c.estop += 1
+                self.estop = True
+            else:
+                self.c.unknown_id += 1
+        elif fid in self.RX_IGNORED:
+            self.c.own_or_ignored += 1
+        else:
+            self.c.unknown_id += 1
+
+    def _encoder(self, msg: can.Message) -> None:
+        status, value = codec.decode_encoder_checked(msg.data)
+        if status == codec.FrameError.BAD_LENGTH:
+            self.c.encoder_bad_length += 1
+            return
+        if status != codec.FrameError.OK:
+            self.c.encoder_bad_crc += 1
+            return
+        c1, c2, counter = value
+        if self.last_counter >= 0:
+            kind, step = codec.classify_counter(self.last_counter, counter)
+            if kind == codec.CounterStatus.REPEAT:
+                self.c.encoder_repeat += 1
+                return
+            if kind == codec.CounterStatus.JUMP:
+                if step > MAX_COUNTER_GAP:  # far out of sequence: a replayed old frame, not a loss
+                    self.c.encoder_out_of_window += 1
+                    return
+                self.c.encoder_lost += step - 1
+        else:
+            step = counter + 1  # first frame: index its counter value from zero
+        if self.fresh:
+            self.c.encoder_superseded += 1  # two in one tick: only the newest is used
+        self.c.encoder_ok += 1
+        self.last_counter = counter
+        self.sample_index += step
+        self.counts = (c1, c2)
+        self.rx_time = msg.timestamp
+        self.fresh = True
+
+    def drain(self) -> None:
+        """read(): everything queued now, without blocking."""
+        recv = self.bus.recv
+        while (msg := recv(0.0)) is not None:
+            self.handle(msg)
+
+    def send_torque(self, tau1: float, tau2: float, echo: int, enabled: bool) -> None:
+        data = codec.encode_torque(tau1, tau2, self._torque_counter, echo & 0xFF, 1 if enabled else 0)
+        self._torque_counter = (self._torque_counter + 1) & 0xFF
+        self._send(codec.TORQUE_ID, data)
+        self.c.torque_sent += 1
+
+    def send_status(self, state: int, fault_bits: int, overruns: int, missed: int) -> None:
+        data = codec.encode_ctrl_status(state, fault_bits, min(overruns, 0xFFFF), min(missed, 0xFF),
+                                        self._status_counter)
+        self._status_counter = (self._status_counter + 1) & 0xFF
+        self._send(codec.CTRL_STATUS_ID, data)
+        self.c.status_sent += 1
+
+    def _send(self, fid: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.0005)
+        except can.CanError:
+            self.c.send_errors += 1
+
+
+class Firmware:
+    """State machine + loop around one Controller."""
+
+    def __init__(self, params: ControllerParams, encoder_cpr: int, bus: can.BusABC,
+                 cfg: FirmwareConfig | None = None) -> None:
+        self.params = params
+        self.enc_rad_per_count = 2.0 * math.pi / encoder_cpr
+        self.cfg = cfg or FirmwareConfig()
+        self.ctrl = Controller(params)
+        self.counters = Counters()
+        self.io = BusIO(bus, self.counters)
+        self.period = 1.0 / params.rate_hz
+        self.state = WAITING_ENCODER
+        self.fault_bits = 0
+        self.k = 0                 # control ticks since ENABLED (the law's time is k * period)
+        self.missed_in_row = 0
+        self.overruns = 0
+        self.events: list[tuple[float, str]] = []   # state changes (rare; not on the normal tick path)
+        n = self.cfg.max_ticks
+        self.log = array("d", bytes(8 * n * len(TICK_COLUMNS)))
+        self.logged = 0
+        self.stop = False
+        self._status_tick = 0
+        self.clock: FixedRateClock | None = None
+
+    # --- state machine -----------------------------------------------------------------
+    def _enter(self, state: int, why: str) -> None:
+        if state != self.state:
+            self.events.append((time.time(), f"{STATE_NAMES[self.state]} -> {STATE_NAMES[state]}: {why}"))
+            self.state = state
+
+    def _fault(self, bit: int, why: str) -> None:
+        self.fault_bits |= bit
+        self._enter(FAULT, why)
+
+    def _commands(self) -> None:
+        io = self.io
+        if io.estop and self.state != ESTOPPED:
+            self.fault_bits |= codec.FAULT_ESTOP
+            self._enter(ESTOPPED, "e-stop frame")
+        req, io.enable_request = io.enable_request, -1
+        if req < 0 or self.state == ESTOPPED:
+            return
+        if req == codec.REQUEST_DISABLE:
+            if self.state == ENABLED:
+                self._enter(WAITING_ENCODER, "disable request")
+            io.enable_wanted = False
+        elif req == codec.REQUEST_ENABLE:
+            io.enable_wanted = True  # in FAULT this alone changes nothing: CLEAR_FAULT is needed
+        elif req == codec.REQUEST_CLEAR_FAULT_AND_ENABLE:
+            if self.state == FAULT:
+                self.fault_bits = 0
+                self._enter(WAITING_ENCODER, "fault cleared by re-enable")
+            io.enable_wanted = True
+
+    # --- one tick --------------------------------------------------------------------------
+    def tick(self, deadline_ns: int, lateness_ns: int, now_epoch: float) -> None:
+        """update() + write() after read(): exactly one torque frame per tick once a sample was seen."""
+        t_start = time.monotonic_ns()
+        io = self.io
+        self._commands()
+        fresh = io.fresh
+        io.fresh = False
+        age = now_epoch - io.rx_time if fresh else math.inf
+        if fresh and age > self.cfg.max_age_s:
+            self.counters.encoder_stale += 1
+            fresh = False
+        tau1 = tau2 = 0.0
+        enabled = False
+        echo = io.last_counter if io.last_counter >= 0 else 0
+        if self.state == WAITING_ENCODER and fresh and io.enable_wanted:
+            q1, q2 = self._q(io.counts)
+            self.ctrl.reset(0.0, q1, q2)
+            self.k = 0
+            self.missed_in_row = 0
+            self._enter(ENABLED, "enabled on a fresh encoder sample")
+        if self.state == ENABLED:
+            if fresh:
+                self.missed_in_row = 0
+                q1, q2 = self._q(io.counts)
+                tau1, tau2 = self.ctrl.update(self.k * self.period, q1, q2)
+                if self.ctrl.rec.fault:
+                    self._fault(codec.FAULT_NONFINITE, "non-finite or implausible measurement/result")
+                    tau1 = tau2 = 0.0
+                else:
+                    enabled = True
+                self._log(deadline_ns, lateness_ns, t_start, io.sample_index, age)
+                self.k += 1
+            else:
+                self.missed_in_row += 1
+                self.counters.misses += 1
+                if self.missed_in_row >= self.cfg.max_missed:
+                    self._fault(codec.FAULT_ENCODER_TIMEOUT, f"{self.missed_in_row} encoder periods missed")
+                else:
+                    self._log(deadline_ns, lateness_ns, t_start, -1, age)
+                    self._maybe_status()
+                    return  # one miss: send nothing new, the drive holds the last torque
+        if self.state != ENABLED or enabled:
+            if io.last_counter >= 0 or self.state != WAITING_ENCODER:
+                io.send_torque(tau1, tau2, echo, enabled)
+        self._maybe_status()
+
+    def _maybe_status(self) -> None:
+        self._status_tick += 1
+        if self._status_tick >= self.cfg.status_every:
+            self._status_tick = 0
+            self.io.send_status(self.state, self.fault_bits, self.overruns, self.missed_in_row)
+
+    def _q(self, counts: tuple[int, int]) -> tuple[float, float]:
+        r = self.enc_rad_per_count
+        return counts[0] * r, counts[1] * r
+
+    def _log(self, deadline_ns: int, lateness_ns: int, t_start: int, sample_index: int, age: float) -> None:
+        i = self.logged
+        if i >= self.cfg.max_ticks:
+            return
+        rec = self.ctrl.rec
+        n = len(TICK_COLUMNS)
+        row = (self.k, self.k * self.period, deadline_ns, lateness_ns, time.monotonic_ns() - t_start, self.state,
+               sample_index, rec.q[0], rec.q[1], rec.dq_hat[0], rec.dq_hat[1], rec.q_ref[0], rec.q_ref[1],
+               rec.s[0], rec.s[1], rec.tau[0], rec.tau[1], self.missed_in_row, age if age != math.inf else -1.0)
+        self.log[i * n:(i + 1) * n] = array("d", row)
+        self.logged = i + 1
+
+    # --- loops ---------------------------------------------------------------------------
+    def run_realtime(self, duration_s: float | None = None, phase: float = 0.5) -> None:
+        """Fixed-rate loop. The tick phase is aligned once to the encoder stream (drive as time
+        master): the first deadline falls `phase` periods after the first encoder frame arrives,
+        so sampling jitter up to that margin never makes a sample miss its tick."""
+        io = self.io
+        while not self.stop and io.last_counter < 0:
+            msg = io.bus.recv(0.05)
+            if msg is not None:
+                io.handle(msg)
+        arrival = time.monotonic_ns()
+        io.fresh = False  # that sample is consumed by the alignment
+        clock = FixedRateClock(self.period, start_ns=arrival + int(phase * self.period * 1e9))
+        end_ns = None if duration_s is None else clock.start_ns + int(duration_s * 1e9)
+        self.clock = clock
+        while not self.stop:
+            timing = clock.wait()
+            if end_ns is not None and timing.deadline_ns >= end_ns:
+                break
+            self.overruns = clock.overruns
+            self.io.drain()
+            self.tick(timing.deadline_ns, timing.woke_ns - timing.deadline_ns, time.time())
+
+    def run_lockstep(self, idle_timeout_s: float = 0.05) -> None:
+        """Tick on each accepted encoder frame; an idle bus is waited on, never ticked on."""
+        io = self.io
+        while not self.stop:
+            msg = io.bus.recv(idle_timeout_s)
+            if msg is None:
+                continue
+            io.handle(msg)
+            io.drain()
+            if io.fresh or io.enable_request >= 0 or io.estop:
+                now = time.monotonic_ns()
+                # lockstep has no deadline: age is measured against the frame's own time
+                self.tick(now, 0, io.rx_time if io.fresh else time.time())
+
+    def tick_rows(self):  # noqa: ANN201 - numpy array (n, len(TICK_COLUMNS))
+        import numpy as np
+
+        n = len(TICK_COLUMNS)
+        return np.frombuffer(self.log, dtype=float, count=self.logged * n).reshape(self.logged, n).copy()

@@ -1,0 +1,38 @@
+"""`python -m plant_emulator`: the plant emulator process (started by `bsm-hil run`)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from plant_emulator.process import TRUTH_COLUMNS, EmulatorProcess
+from tools.proc_common import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
+
+
+def run() -> int:
+    p = process_parser("plant_emulator", __doc__)
+    p.add_argument("--watchdog-ms", type=float, default=20.0)
+    args = p.parse_args()
+    sc = load(args)
+    bus = open_process_bus(args.bus)
+    emu = EmulatorProcess(sc, bus, watchdog_s=args.watchdog_ms / 1000.0)
+    on_stop_signals(emu)
+    print(f"emulator: bus {args.bus}, {args.timing}, plant {sc.plant.rate_hz:g} Hz, seed {sc.run.seed}", flush=True)
+    print("READY", flush=True)
+    completed = True
+    try:
+        if args.timing == "lockstep":
+            n_ticks = int(round(sc.run.duration_s * sc.controller.rate_hz)) + 1
+            completed = emu.run_lockstep(n_ticks)
+        else:
+            emu.run_realtime()
+    finally:
+        bus.shutdown()
+        write_outputs(Path(args.out), "emulator", emu.truth_rows(), TRUTH_COLUMNS, {
+            "counters": emu.c.as_dict(), "events": emu.events, "completed": completed,
+            "watchdog_final": emu.watchdog})
+    return 0 if completed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main_guard(run))

@@ -1,0 +1,259 @@
+"""The emulator process: an EmulatedDrive on the bus, against its own clock or in lockstep.
+
+- realtime: the plant is held at its initial state until the first enabled torque frame, then
+  runs against CLOCK_MONOTONIC. Encoder sample m is taken at m*T + j_m (seeded jitter) and
+  sent delay_up later; a received torque acts delay_down after its arrival. A drive-side
+  watchdog (like ODrive's) zeroes the torque when no valid enabled command came for
+  `watchdog_s`, and reports TRIPPED in EmuStatus until valid commands resume.
+- lockstep: sample 0 is sent when an Enable frame is seen; then each enabled torque frame
+  whose echo matches the last sample advances the plant exactly one control period and the
+  next sample is sent. Deterministic, immune to host stalls, and identical to tools.sim.
+
+Ground truth (true q, q', applied torque, xi) is logged for the run's report, never sent
+to the controller.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from array import array
+
+import can
+
+from can_dbc import codec
+from firmware_py.runtime import MAX_COUNTER_GAP
+from plant_emulator.emulator import EmulatedDrive
+from tools.config import Scenario
+
+TRUTH_COLUMNS = ("index", "t", "q1", "q2", "dq1", "dq2", "tau1", "tau2", "xi1", "xi2", "counts1", "counts2")
+
+
+class EmuCounters:
+    __slots__ = ("torque_ok", "torque_bad_crc", "torque_bad_length", "torque_repeat", "torque_out_of_window",
+                 "torque_lost",
+                 "torque_disabled", "torque_wrong_echo", "unknown_id", "ignored", "encoder_sent", "status_sent",
+                 "watchdog_trips", "estop", "send_errors")
+
+    def __init__(self) -> None:
+        for name in self.__slots__:
+            setattr(self, name, 0)
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in self.__slots__}
+
+
+class EmulatorProcess:
+    RX_IGNORED = frozenset({codec.ENCODER_ID, codec.CTRL_STATUS_ID, codec.EMU_STATUS_ID})
+
+    def __init__(self, sc: Scenario, bus: can.BusABC, watchdog_s: float = 0.02, status_every_s: float = 0.01,
+                 max_rows: int = 3_600_000) -> None:
+        self.sc = sc
+        self.bus = bus
+        self.period = 1.0 / sc.controller.rate_hz
+        self.drive = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, self.period, sc.run.seed)
+        self.c = EmuCounters()
+        self.watchdog_s = watchdog_s
+        self.status_every_s = status_every_s
+        self.watchdog = codec.WATCHDOG_WAITING
+        self.enabled_seen = False
+        self.estopped = False
+        self.last_torque_counter = -1
+        self.applied_counter = 0
+        self.stop = False
+        self.events: list[tuple[float, str]] = []
+        self.truth = array("d", bytes(8 * max_rows * len(TRUTH_COLUMNS)))
+        self.rows = 0
+        self.max_rows = max_rows
+        self._enc_counter = 0
+        self._status_counter = 0
+
+    # --- frames ------------------------------------------------------------------------------
+    def _send(self, fid: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.0005)
+        except can.CanError:
+            self.c.send_errors += 1
+
+    def send_encoder(self, c1: int, c2: int, index: int) -> None:
+        self._send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, index & 0xFF))
+        self.c.encoder_sent += 1
+
+    def send_status(self) -> None:
+        rejected = (self.c.torque_bad_crc + self.c.torque_bad_length + self.c.torque_repeat + self.c.unknown_id)
+        self._send(codec.EMU_STATUS_ID, codec.encode_emu_status(self.watchdog, min(rejected, 0xFFFF),
+                                                                self.applied_counter, self._status_counter))
+        self._status_counter = (self._status_counter + 1) & 0xFF
+        self.c.status_sent += 1
+
+    def classify(self, msg: can.Message) -> tuple[float, float, int, int] | None:
+        """A valid enabled torque command as (tau1, tau2, counter, echo), or None (counted)."""
+        fid = msg.arbitration_id
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.c.unknown_id += 1
+            return None
+        if fid == codec.TORQUE_ID:
+            status, value = codec.decode_torque_checked(msg.data)
+            if status == codec.FrameError.BAD_LENGTH:
+                self.c.torque_bad_length += 1
+                return None
+            if status != codec.FrameError.OK:
+                self.c.torque_bad_crc += 1
+                return None
+            tau1, tau2, counter, echo, flags = value
+            if self.last_torque_counter >= 0:
+                kind, gap = codec.classify_counter(self.last_torque_counter, counter)
+                if kind == codec.CounterStatus.REPEAT:
+                    self.c.torque_repeat += 1
+                    return None
+                if kind == codec.CounterStatus.JUMP:
+                    if gap > MAX_COUNTER_GAP:  # far out of sequence: a replayed old frame
+                        self.c.torque_out_of_window += 1
+                        return None
+                    self.c.torque_lost += gap - 1
+            self.last_torque_counter = counter
+            if not flags & codec.FLAG_ENABLED:
+                self.c.torque_disabled += 1
+                return None
+            self.c.torque_ok += 1
+            return tau1, tau2, counter, echo
+        if fid == codec.ESTOP_ID:
+            if codec.decode_estop(msg.data) is not None and not self.estopped:
+                self.estopped = True
+                self.c.estop += 1
+                self.events.append((time.time(), "e-stop: torque zeroed"))
+            return None
+        if fid == codec.ENABLE_ID:
+            if codec.decode_enable(msg.data) is not None:
+                self.enabled_seen = True
+            return None
+        if fid in self.RX_IGNORED:
+            self.c.ignored += 1
+        else:
+            self.c.unknown_id += 1
+        return None
+
+    # --- truth log -------------------------------------------------------------------------
+    def log_truth(self, index: int, t: float, c1: int, c2: int) -> None:
+        i = self.rows
+        if i >= self.max_rows:
+            return
+        p = self.drive.plant
+        x1, x2 = p.xi(t)
+        n = len(TRUTH_COLUMNS)
+        self.truth[i * n:(i + 1) * n] = array("d", (index, t, p.a, p.b, p.da, p.db, p.tau1, p.tau2, x1, x2, c1, c2))
+        self.rows = i + 1
+
+    def truth_rows(self):  # noqa: ANN201 - numpy array (rows, len(TRUTH_COLUMNS))
+        import numpy as np
+
+        n = len(TRUTH_COLUMNS)
+        return np.frombuffer(self.truth, dtype=float, count=self.rows * n).reshape(self.rows, n).copy()
+
+    # --- lockstep ----------------------------------------------------------------------------
+    def run_lockstep(self, n_ticks: int, stall_timeout_s: float = 5.0) -> bool:
+        """Advance one period per matching torque frame; False if the loop stalled or was stopped."""
+        drive = self.drive
+        while not self.enabled_seen and not self.stop:
+            msg = self.bus.recv(0.05)
+            if msg is not None:
+                self.classify(msg)
+        k = 0
+        c1, c2, _ = drive.encoder_for_tick(0)
+        self.send_encoder(c1, c2, 0)
+        last_progress = time.monotonic()
+        while not self.stop and k < n_ticks and not self.estopped:
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                if time.monotonic() - last_progress > stall_timeout_s:
+                    self.events.append((time.time(), f"lockstep stalled at tick {k}"))
+                    return False
+                continue
+            cmd = self.classify(msg)
+            if cmd is None:
+                continue
+            tau1, tau2, counter, echo = cmd
+            if echo != (k & 0xFF):
+                self.c.torque_wrong_echo += 1
+                continue
+            drive.command(k, tau1, tau2)
+            self.applied_counter = counter
+            self.log_truth(k, k * self.period, c1, c2)
+            k += 1
+            c1, c2, _ = drive.encoder_for_tick(k)
+            self.send_encoder(c1, c2, k)
+            last_progress = time.monotonic()
+            if k % 10 == 0:
+                self.send_status()
+        if self.estopped:
+            drive.plant.schedule_torque(drive.plant.t, 0.0, 0.0)
+        return k >= n_ticks
+
+    # --- realtime ----------------------------------------------------------------------------
+    def run_realtime(self, duration_s: float | None = None) -> None:
+        """Event loop on CLOCK_MONOTONIC: samples, delayed sends, delayed torque, watchdog, status."""
+        drive, plant, enc = self.drive, self.drive.plant, self.drive.encoder
+        s = self.sc.sensors
+        period, d_up, d_down = self.period, s.delay_up_s, s.delay_down_s
+        sched = drive.schedule
+        t0 = time.monotonic()      # emulator clock origin (the bus is live from here)
+        plant_origin = None        # monotonic time at which the plant started moving
+        outbox: list[tuple[float, int, int, int]] = []   # heap of (send time, index, c1, c2)
+        m = 0
+        next_sample = t0 + period + sched.next_jitter()  # sample m at t0 + (m + 1) T + j_m
+        next_status = t0 + self.status_every_s
+        last_valid = None
+        end = None if duration_s is None else t0 + duration_s
+        while not self.stop:
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            wake = min(next_sample, next_status, outbox[0][0] if outbox else math.inf)
+            if last_valid is not None and self.watchdog == codec.WATCHDOG_OK:
+                wake = min(wake, last_valid + self.watchdog_s)
+            msg = self.bus.recv(max(0.0, wake - now))
+            now = time.monotonic()
+            if msg is not None:
+                cmd = self.classify(msg)
+                if cmd is not None and not self.estopped:
+                    tau1, tau2, counter, _ = cmd
+                    if plant_origin is None:
+                        plant_origin = now
+                        self.events.append((time.time(), "plant started on the first enabled torque frame"))
+                    t_plant = now - plant_origin
+                    plant.advance_to(t_plant)
+                    plant.schedule_torque(t_plant + d_down, tau1, tau2)
+                    self.applied_counter = counter
+                    last_valid = now
+                    if self.watchdog != codec.WATCHDOG_OK:
+                        if self.watchdog == codec.WATCHDOG_TRIPPED:
+                            self.events.append((time.time(), "watchdog: valid commands resumed"))
+                        self.watchdog = codec.WATCHDOG_OK
+                if self.estopped and plant_origin is not None:
+                    plant.advance_to(now - plant_origin)
+                    plant.schedule_torque(plant.t, 0.0, 0.0)
+            if (self.watchdog == codec.WATCHDOG_OK and last_valid is not None
+                    and now - last_valid > self.watchdog_s and plant_origin is not None):
+                plant.advance_to(now - plant_origin)
+                plant.schedule_torque(plant.t, 0.0, 0.0)
+                self.watchdog = codec.WATCHDOG_TRIPPED
+                self.c.watchdog_trips += 1
+                self.events.append((time.time(), f"watchdog tripped: no command for {self.watchdog_s * 1e3:g} ms"))
+            if now >= next_sample:
+                t_plant = (next_sample - plant_origin) if plant_origin is not None else 0.0
+                if plant_origin is not None:
+                    plant.advance_to(max(t_plant, plant.t))
+                c1, c2 = enc.to_counts(plant.a), enc.to_counts(plant.b)
+                self.log_truth(m, t_plant, c1, c2)
+                heapq.heappush(outbox, (next_sample + d_up, m, c1, c2))
+                m += 1
+                next_sample = t0 + (m + 1) * period + sched.next_jitter()
+            while outbox and outbox[0][0] <= now:
+                _, idx, c1, c2 = heapq.heappop(outbox)
+                self.send_encoder(c1, c2, idx)
+            if now >= next_status:
+                self.send_status()
+                next_status += self.status_every_s
+                if next_status < now:
+                    next_status = now + self.status_every_s

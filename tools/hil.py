@@ -1,0 +1,264 @@
+"""`bsm-hil run`: the controller and the emulator as two processes that meet only on a CAN bus.
+
+The launcher picks the bus (auto: SocketCAN vcan0 if this kernel has it, else python-can's
+udp_multicast inside a private network namespace it makes itself), starts the controller
+first (so it sees the emulator's first encoder frame), then the emulator, enables the
+controller with an Enable frame, supervises both, and stops them cleanly: Disable (zero
+torque) first, then SIGTERM, and an E-stop frame if one of them died. It then joins the
+controller's per-tick log with the emulator's ground truth into the same outputs as
+`bsm-hil sim` plus `hil.json` (timing, frames lost, counters) and prints a summary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from can_dbc import codec
+from can_dbc.transport import BusSpec, BusSpecError, in_private_netns, open_bus, parse_bus_spec
+from firmware_py.runtime import TICK_COLUMNS
+from plant_emulator.process import TRUTH_COLUMNS
+from tools.config import Scenario
+from tools.sim import COLUMNS, SimResult
+
+
+@dataclass
+class Child:
+    """A supervised child process; a reader thread collects its output and spots READY."""
+
+    name: str
+    proc: subprocess.Popen
+    quiet: bool = False
+    lines: list[str] = field(default_factory=list)
+    ready: threading.Event = field(default_factory=threading.Event)
+
+    def __post_init__(self) -> None:
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            line = line.rstrip("\n")
+            if line == "READY":
+                self.ready.set()
+                continue
+            self.lines.append(line)
+            if not self.quiet:
+                print(f"  {self.name}: {line}", flush=True)
+
+    def wait_ready(self, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.ready.wait(0.05):
+                return True
+            if self.proc.poll() is not None:
+                return self.ready.is_set()
+        return False
+
+
+def _child_args(args: Any, spec: BusSpec, out: Path) -> list[str]:
+    a = ["--config", str(args.config), "--bus", str(spec), "--timing", args.timing, "--out", str(out)]
+    for flag, val in (("--law", args.law), ("--ctrl-hz", args.ctrl_hz), ("--seed", args.seed),
+                      ("--duration", args.duration)):
+        if val is not None:
+            a += [flag, str(val)]
+    return a
+
+
+def _start(name: str, module: str, argv: list[str], quiet: bool) -> Child:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", module, *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=env, start_new_session=True)
+    return Child(name, proc, quiet)
+
+
+def _send(bus: can.BusABC, fid: int, data: bytes) -> None:
+    try:
+        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.01)
+    except can.CanError:
+        pass
+
+
+def _stop(children: list[Child], bus: can.BusABC | None, estop: bool) -> None:
+    if bus is not None:
+        if estop:
+            _send(bus, codec.ESTOP_ID, codec.encode_estop(codec.SOURCE_LAUNCHER, 1, 0))
+        _send(bus, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_DISABLE, 1))
+        time.sleep(0.05)  # a few ticks of zero torque before the processes go
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGTERM)
+    for c in children:
+        try:
+            c.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+
+
+def _load(out: Path, name: str) -> tuple[np.ndarray, dict]:
+    info = json.loads((out / f"{name}.json").read_text())
+    return np.load(out / f"{name}.npy"), info
+
+
+def join_logs(sc: Scenario, ctrl: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """One row per controller tick that ran the law, in sim's COLUMNS, truth joined by sample index."""
+    ci = {n: i for i, n in enumerate(TICK_COLUMNS)}
+    ti = {n: i for i, n in enumerate(TRUTH_COLUMNS)}
+    used = ctrl[ctrl[:, ci["sample_index"]] >= 0]
+    index = {int(m): r for r, m in enumerate(truth[:, ti["index"]])}
+    rows = []
+    for row in used:
+        r = index.get(int(row[ci["sample_index"]]))
+        if r is None:
+            continue
+        tr = truth[r]
+        rows.append((row[ci["t"]], tr[ti["q1"]], tr[ti["q2"]], tr[ti["dq1"]], tr[ti["dq2"]], row[ci["qd1"]],
+                     row[ci["qd2"]], row[ci["dq1_hat"]], row[ci["dq2_hat"]], row[ci["s1"]], row[ci["s2"]],
+                     tr[ti["tau1"]], tr[ti["tau2"]]))
+    return np.array(rows, dtype=float).reshape(-1, len(COLUMNS))
+
+
+def _percentiles(x: np.ndarray) -> dict[str, float]:
+    if len(x) == 0:
+        return {}
+    q = np.percentile(x, [50, 90, 99, 99.9])
+    return {"p50": float(q[0]), "p90": float(q[1]), "p99": float(q[2]), "p99.9": float(q[3]), "max": float(x.max())}
+
+
+def run_hil(args: Any, sc: Scenario) -> int:
+    """Run the two processes; returns the CLI exit code."""
+    try:
+        spec = parse_bus_spec(args.bus)
+    except BusSpecError as e:
+        print(f"bsm-hil: {e}", file=sys.stderr)
+        return 2
+    if spec.kind == "udp-netns" and not in_private_netns():
+        from tools.netns import NetnsError, reexec_in_private_netns
+
+        try:
+            reexec_in_private_netns([sys.executable, "-m", "tools.cli", *sys.argv[1:],
+                                     *([] if "--bus" in sys.argv else ["--bus", str(spec)])])
+        except NetnsError as e:
+            print(f"bsm-hil: {e}", file=sys.stderr)
+            return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    quiet = args.quiet
+    duration = sc.run.duration_s
+    say = (lambda *a: None) if quiet else print
+    say(f"bsm-hil run: {sc.name}, law {sc.controller.law}, {sc.controller.rate_hz:g} Hz, {args.timing}, "
+        f"bus {spec}, {duration:g} s")
+    try:
+        bus = open_bus(spec)
+    except BusSpecError as e:
+        print(f"bsm-hil: {e}", file=sys.stderr)
+        return 2
+    children: list[Child] = []
+    died = None
+    interrupted = False
+    try:
+        ctrl_args = _child_args(args, spec, out / "controller")
+        if args.timing == "realtime" and args.cpu is not None:
+            ctrl_args += ["--cpu", str(args.cpu)]
+        children.append(_start("controller", "firmware_py", ctrl_args, quiet))
+        if not children[0].wait_ready(20):
+            died = "controller"
+        else:
+            children.append(_start("emulator", "plant_emulator", _child_args(args, spec, out / "emulator"), quiet))
+            if not children[1].wait_ready(20):
+                died = "emulator"
+        if died is None:
+            time.sleep(0.05)
+            _send(bus, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
+            t_end = time.monotonic() + (duration + 0.5 if args.timing == "realtime" else max(60.0, 20 * duration + 30))
+            emu = children[1]
+            while time.monotonic() < t_end:
+                if args.timing == "lockstep" and emu.proc.poll() is not None:
+                    break
+                if children[0].proc.poll() is not None:
+                    died = "controller"
+                    break
+                if emu.proc.poll() is not None:
+                    died = "emulator"
+                    break
+                time.sleep(0.02)
+                if args.timing == "realtime" and time.monotonic() >= t_end - 0.5:
+                    break
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        _stop(children, bus, estop=died is not None or interrupted)
+        bus.shutdown()
+    for c in children:
+        if c.proc.returncode not in (0, None) and not quiet:
+            print(f"  {c.name} exited with {c.proc.returncode}: " + " | ".join(c.lines[-3:]))
+    if died is not None:
+        print(f"bsm-hil: {died} stopped unexpectedly; e-stop sent, all processes stopped", file=sys.stderr)
+        for c in children:
+            if c.name == died:
+                print("\n".join(f"  {died}: {x}" for x in c.lines[-10:]), file=sys.stderr)
+        return 1
+    return report(out, sc, args, spec, interrupted)
+
+
+def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool) -> int:
+    from tools.report import write_sim_outputs
+
+    ctrl, cinfo = _load(out / "controller", "controller")
+    truth, einfo = _load(out / "emulator", "emulator")
+    series = join_logs(sc, ctrl, truth)
+    if len(series) == 0:
+        print("bsm-hil: the controller never ran the law (no enabled ticks); see controller.json", file=sys.stderr)
+        return 1
+    ci = {n: i for i, n in enumerate(TICK_COLUMNS)}
+    lat_us = ctrl[:, ci["lateness_ns"]] / 1e3
+    work_us = ctrl[:, ci["work_ns"]] / 1e3
+    cc, ec = cinfo["counters"], einfo["counters"]
+    res = SimResult(sc, series, tuple(cinfo.get("barrier_hits", (0, 0))), 0, 0.0)
+    summary = write_sim_outputs(out, {sc.controller.law: res}, plots=not args.no_plots)
+    metrics = json.loads((out / "metrics.json").read_text())
+    hil = {
+        "bus": str(spec), "timing": args.timing, "interrupted": interrupted,
+        "ticks_with_law": int(len(series)),
+        "wake_lateness_us": _percentiles(lat_us) if args.timing == "realtime" else {},
+        "work_us": _percentiles(work_us),
+        "overruns": cinfo["overruns"],
+        "encoder_frames": {"sent": ec["encoder_sent"], "accepted": cc["encoder_ok"], "lost": cc["encoder_lost"],
+                           "bad_crc": cc["encoder_bad_crc"], "repeat": cc["encoder_repeat"],
+                           "stale": cc["encoder_stale"], "superseded": cc["encoder_superseded"],
+                           "controller_misses": cc["misses"]},
+        "torque_frames": {"sent": cc["torque_sent"], "accepted_enabled": ec["torque_ok"], "lost": ec["torque_lost"],
+                          "bad_crc": ec["torque_bad_crc"], "repeat": ec["torque_repeat"],
+                          "wrong_echo": ec["torque_wrong_echo"]},
+        "watchdog_trips": ec["watchdog_trips"],
+        "controller": {"final_state": cinfo["final_state"], "fault_bits": codec.fault_names(cinfo["fault_bits"]),
+                       "events": cinfo["events"], "rt_setup": cinfo["rt_setup"]},
+        "emulator": {"events": einfo["events"], "completed": einfo["completed"]},
+    }
+    (out / "hil.json").write_text(json.dumps(hil, indent=1) + "\n")
+    if not args.quiet:
+        print(summary.split("\nwrote")[0].replace(" sim 0.00 s wall", ""))
+        lat = hil["wake_lateness_us"]
+        if lat:
+            print(f"wake-up lateness [us]: p50 {lat['p50']:.1f}  p99 {lat['p99']:.1f}  p99.9 {lat['p99.9']:.1f}  "
+                  f"max {lat['max']:.1f};  overruns {hil['overruns']}")
+        w = hil["work_us"]
+        print(f"tick work [us]: p50 {w['p50']:.1f}  p99 {w['p99']:.1f}  max {w['max']:.1f}")
+        e, t = hil["encoder_frames"], hil["torque_frames"]
+        print(f"encoder frames: sent {e['sent']}, accepted {e['accepted']}, lost {e['lost']}, stale {e['stale']}, "
+              f"misses {e['controller_misses']};  torque frames: sent {t['sent']}, applied {t['accepted_enabled']}, "
+              f"lost {t['lost']};  watchdog trips {hil['watchdog_trips']}")
+        print(f"controller final state {cinfo['final_state']} {hil['controller']['fault_bits'] or ''}")
+        print(f"wrote metrics.json, timeseries.csv, hil.json and figures to {out}")
+    return 1 if (args.check and not metrics["all_constraints_held"]) else 0

@@ -1,0 +1,60 @@
+"""What the controller and emulator processes share: arguments, signals, output files."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from can_dbc.transport import BusSpecError, open_bus
+from tools.config import ConfigError, Scenario, load_scenario
+
+
+def process_parser(prog: str, doc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=doc)
+    p.add_argument("--config", required=True)
+    p.add_argument("--bus", default="auto")
+    p.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--out", required=True, help="directory for this process' log files")
+    p.add_argument("--law", choices=("bsm", "smc"))
+    p.add_argument("--ctrl-hz", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--duration", type=float)
+    return p
+
+
+def load(args: argparse.Namespace) -> Scenario:
+    sc = load_scenario(args.config)
+    return sc.with_overrides(law=args.law, ctrl_hz=args.ctrl_hz, seed=args.seed, duration_s=args.duration)
+
+
+def on_stop_signals(obj: Any) -> None:
+    """SIGINT/SIGTERM set obj.stop; the loop finishes its tick and the logs are written."""
+    def handler(signum, frame):  # noqa: ANN001, ARG001
+        obj.stop = True
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def write_outputs(out: Path, name: str, rows: np.ndarray, columns: tuple[str, ...], info: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    np.save(out / f"{name}.npy", rows)
+    (out / f"{name}.json").write_text(json.dumps({"columns": list(columns), **info}, indent=1) + "\n")
+
+
+def main_guard(run) -> int:  # noqa: ANN001
+    """One-line errors for bad config/bus, exit 2; the process' own exit code otherwise."""
+    try:
+        return run()
+    except (ConfigError, BusSpecError) as e:
+        print(f"{sys.argv[0]}: {e}", file=sys.stderr)
+        return 2
+
+
+def open_process_bus(spec: str):  # noqa: ANN201
+    return open_bus(spec)
