@@ -52,8 +52,7 @@ class TickRecord:
 class Controller:
     """Observer + BSM/SMC law for the two-link arm."""
 
-    __slots__ = ("p", "dt", "ref", "obs", "dyn", "rec", "barrier_hits", "_ks", "_bsm", "_lsb",
-                 "_inv_lsb")
+    __slots__ = ("p", "dt", "ref", "obs", "dyn", "rec", "barrier_hits", "_ks", "_bsm", "_lsb")
 
     def __init__(self, p: ControllerParams) -> None:
         self.p = p
@@ -66,7 +65,6 @@ class Controller:
         self._ks = p.ks
         self._bsm = p.law == "bsm"
         self._lsb = p.torque_lsb
-        self._inv_lsb = 1.0 / p.torque_lsb if p.torque_lsb > 0.0 else 0.0
 
     def reset(self, t0: float, q1: float, q2: float) -> None:
         """Initialise the observer on the first measurement (velocity per `x2_init`)."""
@@ -148,8 +146,8 @@ class Controller:
     def _limit(self, tau: float, j: int) -> float:
         lim = self.p.torque_limit[j]
         tau = lim if tau > lim else (-lim if tau < -lim else tau)
-        if self._inv_lsb:
-            tau = round(tau * self._inv_lsb) * self._lsb
+        if self._lsb:  # round(tau / lsb) * lsb: the same float arithmetic as the bus codec (cantools)
+            tau = round(tau / self._lsb) * self._lsb
         return tau
 
     def _observe(self, q1: float, q2: float, tau1: float, tau2: float) -> None:

@@ -33,7 +33,8 @@ INIT, WAITING_ENCODER, ENABLED, FAULT, ESTOPPED = (codec.STATE_INIT, codec.STATE
 STATE_NAMES = {INIT: "INIT", WAITING_ENCODER: "WAITING_ENCODER", ENABLED: "ENABLED", FAULT: "FAULT",
                ESTOPPED: "ESTOPPED"}
 
-MAX_COUNTER_GAP = 8  # a counter jump beyond this is rejected as out of sequence (replay), not counted as loss
+PHASE_GAIN = 0.05       # fraction of the phase error corrected per tick (realtime)
+PHASE_MAX_STEP = 0.02   # at most this fraction of a period per tick
 
 # columns of the per-tick log (preallocated, flat array of doubles)
 TICK_COLUMNS = ("k", "t", "deadline_ns", "lateness_ns", "work_ns", "state", "sample_index", "q1", "q2",
@@ -124,7 +125,7 @@ class BusIO:
                 self.c.encoder_repeat += 1
                 return
             if kind == codec.CounterStatus.JUMP:
-                if step > MAX_COUNTER_GAP:  # far out of sequence: a replayed old frame, not a loss
+                if step > codec.MAX_COUNTER_GAP:  # far out of sequence: a replayed old frame, not a loss
                     self.c.encoder_out_of_window += 1
                     return
                 self.c.encoder_lost += step - 1
@@ -304,13 +305,21 @@ class Firmware:
         clock = FixedRateClock(self.period, start_ns=arrival + int(phase * self.period * 1e9))
         end_ns = None if duration_s is None else clock.start_ns + int(duration_s * 1e9)
         self.clock = clock
+        target = phase * self.period
+        max_step = int(self.period * 1e9 * PHASE_MAX_STEP)
         while not self.stop:
             timing = clock.wait()
             if end_ns is not None and timing.deadline_ns >= end_ns:
                 break
             self.overruns = clock.overruns
-            self.io.drain()
-            self.tick(timing.deadline_ns, timing.woke_ns - timing.deadline_ns, time.time())
+            io.drain()
+            now_epoch = time.time()
+            if io.fresh:
+                # phase lock: keep the newest sample `phase` periods old at the tick, so that
+                # transport latency variation within that margin never costs a sample
+                err_ns = int(PHASE_GAIN * (now_epoch - io.rx_time - target) * 1e9)
+                clock.next_ns -= max(-max_step, min(max_step, err_ns))
+            self.tick(timing.deadline_ns, timing.woke_ns - timing.deadline_ns, now_epoch)
 
     def run_lockstep(self, idle_timeout_s: float = 0.05) -> None:
         """Tick on each accepted encoder frame; an idle bus is waited on, never ticked on."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from firmware_py.rt import setup_realtime
 from plant_emulator.process import TRUTH_COLUMNS, EmulatorProcess
 from tools.proc_common import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
 
@@ -17,6 +18,9 @@ def run() -> int:
     bus = open_process_bus(args.bus)
     emu = EmulatorProcess(sc, bus, watchdog_s=args.watchdog_ms / 1000.0)
     on_stop_signals(emu)
+    if args.timing == "realtime":
+        for line in setup_realtime(priority=70):
+            print(f"emulator: rt: {line}", flush=True)
     print(f"emulator: bus {args.bus}, {args.timing}, plant {sc.plant.rate_hz:g} Hz, seed {sc.run.seed}", flush=True)
     print("READY", flush=True)
     completed = True

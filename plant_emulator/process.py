@@ -23,7 +23,6 @@ from array import array
 import can
 
 from can_dbc import codec
-from firmware_py.runtime import MAX_COUNTER_GAP
 from plant_emulator.emulator import EmulatedDrive
 from tools.config import Scenario
 
@@ -34,7 +33,8 @@ class EmuCounters:
     __slots__ = ("torque_ok", "torque_bad_crc", "torque_bad_length", "torque_repeat", "torque_out_of_window",
                  "torque_lost",
                  "torque_disabled", "torque_wrong_echo", "unknown_id", "ignored", "encoder_sent", "status_sent",
-                 "watchdog_trips", "estop", "send_errors")
+                 "watchdog_trips", "estop", "send_errors", "encoder_out_of_range",
+                 "samples_skipped")
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -77,6 +77,12 @@ class EmulatorProcess:
             self.c.send_errors += 1
 
     def send_encoder(self, c1: int, c2: int, index: int) -> None:
+        lo, hi = codec.COUNTS_MIN, codec.COUNTS_MAX
+        if not (lo <= c1 <= hi and lo <= c2 <= hi):  # the arm left the sensor's range: saturate, say so
+            if not self.c.encoder_out_of_range:
+                self.events.append((time.time(), f"encoder counts ({c1}, {c2}) beyond int24: saturated"))
+            self.c.encoder_out_of_range += 1
+            c1, c2 = min(max(c1, lo), hi), min(max(c2, lo), hi)
         self._send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, index & 0xFF))
         self.c.encoder_sent += 1
 
@@ -108,14 +114,14 @@ class EmulatorProcess:
                     self.c.torque_repeat += 1
                     return None
                 if kind == codec.CounterStatus.JUMP:
-                    if gap > MAX_COUNTER_GAP:  # far out of sequence: a replayed old frame
+                    if gap > codec.MAX_COUNTER_GAP:  # far out of sequence: a replayed old frame
                         self.c.torque_out_of_window += 1
                         return None
                     self.c.torque_lost += gap - 1
             self.last_torque_counter = counter
             if not flags & codec.FLAG_ENABLED:
                 self.c.torque_disabled += 1
-                return None
+                return 0.0, 0.0, counter, -1  # a valid "not enabled" command: zero torque, feeds the watchdog
             self.c.torque_ok += 1
             return tau1, tau2, counter, echo
         if fid == codec.ESTOP_ID:
@@ -174,6 +180,8 @@ class EmulatorProcess:
             if cmd is None:
                 continue
             tau1, tau2, counter, echo = cmd
+            if echo < 0:
+                continue  # not enabled: lockstep waits for the controller's enabled command
             if echo != (k & 0xFF):
                 self.c.torque_wrong_echo += 1
                 continue
@@ -216,8 +224,8 @@ class EmulatorProcess:
             now = time.monotonic()
             if msg is not None:
                 cmd = self.classify(msg)
-                if cmd is not None and not self.estopped:
-                    tau1, tau2, counter, _ = cmd
+                if cmd is not None and not self.estopped and (plant_origin is not None or cmd[3] >= 0):
+                    tau1, tau2, counter, _ = cmd  # (the plant waits for the first enabled command)
                     if plant_origin is None:
                         plant_origin = now
                         self.events.append((time.time(), "plant started on the first enabled torque frame"))
@@ -240,6 +248,11 @@ class EmulatorProcess:
                 self.watchdog = codec.WATCHDOG_TRIPPED
                 self.c.watchdog_trips += 1
                 self.events.append((time.time(), f"watchdog tripped: no command for {self.watchdog_s * 1e3:g} ms"))
+            if now >= next_sample + period:  # stalled past whole sample periods: skip them, no burst
+                skipped = int((now - next_sample) // period)
+                m += skipped
+                self.c.samples_skipped += skipped
+                next_sample += skipped * period
             if now >= next_sample:
                 t_plant = (next_sample - plant_origin) if plant_origin is not None else 0.0
                 if plant_origin is not None:

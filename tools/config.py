@@ -15,6 +15,7 @@ from typing import Any
 
 import yaml
 
+from can_dbc import codec
 from firmware_py.params import (
     H_MODES,
     INPUT_MAPS,
@@ -225,6 +226,10 @@ def _cross_checks(sc: Scenario) -> None:
                           f"(got {o.lambda2_init:g} not in [{o.lambda2_min:g}, {o.lambda2_max:g}])")
     if not o.alpha_eq < 1.0:
         raise ConfigError(f"observer.alpha_eq: must be in (0, 1) (got {o.alpha_eq:g})")
+    for j in range(2):
+        if c.torque_limit[j] > codec.TORQUE_MAX:
+            raise ConfigError(f"controller.torque_limit[{j}]: must be <= {codec.TORQUE_MAX:g} N m, the bus range "
+                              f"(got {c.torque_limit[j]:g})")
     period = 1.0 / c.rate_hz
     if s.jitter_s >= period:
         raise ConfigError(f"sensors.jitter_s: must be shorter than the control period {period:g} s "

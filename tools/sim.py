@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from can_dbc import codec
 from firmware_py.controller import Controller
 from plant_emulator.emulator import EmulatedDrive
 from tools.config import Scenario
@@ -41,6 +42,7 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
     drive = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, period, sc.run.seed)
     ctrl = Controller(c)
     enc = drive.encoder
+    quantize = codec.quantize_torque
     plant = drive.plant
     rec = ctrl.rec
     rows: list[tuple[float, ...]] = []
@@ -57,7 +59,7 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
         a, b, da, db = plant.a, plant.b, plant.da, plant.db  # truth at the tick
         tau1, tau2 = ctrl.update(t_k, q1, q2)
         faults += rec.fault
-        drive.command(k, tau1, tau2)
+        drive.command(k, quantize(tau1), quantize(tau2))  # what decode(encode()) on the bus gives
         append((t_k, a, b, da, db, rec.q_ref[0], rec.q_ref[1], rec.dq_hat[0], rec.dq_hat[1], rec.s[0], rec.s[1],
                 plant.tau1, plant.tau2))
         if progress is not None and k % every == 0:
