@@ -261,4 +261,6 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool)
               f"lost {t['lost']};  watchdog trips {hil['watchdog_trips']}")
         print(f"controller final state {cinfo['final_state']} {hil['controller']['fault_bits'] or ''}")
         print(f"wrote metrics.json, timeseries.csv, hil.json and figures to {out}")
+    if interrupted:
+        return 130
     return 1 if (args.check and not metrics["all_constraints_held"]) else 0

@@ -1,0 +1,143 @@
+"""The firmware's hardware interface and state machine on python-can's in-process virtual bus."""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import can
+import pytest
+
+from can_dbc import codec
+from firmware_py.runtime import ENABLED, ESTOPPED, FAULT, WAITING_ENCODER, Firmware, FirmwareConfig
+
+_chan = itertools.count()
+
+
+@pytest.fixture
+def rig(paper):
+    """(firmware, peer bus, step) with the firmware on its own virtual channel."""
+    ch = f"fw-test-{next(_chan)}"
+    fw_bus = can.Bus(interface="virtual", channel=ch)
+    peer = can.Bus(interface="virtual", channel=ch)
+    c = paper.controller
+    fw = Firmware(c, paper.sensors.encoder_cpr, fw_bus, FirmwareConfig(max_missed=2))
+
+    def step() -> list[can.Message]:
+        """One tick: read() -> update() -> write(); returns what the firmware sent."""
+        fw.io.drain()
+        fw.tick(time.monotonic_ns(), 0, time.time())
+        out = []
+        while (m := peer.recv(0.0)) is not None:
+            out.append(m)
+        return out
+
+    yield fw, peer, step
+    fw_bus.shutdown()
+    peer.shutdown()
+
+
+def send(bus: can.BusABC, fid: int, data: bytes) -> None:
+    bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+
+def encoder(peer, counter: int, c1: int = 1000, c2: int = 500) -> None:
+    send(peer, codec.ENCODER_ID, codec.encode_encoder(c1, c2, counter))
+
+
+def torques(msgs: list[can.Message]) -> list[tuple]:
+    return [codec.decode_torque(m.data) for m in msgs if m.arbitration_id == codec.TORQUE_ID]
+
+
+def enable(peer, request: int = codec.REQUEST_ENABLE) -> None:
+    send(peer, codec.ENABLE_ID, codec.encode_enable(request, 0))
+
+
+def test_waits_for_encoder_and_enable_sends_zero_until_then(rig):
+    fw, peer, step = rig
+    assert step() == [] and fw.state == WAITING_ENCODER  # nothing seen yet: silent
+    encoder(peer, 0)
+    (t,) = torques(step())
+    assert t[:2] == (0.0, 0.0) and not t[4] & codec.FLAG_ENABLED and fw.state == WAITING_ENCODER
+    enable(peer)
+    encoder(peer, 1)
+    (t,) = torques(step())
+    assert fw.state == ENABLED and t[4] & codec.FLAG_ENABLED and t[3] == 1  # echo of the sample used
+    assert t[:2] != (0.0, 0.0)
+
+
+def test_encoder_silence_faults_after_two_periods_and_needs_explicit_reenable(rig):
+    fw, peer, step = rig
+    enable(peer)
+    encoder(peer, 0)
+    step()
+    assert fw.state == ENABLED
+    assert torques(step()) == []           # 1st miss: nothing new sent, the drive holds
+    (t,) = torques(step())                 # 2nd miss: fault, zero torque
+    assert fw.state == FAULT and t[:2] == (0.0, 0.0) and not t[4] & codec.FLAG_ENABLED
+    assert fw.fault_bits & codec.FAULT_ENCODER_TIMEOUT
+    encoder(peer, 1)
+    enable(peer)                            # a plain ENABLE does not leave FAULT
+    step()
+    assert fw.state == FAULT
+    enable(peer, codec.REQUEST_CLEAR_FAULT_AND_ENABLE)
+    encoder(peer, 2)
+    (t,) = torques(step())
+    assert fw.state == ENABLED and fw.fault_bits == 0  # cleared and enabled on that fresh sample
+    assert t[4] & codec.FLAG_ENABLED
+    assert any("fault cleared" in e for _, e in fw.events)
+
+
+def test_corrupt_replayed_and_foreign_frames_are_counted_and_never_used(rig):
+    fw, peer, step = rig
+    enable(peer)
+    encoder(peer, 10)
+    step()
+    good = codec.encode_encoder(2000, 600, 11)
+    bad = bytes([good[0] ^ 0x04]) + good[1:]          # a bit flip: CRC catches it
+    send(peer, codec.ENCODER_ID, bad)
+    send(peer, codec.ENCODER_ID, good[:7])            # wrong length
+    send(peer, 0x7FF, b"\x00" * 8)                     # an ID we do not own
+    send(peer, codec.ENCODER_ID, codec.encode_encoder(9, 9, 10))   # valid CRC, repeated counter
+    send(peer, codec.ENCODER_ID, codec.encode_encoder(9, 9, 200))  # valid CRC, far out of sequence
+    msgs = step()
+    c = fw.counters
+    assert (c.encoder_bad_crc, c.encoder_bad_length, c.unknown_id, c.encoder_repeat, c.encoder_out_of_window) == (
+        1, 1, 1, 1, 1)
+    assert torques(msgs) == [] and fw.state == ENABLED  # none was fresh: a miss, not a new torque
+    encoder(peer, 13)                                   # 11, 12 lost
+    step()
+    assert c.encoder_lost == 2 and c.encoder_ok == 2 and fw.io.sample_index == 13
+
+
+def test_stale_frame_is_not_used(rig):
+    fw, peer, step = rig
+    enable(peer)
+    encoder(peer, 0)
+    fw.io.drain()
+    fw.tick(time.monotonic_ns(), 0, time.time() + 1.0)  # a second later: the frame is too old
+    assert fw.counters.encoder_stale == 1 and fw.state == WAITING_ENCODER
+
+
+def test_estop_is_final(rig):
+    fw, peer, step = rig
+    enable(peer)
+    encoder(peer, 0)
+    step()
+    send(peer, codec.ESTOP_ID, codec.encode_estop(codec.SOURCE_OPERATOR, 0, 0))
+    encoder(peer, 1)
+    (t,) = torques(step())
+    assert fw.state == ESTOPPED and t[:2] == (0.0, 0.0)
+    enable(peer, codec.REQUEST_CLEAR_FAULT_AND_ENABLE)
+    encoder(peer, 2)
+    step()
+    assert fw.state == ESTOPPED
+
+
+def test_status_frame_reports_state_and_faults(rig):
+    fw, peer, step = rig
+    statuses = []
+    for k in range(25):
+        encoder(peer, k)
+        statuses += [codec.decode_ctrl_status(m.data) for m in step() if m.arbitration_id == codec.CTRL_STATUS_ID]
+    assert len(statuses) == 2 and statuses[-1][0] == WAITING_ENCODER

@@ -1,0 +1,102 @@
+"""The two-process loop over a real bus transport (udp_multicast in a private namespace)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from can_dbc.transport import BusSpecError, open_bus, parse_bus_spec
+from tests.conftest import CONFIG, ROOT
+from tools.netns import probe
+
+NETNS_OK, NETNS_WHY = probe()
+needs_netns = pytest.mark.skipif(not NETNS_OK, reason=f"no private network namespace here: {NETNS_WHY}")
+
+
+def bsm(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def test_multicast_refused_in_the_host_namespace():
+    with pytest.raises(BusSpecError, match="refusing to send multicast"):
+        open_bus("udp-netns")
+
+
+def test_bus_spec_parsing():
+    assert str(parse_bus_spec("socketcan:can0")) == "socketcan:can0"
+    assert parse_bus_spec("udp-netns").kind == "udp-netns"
+    with pytest.raises(BusSpecError, match="unknown bus"):
+        parse_bus_spec("carrier-pigeon")
+
+
+@needs_netns
+def test_lockstep_over_the_bus_is_bit_identical_to_the_in_process_sim(tmp_path, paper):
+    from firmware_py.runtime import TICK_COLUMNS  # noqa: F401  (documented columns)
+    from tools.hil import join_logs
+    from tools.sim import simulate
+
+    r = bsm("run", "--bus", "udp-netns", "--timing", "lockstep", "--duration", "0.4", "--out", str(tmp_path),
+            "--no-plots", "--quiet")
+    assert r.returncode == 0, r.stdout + r.stderr
+    sc = paper.with_overrides(duration_s=0.4)
+    ctrl = np.load(tmp_path / "controller" / "controller.npy")
+    truth = np.load(tmp_path / "emulator" / "emulator.npy")
+    over_bus = join_logs(sc, ctrl, truth)
+    in_process = simulate(sc).series
+    assert over_bus.shape == in_process.shape == (4001, 13)
+    assert np.array_equal(over_bus, in_process)  # bit for bit, every column, every tick
+    hil = json.loads((tmp_path / "hil.json").read_text())
+    assert hil["bus"].startswith("udp-netns")
+    assert hil["encoder_frames"]["lost"] == 0 and hil["torque_frames"]["lost"] == 0
+    assert hil["controller"]["fault_bits"] == []
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["all_constraints_held"]
+
+
+@needs_netns
+def test_realtime_run_mechanics(tmp_path):
+    r = bsm("run", "--bus", "udp-netns", "--timing", "realtime", "--ctrl-hz", "1000", "--duration", "1.5",
+            "--out", str(tmp_path), "--no-plots")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "wake-up lateness" in r.stdout and "SCHED_FIFO" in r.stdout  # RT setup outcome printed
+    hil = json.loads((tmp_path / "hil.json").read_text())
+    e, t = hil["encoder_frames"], hil["torque_frames"]
+    assert e["accepted"] > 1000 and e["bad_crc"] == 0 and e["repeat"] == 0
+    assert t["accepted_enabled"] > 1000 and t["bad_crc"] == 0
+    # every frame is accounted for: sent = accepted + lost (+ in flight at the stop)
+    assert 0 <= e["sent"] - e["accepted"] - e["lost"] <= 5
+    assert hil["wake_lateness_us"]["p50"] >= 0.0
+    print("lateness [us]", hil["wake_lateness_us"], "work [us]", hil["work_us"])
+
+
+@needs_netns
+def test_sigint_stops_everything_and_keeps_the_logs(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--bus", "udp-netns", "--ctrl-hz", "1000",
+                          "--duration", "30", "--out", str(tmp_path), "--no-plots", "--quiet"],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not (tmp_path / "controller").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.5)
+    os.kill(p.pid, signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, out + err
+    hil = json.loads((tmp_path / "hil.json").read_text())
+    assert hil["interrupted"] and hil["ticks_with_law"] > 100
+    assert (tmp_path / "timeseries.csv").exists()
+    assert "Traceback" not in err
+
+
+def test_bad_config_stops_before_any_process(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text((CONFIG / "paper.yaml").read_text().replace("m1: 0.2", "m1: -0.2"))
+    r = bsm("run", "--config", str(bad), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "model.m1: must be > 0" in r.stderr and not (tmp_path / "o").exists()
