@@ -9,6 +9,7 @@ from pathlib import Path
 from firmware_py.rt import setup_realtime
 from firmware_py.runtime import STATE_NAMES, TICK_COLUMNS, Firmware, FirmwareConfig
 from tools.proc_common import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
+from tools.telemetry import TelemetrySender
 
 
 def run() -> int:
@@ -18,7 +19,8 @@ def run() -> int:
     args = p.parse_args()
     sc = load(args)
     bus = open_process_bus(args.bus)
-    fw = Firmware(sc.controller, sc.sensors.encoder_cpr, bus, FirmwareConfig(max_missed=args.max_missed))
+    fw = Firmware(sc.controller, sc.sensors.encoder_cpr, bus, FirmwareConfig(max_missed=args.max_missed),
+                  telemetry=TelemetrySender(args.telemetry))
     on_stop_signals(fw)
     rt = setup_realtime(cpu=args.cpu) if args.timing == "realtime" else ["lockstep: no real-time setup needed"]
     for line in rt:
@@ -36,7 +38,9 @@ def run() -> int:
         write_outputs(Path(args.out), "controller", fw.tick_rows(), TICK_COLUMNS, {
             "counters": fw.counters.as_dict(), "overruns": fw.clock.overruns if fw.clock else 0,
             "final_state": STATE_NAMES[fw.state], "fault_bits": fw.fault_bits, "events": fw.events,
-            "rt_setup": rt, "started": t0, "barrier_hits": fw.ctrl.barrier_hits, "period_s": fw.period})
+            "rt_setup": rt, "started": t0,
+            "telemetry": {"sent": fw.telemetry.sent, "dropped": fw.telemetry.dropped},
+            "barrier_hits": fw.ctrl.barrier_hits, "period_s": fw.period})
     return 0
 
 

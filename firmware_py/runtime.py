@@ -27,6 +27,7 @@ from can_dbc import codec
 from firmware_py.controller import Controller
 from firmware_py.params import ControllerParams
 from firmware_py.rt import FixedRateClock
+from tools.telemetry import TelemetrySender
 
 INIT, WAITING_ENCODER, ENABLED, FAULT, ESTOPPED = (codec.STATE_INIT, codec.STATE_WAITING_ENCODER,
                                                    codec.STATE_ENABLED, codec.STATE_FAULT, codec.STATE_ESTOPPED)
@@ -170,8 +171,9 @@ class Firmware:
     """State machine + loop around one Controller."""
 
     def __init__(self, params: ControllerParams, encoder_cpr: int, bus: can.BusABC,
-                 cfg: FirmwareConfig | None = None) -> None:
+                 cfg: FirmwareConfig | None = None, telemetry: TelemetrySender | None = None) -> None:
         self.params = params
+        self.telemetry = telemetry or TelemetrySender(None)
         self.enc_rad_per_count = 2.0 * math.pi / encoder_cpr
         self.cfg = cfg or FirmwareConfig()
         self.ctrl = Controller(params)
@@ -194,7 +196,9 @@ class Firmware:
     # --- state machine -----------------------------------------------------------------
     def _enter(self, state: int, why: str) -> None:
         if state != self.state:
-            self.events.append((time.time(), f"{STATE_NAMES[self.state]} -> {STATE_NAMES[state]}: {why}"))
+            text = f"{STATE_NAMES[self.state]} -> {STATE_NAMES[state]}: {why}"
+            self.events.append((time.time(), text))
+            self.telemetry.event("controller", text)
             self.state = state
 
     def _fault(self, bit: int, why: str) -> None:
@@ -279,16 +283,26 @@ class Firmware:
         return counts[0] * r, counts[1] * r
 
     def _log(self, deadline_ns: int, lateness_ns: int, t_start: int, sample_index: int, age: float) -> None:
-        i = self.logged
-        if i >= self.cfg.max_ticks:
-            return
+        """Per-tick internals: into the preallocated log and out on the telemetry side channel."""
         rec = self.ctrl.rec
-        n = len(TICK_COLUMNS)
-        row = (self.k, self.k * self.period, deadline_ns, lateness_ns, time.monotonic_ns() - t_start, self.state,
-               sample_index, rec.q[0], rec.q[1], rec.dq_hat[0], rec.dq_hat[1], rec.q_ref[0], rec.q_ref[1],
-               rec.s[0], rec.s[1], rec.tau[0], rec.tau[1], self.missed_in_row, age if age != math.inf else -1.0)
-        self.log[i * n:(i + 1) * n] = array("d", row)
-        self.logged = i + 1
+        now = time.monotonic_ns()
+        age = age if age != math.inf else -1.0
+        t = self.k * self.period
+        i = self.logged
+        if i < self.cfg.max_ticks:
+            n = len(TICK_COLUMNS)
+            self.log[i * n:(i + 1) * n] = array("d", (
+                self.k, t, deadline_ns, lateness_ns, now - t_start, self.state, sample_index, rec.q[0], rec.q[1],
+                rec.dq_hat[0], rec.dq_hat[1], rec.q_ref[0], rec.q_ref[1], rec.s[0], rec.s[1], rec.tau[0],
+                rec.tau[1], self.missed_in_row, age))
+            self.logged = i + 1
+        if self.telemetry.sock is not None:
+            self.telemetry.ctrl((
+                self.k, t, deadline_ns, lateness_ns, now - t_start, self.overruns, self.state, sample_index,
+                rec.q[0], rec.q[1], rec.q_hat[0], rec.q_hat[1], rec.dq_hat[0], rec.dq_hat[1], rec.q_ref[0],
+                rec.q_ref[1], rec.dq_ref[0], rec.dq_ref[1], rec.s[0], rec.s[1], rec.zeta[0], rec.zeta[1],
+                rec.k[0], rec.k[1], rec.lam1[0], rec.lam1[1], rec.lam2[0], rec.lam2[1], rec.tau_cmd[0],
+                rec.tau_cmd[1], rec.tau[0], rec.tau[1], age, now))
 
     # --- loops ---------------------------------------------------------------------------
     def run_realtime(self, duration_s: float | None = None, phase: float = 0.5) -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 from firmware_py.rt import setup_realtime
 from plant_emulator.process import TRUTH_COLUMNS, EmulatorProcess
 from tools.proc_common import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
+from tools.telemetry import TelemetrySender
 
 
 def run() -> int:
@@ -16,7 +17,7 @@ def run() -> int:
     args = p.parse_args()
     sc = load(args)
     bus = open_process_bus(args.bus)
-    emu = EmulatorProcess(sc, bus, watchdog_s=args.watchdog_ms / 1000.0)
+    emu = EmulatorProcess(sc, bus, watchdog_s=args.watchdog_ms / 1000.0, telemetry=TelemetrySender(args.telemetry))
     on_stop_signals(emu)
     if args.timing == "realtime":
         for line in setup_realtime(priority=70):
@@ -34,7 +35,8 @@ def run() -> int:
         bus.shutdown()
         write_outputs(Path(args.out), "emulator", emu.truth_rows(), TRUTH_COLUMNS, {
             "counters": emu.c.as_dict(), "events": emu.events, "completed": completed,
-            "watchdog_final": emu.watchdog})
+            "watchdog_final": emu.watchdog,
+            "telemetry": {"sent": emu.telemetry.sent, "dropped": emu.telemetry.dropped}})
     return 0 if completed else 1
 
 

@@ -25,6 +25,7 @@ import can
 from can_dbc import codec
 from plant_emulator.emulator import EmulatedDrive
 from tools.config import Scenario
+from tools.telemetry import TelemetrySender
 
 TRUTH_COLUMNS = ("index", "t", "q1", "q2", "dq1", "dq2", "tau1", "tau2", "xi1", "xi2", "counts1", "counts2")
 
@@ -48,8 +49,9 @@ class EmulatorProcess:
     RX_IGNORED = frozenset({codec.ENCODER_ID, codec.CTRL_STATUS_ID, codec.EMU_STATUS_ID})
 
     def __init__(self, sc: Scenario, bus: can.BusABC, watchdog_s: float = 0.02, status_every_s: float = 0.01,
-                 max_rows: int = 3_600_000) -> None:
+                 max_rows: int = 3_600_000, telemetry: TelemetrySender | None = None) -> None:
         self.sc = sc
+        self.telemetry = telemetry or TelemetrySender(None)
         self.bus = bus
         self.period = 1.0 / sc.controller.rate_hz
         self.drive = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, self.period, sc.run.seed)
@@ -80,7 +82,7 @@ class EmulatorProcess:
         lo, hi = codec.COUNTS_MIN, codec.COUNTS_MAX
         if not (lo <= c1 <= hi and lo <= c2 <= hi):  # the arm left the sensor's range: saturate, say so
             if not self.c.encoder_out_of_range:
-                self.events.append((time.time(), f"encoder counts ({c1}, {c2}) beyond int24: saturated"))
+                self.event(f"encoder counts ({c1}, {c2}) beyond int24: saturated")
             self.c.encoder_out_of_range += 1
             c1, c2 = min(max(c1, lo), hi), min(max(c2, lo), hi)
         self._send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, index & 0xFF))
@@ -128,7 +130,7 @@ class EmulatorProcess:
             if codec.decode_estop(msg.data) is not None and not self.estopped:
                 self.estopped = True
                 self.c.estop += 1
-                self.events.append((time.time(), "e-stop: torque zeroed"))
+                self.event("e-stop: torque zeroed")
             return None
         if fid == codec.ENABLE_ID:
             if codec.decode_enable(msg.data) is not None:
@@ -142,14 +144,21 @@ class EmulatorProcess:
 
     # --- truth log -------------------------------------------------------------------------
     def log_truth(self, index: int, t: float, c1: int, c2: int) -> None:
-        i = self.rows
-        if i >= self.max_rows:
-            return
+        """Ground truth at a sample: into the preallocated log and out on the side channel."""
         p = self.drive.plant
         x1, x2 = p.xi(t)
-        n = len(TRUTH_COLUMNS)
-        self.truth[i * n:(i + 1) * n] = array("d", (index, t, p.a, p.b, p.da, p.db, p.tau1, p.tau2, x1, x2, c1, c2))
-        self.rows = i + 1
+        row = (index, t, p.a, p.b, p.da, p.db, p.tau1, p.tau2, x1, x2, c1, c2)
+        i = self.rows
+        if i < self.max_rows:
+            n = len(TRUTH_COLUMNS)
+            self.truth[i * n:(i + 1) * n] = array("d", row)
+            self.rows = i + 1
+        if self.telemetry.sock is not None:
+            self.telemetry.truth((*row, time.monotonic_ns()))
+
+    def event(self, text: str) -> None:
+        self.events.append((time.time(), text))
+        self.telemetry.event("emulator", text)
 
     def truth_rows(self):  # noqa: ANN201 - numpy array (rows, len(TRUTH_COLUMNS))
         import numpy as np
@@ -173,7 +182,7 @@ class EmulatorProcess:
             msg = self.bus.recv(0.05)
             if msg is None:
                 if time.monotonic() - last_progress > stall_timeout_s:
-                    self.events.append((time.time(), f"lockstep stalled at tick {k}"))
+                    self.event(f"lockstep stalled at tick {k}")
                     return False
                 continue
             cmd = self.classify(msg)
@@ -228,7 +237,7 @@ class EmulatorProcess:
                     tau1, tau2, counter, _ = cmd  # (the plant waits for the first enabled command)
                     if plant_origin is None:
                         plant_origin = now
-                        self.events.append((time.time(), "plant started on the first enabled torque frame"))
+                        self.event("plant started on the first enabled torque frame")
                     t_plant = now - plant_origin
                     plant.advance_to(t_plant)
                     plant.schedule_torque(t_plant + d_down, tau1, tau2)
@@ -236,7 +245,7 @@ class EmulatorProcess:
                     last_valid = now
                     if self.watchdog != codec.WATCHDOG_OK:
                         if self.watchdog == codec.WATCHDOG_TRIPPED:
-                            self.events.append((time.time(), "watchdog: valid commands resumed"))
+                            self.event("watchdog: valid commands resumed")
                         self.watchdog = codec.WATCHDOG_OK
                 if self.estopped and plant_origin is not None:
                     plant.advance_to(now - plant_origin)
@@ -247,7 +256,7 @@ class EmulatorProcess:
                 plant.schedule_torque(plant.t, 0.0, 0.0)
                 self.watchdog = codec.WATCHDOG_TRIPPED
                 self.c.watchdog_trips += 1
-                self.events.append((time.time(), f"watchdog tripped: no command for {self.watchdog_s * 1e3:g} ms"))
+                self.event(f"watchdog tripped: no command for {self.watchdog_s * 1e3:g} ms")
             if now >= next_sample + period:  # stalled past whole sample periods: skip them, no burst
                 skipped = int((now - next_sample) // period)
                 m += skipped

@@ -25,6 +25,7 @@ def process_parser(prog: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--ctrl-hz", type=float)
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float)
+    p.add_argument("--telemetry", help="Unix datagram socket of the recorder (side channel; optional)")
     return p
 
 

@@ -1,0 +1,103 @@
+"""Side channel for loop internals and ground truth: non-blocking Unix datagrams, never on the bus.
+
+The controller and the emulator send one fixed-layout datagram per tick / sample to a Unix
+datagram socket that the recorder binds. Sending never blocks the tick: the socket is
+non-blocking, and a datagram that does not fit (recorder slow, dead or absent) is dropped
+and counted. Unix sockets bound to a path are not network traffic and work across the
+launcher's private network namespace.
+
+Datagram kinds (first byte), little-endian doubles after an 8-byte header (kind, pad, seq u32):
+    b"C" controller tick: CTRL_FIELDS
+    b"T" emulator truth:  TRUTH_FIELDS
+    b"E" event: UTF-8 JSON {"t": epoch, "source": str, "text": str}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import struct
+import time
+
+CTRL_FIELDS = ("k", "t", "deadline_ns", "lateness_ns", "work_ns", "overruns", "state", "sample_index",
+               "q1", "q2", "q1_hat", "q2_hat", "dq1_hat", "dq2_hat", "qd1", "qd2", "dqd1", "dqd2",
+               "s1", "s2", "zeta1", "zeta2", "k1", "k2", "lambda1_1", "lambda1_2", "lambda2_1", "lambda2_2",
+               "tau1_cmd", "tau2_cmd", "tau1", "tau2", "rx_age_s", "mono_ns")
+TRUTH_FIELDS = ("index", "t", "q1", "q2", "dq1", "dq2", "tau1", "tau2", "xi1", "xi2", "counts1", "counts2",
+                "mono_ns")
+
+_HDR = struct.Struct("<cxxxI")
+CTRL_STRUCT = struct.Struct("<cxxxI" + "d" * len(CTRL_FIELDS))
+TRUTH_STRUCT = struct.Struct("<cxxxI" + "d" * len(TRUTH_FIELDS))
+
+
+class TelemetrySender:
+    """Fire-and-forget datagrams; `dropped` counts what could not be sent without blocking."""
+
+    __slots__ = ("path", "sock", "seq", "sent", "dropped")
+
+    def __init__(self, path: str | None) -> None:
+        self.path = path
+        self.sock: socket.socket | None = None
+        self.seq = self.sent = self.dropped = 0
+        if path:
+            self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self.sock.setblocking(False)
+
+    def _send(self, data: bytes) -> None:
+        if self.sock is None:
+            return
+        try:
+            self.sock.sendto(data, self.path)
+            self.sent += 1
+        except OSError:  # EAGAIN (full), ENOENT/ECONNREFUSED (no recorder): drop, never block
+            self.dropped += 1
+
+    def ctrl(self, values: tuple[float, ...]) -> None:
+        if self.sock is not None:
+            self.seq += 1
+            self._send(CTRL_STRUCT.pack(b"C", self.seq & 0xFFFFFFFF, *values))
+
+    def truth(self, values: tuple[float, ...]) -> None:
+        if self.sock is not None:
+            self.seq += 1
+            self._send(TRUTH_STRUCT.pack(b"T", self.seq & 0xFFFFFFFF, *values))
+
+    def event(self, source: str, text: str) -> None:
+        if self.sock is not None:
+            self.seq += 1
+            body = json.dumps({"t": time.time(), "source": source, "text": text}).encode()
+            self._send(_HDR.pack(b"E", self.seq & 0xFFFFFFFF) + body)
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+
+def decode(datagram: bytes) -> tuple[str, int, dict] | None:
+    """(kind, seq, fields) of one datagram, or None if malformed (never raises)."""
+    if len(datagram) < _HDR.size:
+        return None
+    kind, seq = _HDR.unpack_from(datagram)
+    try:
+        if kind == b"C" and len(datagram) == CTRL_STRUCT.size:
+            return "ctrl", seq, dict(zip(CTRL_FIELDS, CTRL_STRUCT.unpack(datagram)[2:], strict=True))
+        if kind == b"T" and len(datagram) == TRUTH_STRUCT.size:
+            return "truth", seq, dict(zip(TRUTH_FIELDS, TRUTH_STRUCT.unpack(datagram)[2:], strict=True))
+        if kind == b"E":
+            return "event", seq, json.loads(datagram[_HDR.size:].decode())
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return None
+
+
+def bind_receiver(path: str, rcvbuf: int = 8 << 20) -> socket.socket:
+    """The recorder's end: a bound datagram socket with a large receive buffer."""
+    if os.path.exists(path):
+        os.unlink(path)
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    s.bind(path)
+    return s
