@@ -73,6 +73,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     return run_hil(args, _scenario(args))
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from tools.sweep import cmd_sweep as sweep
+
+    return sweep(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bsm-hil", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -97,6 +103,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--check", action="store_true", help="exit 1 unless all constraints held")
     r.add_argument("--quiet", action="store_true", help="no progress, no summary")
     r.set_defaults(func=cmd_run)
+
+    w = sub.add_parser("sweep", help="a scenario over seeds and plant perturbations (side by side for several)")
+    w.add_argument("--config", action="append", required=True, help="scenario YAML; repeat to compare")
+    w.add_argument("--seeds", type=int, default=10, help="runs per config, seeds 0..N-1 (default 10)")
+    w.add_argument("--perturb", help="plant-only parameter spread, e.g. m1=±20%%,m2=±20%%")
+    w.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
+    w.add_argument("--duration", type=float, help="override run.duration_s")
+    w.add_argument("--out", default="out/sweep")
+    w.add_argument("--check", action="store_true", help="exit 1 unless every run of the first config held")
+    w.add_argument("--quiet", action="store_true")
+    w.set_defaults(func=cmd_sweep)
     return p
 
 
