@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from firmware_py.observer import SuperTwistingObserver
+from firmware_py.observer import make_observer
 from firmware_py.params import ControllerParams
 from firmware_py.reference import Reference
 from plant_emulator.dynamics import ArmDynamics
@@ -45,6 +45,7 @@ class TickRecord:
     lam2: list[float] = field(default_factory=lambda: [0.0, 0.0])
     tau_cmd: list[float] = field(default_factory=lambda: [0.0, 0.0])   # before limits and LSB
     tau: list[float] = field(default_factory=lambda: [0.0, 0.0])       # what is sent
+    d_hat: list[float] = field(default_factory=lambda: [0.0, 0.0])     # lumped disturbance estimate [rad/s^2]
     barrier_hit: list[bool] = field(default_factory=lambda: [False, False])
     fault: bool = False
 
@@ -52,19 +53,27 @@ class TickRecord:
 class Controller:
     """Observer + BSM/SMC law for the two-link arm."""
 
-    __slots__ = ("p", "dt", "ref", "obs", "dyn", "rec", "barrier_hits", "_ks", "_bsm", "_lsb")
+    __slots__ = ("p", "dt", "ref", "obs", "dyn", "rec", "barrier_hits", "_ks", "_bsm", "_lsb", "_implicit",
+                 "_inv_nt", "_ff", "_delay", "_cap", "_f")
 
     def __init__(self, p: ControllerParams) -> None:
         self.p = p
         self.dt = 1.0 / p.rate_hz
         self.ref = Reference(p.reference)
-        self.obs = SuperTwistingObserver(p.observer, self.dt)
+        self.obs = make_observer(p.observer, self.dt)
         self.dyn = ArmDynamics(p.model)
         self.rec = TickRecord()
         self.barrier_hits = [0, 0]
         self._ks = p.ks
         self._bsm = p.law == "bsm"
         self._lsb = p.torque_lsb
+        dg = p.digital
+        self._implicit = dg.switching == "implicit"
+        self._inv_nt = 1.0 / (dg.implicit_horizon * self.dt)
+        self._ff = dg.disturbance_ff
+        self._delay = dg.delay_compensation_s
+        self._cap = dg.gain_cap
+        self._f = (0.0, 0.0)  # known acceleration term of the last observer step
 
     def reset(self, t0: float, q1: float, q2: float) -> None:
         """Initialise the observer on the first measurement (velocity per `x2_init`)."""
@@ -72,6 +81,7 @@ class Controller:
         x2 = self.p.observer.x2_init
         self.obs.reset((q1, q2), (r[2], r[3]) if x2 is None else x2)
         self.barrier_hits = [0, 0]
+        self._f = (0.0, 0.0)
 
     def update(self, t: float, q1: float, q2: float) -> tuple[float, float]:
         """One tick: measured joint positions at tick time t -> torque to send [N m]."""
@@ -79,15 +89,30 @@ class Controller:
         qmax = p.measurement_abs_max
         if not (-qmax <= q1 <= qmax and -qmax <= q2 <= qmax):  # also catches NaN and inf
             return self._reject(t)  # an implausible measurement never reaches the observer
-        r = self.ref.at(t)
-        x2 = obs.x2
-        xh1, xh2 = x2
+        xh1, xh2 = obs.x2
+        dly = self._delay
+        if dly > 0.0:  # predict to when this torque acts, with the acceleration the last one gave
+            a1, a2 = self._f[0] + obs.d[0], self._f[1] + obs.d[1]
+            qp1, qp2 = q1 + dly * xh1 + 0.5 * dly * dly * a1, q2 + dly * xh2 + 0.5 * dly * dly * a2
+            vp1, vp2 = xh1 + dly * a1, xh2 + dly * a2
+            r = self.ref.at(t + dly)
+        else:
+            qp1, qp2, vp1, vp2 = q1, q2, xh1, xh2
+            r = self.ref.at(t)
         xnorm2 = q1 * q1 + q2 * q2 + xh1 * xh1 + xh2 * xh2
         h = p.h0 + p.h1 * xnorm2
         xi = p.xi0 + p.xi1 * xnorm2
-        v1 = self._joint(0, q1 - r[0], xh1 - r[2], r[4], h, xi)
-        v2 = self._joint(1, q2 - r[1], xh2 - r[3], r[5], h, xi)
-        tau1, tau2 = self._input_map(q2, v1, v2)
+        v1 = self._joint(0, qp1 - r[0], vp1 - r[2], r[4], h, xi)
+        v2 = self._joint(1, qp2 - r[1], vp2 - r[3], r[5], h, xi)
+        accel_map = p.input_map in ("printed", "computed_torque")
+        if self._ff and accel_map:  # d_hat is an acceleration: cancel it where v is one
+            v1 -= obs.d[0]
+            v2 -= obs.d[1]
+        tau1, tau2 = self._input_map(q1, q2, xh1, xh2, v1, v2)
+        if self._ff and not accel_map:  # torque-unit laws: cancel M d_hat
+            m11, m12, m22 = self.dyn.mass_matrix(q2)
+            tau1 -= m11 * obs.d[0] + m12 * obs.d[1]
+            tau2 -= m12 * obs.d[0] + m22 * obs.d[1]
         rec.tau_cmd[0], rec.tau_cmd[1] = tau1, tau2
         fault = not (math.isfinite(tau1) and math.isfinite(tau2))
         if fault:
@@ -99,6 +124,7 @@ class Controller:
         rec.q_ref[0], rec.q_ref[1], rec.dq_ref[0], rec.dq_ref[1] = r[0], r[1], r[2], r[3]
         rec.q_hat[0], rec.q_hat[1] = obs.x1
         rec.dq_hat[0], rec.dq_hat[1] = xh1, xh2
+        rec.d_hat[0], rec.d_hat[1] = obs.d
         rec.tau[0], rec.tau[1] = tau1, tau2
         self._observe(q1, q2, tau1, tau2)
         rec.lam1[0], rec.lam1[1] = obs.lam1
@@ -128,18 +154,29 @@ class Controller:
             k = p.epsilon[j] / (2.0 * (1.0 - az)) * (xi + ks * math.sqrt(0.5 * az))
         else:
             k = p.smc_gain[j]
+        if self._cap and k > self._cap:
+            k = self._cap
         mode = p.h_mode
         hterm = 0.0 if mode == "off" else (h if mode == "printed" else h * sgn)
         rec.s[j], rec.zeta[j], rec.k[j], rec.barrier_hit[j] = s, zeta, k, hit
-        return -hterm - p.rho[j] * d2 + ddq_ref - k * sgn
+        if self._implicit:  # implicit Euler of s' = u2: the multivalued sign resolved by projection
+            u2 = -s * self._inv_nt
+            u2 = k if u2 > k else (-k if u2 < -k else u2)
+        else:
+            u2 = -k * sgn
+        return -hterm - p.rho[j] * d2 + ddq_ref + u2
 
-    def _input_map(self, b: float, v1: float, v2: float) -> tuple[float, float]:
+    def _input_map(self, a: float, b: float, da: float, db: float, v1: float, v2: float) -> tuple[float, float]:
         m = self.p.input_map
         if m == "torque":
             return v1, v2
         if m == "printed":  # u = G^-1 v with G = M^-1
             m11, m12, m22 = self.dyn.mass_matrix(b)
             return m11 * v1 + m12 * v2, m12 * v1 + m22 * v2
+        if m == "computed_torque":  # u = M v + C q' q' + P with the nominal model: v is an acceleration
+            m11, m12, m22 = self.dyn.mass_matrix(b)
+            h1, h2 = self.dyn.bias(a, b, da, db)
+            return m11 * v1 + m12 * v2 + h1, m12 * v1 + m22 * v2 + h2
         g11, _, g22 = self.dyn.inverse_mass(b)  # decentralized: u_j = v_j / G_jj
         return v1 / g11, v2 / g22
 
@@ -163,5 +200,6 @@ class Controller:
             else:  # full nominal model: M^-1 (u - C q_hat' - P)
                 x2 = self.obs.x2
                 f1, f2 = dyn.accel(q1, q2, x2[0], x2[1], tau1, tau2)
+        self._f = (f1, f2)
         self.obs.update(0, q1, f1)
         self.obs.update(1, q2, f2)

@@ -8,11 +8,13 @@ from plant_emulator.dynamics import ArmModel
 
 LAWS = ("bsm", "smc")
 # A10 / B1: how u1 + u2 becomes a torque.
-INPUT_MAPS = ("torque", "printed", "decentralized")
+INPUT_MAPS = ("torque", "printed", "decentralized", "computed_torque")
 # B2: what the observer knows of the input.
 OBSERVER_INPUT_TERMS = ("none", "input", "model")
 # A6: the h-term of u1.
 H_MODES = ("off", "printed", "sign")
+OBSERVER_KINDS = ("super_twisting", "eso")
+SWITCHING = ("explicit", "implicit")
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,7 +31,10 @@ class ReferenceParams:
 class ObserverParams:
     """Adaptive super-twisting observer (eqs. 18-21); constants chosen by us (A5)."""
 
+    kind: str = "super_twisting"     # or "eso" (digital-law option)
     input_term: str = "input"
+    eso_bandwidth: float = 150.0     # [rad/s] ESO poles (kind: eso)
+    eso_order: int = 1               # disturbance states: 1 (d) or 2 (d and its rate)
     lambda2_init: float = 400.0
     lambda2_min: float = 100.0       # nu
     lambda2_max: float = 2000.0      # lambda+
@@ -39,6 +44,19 @@ class ObserverParams:
     filter_tau: float = 0.005        # [s] low-pass giving [sign e]_eq
     levant_ratio: float = 1.5        # lambda1 = ratio * sqrt(lambda2)
     x2_init: tuple[float, float] | None = None  # None: the reference velocity at t0
+
+
+@dataclass(frozen=True, slots=True)
+class DigitalParams:
+    """What a sampled, quantised, delayed loop needs on top of the paper's law (docs/digital.md).
+
+    The defaults are the naive transcription (every ingredient off)."""
+
+    switching: str = "explicit"          # "implicit": u2 = -proj_[-k, k](s_pred / (N T)) (Acary-Brogliato)
+    implicit_horizon: float = 1.0        # N [periods] of the implicit projection
+    disturbance_ff: bool = False         # feed the observer's lumped disturbance estimate forward
+    delay_compensation_s: float = 0.0    # predict the state this far ahead (known transport delay)
+    gain_cap: float = 0.0                # > 0: the switching gain k never exceeds this (actuator capacity)
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,6 +81,7 @@ class ControllerParams:
     model: ArmModel = field(default_factory=ArmModel)  # nominal model known to the controller
     reference: ReferenceParams = field(default_factory=ReferenceParams)
     observer: ObserverParams = field(default_factory=ObserverParams)
+    digital: DigitalParams = field(default_factory=DigitalParams)
 
     @property
     def ks(self) -> tuple[float, float]:

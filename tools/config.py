@@ -21,7 +21,10 @@ from firmware_py.params import (
     INPUT_MAPS,
     LAWS,
     OBSERVER_INPUT_TERMS,
+    OBSERVER_KINDS,
+    SWITCHING,
     ControllerParams,
+    DigitalParams,
     ObserverParams,
     ReferenceParams,
 )
@@ -108,6 +111,12 @@ def _int(path: str, v: Any, lo: int, hi: int) -> int:
     return v
 
 
+def _bool(path: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ConfigError(f"{path}: expected true or false (got {v!r})")
+    return v
+
+
 def _str(path: str, v: Any) -> str:
     if not isinstance(v, str):
         raise ConfigError(f"{path}: expected a string (got {v!r})")
@@ -179,7 +188,9 @@ _PLANT = {"rate_hz": _positive, "perturb": _perturb, "q0": _pair(_num), "dq0": _
 _SENSORS = {"encoder_cpr": lambda p, v: _int(p, v, 16, 1 << 30), "delay_up_s": _nonneg,
             "delay_down_s": _nonneg, "jitter_s": _nonneg}
 _REFERENCE = {"amp": _pair(_num), "omega": _pair(_num), "phase": _pair(_num), "offset": _pair(_num)}
-_OBSERVER = {"input_term": lambda p, v: _enum(p, v, OBSERVER_INPUT_TERMS),
+_OBSERVER = {"kind": lambda p, v: _enum(p, v, OBSERVER_KINDS), "eso_bandwidth": _positive,
+             "eso_order": lambda p, v: _int(p, v, 1, 2),
+             "input_term": lambda p, v: _enum(p, v, OBSERVER_INPUT_TERMS),
              "lambda2_init": _positive, "lambda2_min": _positive, "lambda2_max": _positive,
              "gamma": _nonneg, "big_lambda": _nonneg, "alpha_eq": _positive, "filter_tau": _positive,
              "levant_ratio": _positive, "x2_init": _x2_init}
@@ -189,8 +200,11 @@ _CONTROLLER = {"law": lambda p, v: _enum(p, v, LAWS), "rate_hz": _positive, "rho
                "h_mode": lambda p, v: _enum(p, v, H_MODES), "smc_gain": _pair(_positive),
                "input_map": lambda p, v: _enum(p, v, INPUT_MAPS), "zeta_max": _positive,
                "torque_limit": _pair(_positive), "torque_lsb": _positive, "measurement_abs_max": _positive}
+_DIGITAL = {"switching": lambda p, v: _enum(p, v, SWITCHING), "implicit_horizon": _positive,
+            "disturbance_ff": lambda p, v: _bool(p, v), "delay_compensation_s": _nonneg, "gain_cap": _nonneg}
 _RUN = {"duration_s": _positive, "seed": lambda p, v: _int(p, v, 0, 2**63 - 1)}
-_TOP = {"name", "description", "model", "plant", "sensors", "reference", "controller", "observer", "run"}
+_TOP = {"name", "description", "model", "plant", "sensors", "reference", "controller", "observer", "digital",
+        "run"}
 
 
 def parse_scenario(raw: Any, source: str = "") -> Scenario:
@@ -209,7 +223,8 @@ def parse_scenario(raw: Any, source: str = "") -> Scenario:
     sensors = SensorConfig(**_fields("sensors", top.get("sensors"), _SENSORS))
     reference = ReferenceParams(**_fields("reference", top.get("reference"), _REFERENCE))
     observer = ObserverParams(**_fields("observer", top.get("observer"), _OBSERVER))
-    controller = ControllerParams(model=model, reference=reference, observer=observer,
+    digital = DigitalParams(**_fields("digital", top.get("digital"), _DIGITAL))
+    controller = ControllerParams(model=model, reference=reference, observer=observer, digital=digital,
                                   **_fields("controller", top.get("controller"), _CONTROLLER))
     run = RunConfig(**_fields("run", top.get("run"), _RUN))
     sc = Scenario(name, description, model, plant, sensors, controller, run, source)
