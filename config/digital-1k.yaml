@@ -46,6 +46,7 @@ digital:
   disturbance_ff: true
   delay_compensation_s: 0.0   # measured: no gain here (docs/digital.md)
   gain_cap: 0.0
+  actuator_scaling: true    # u2 of both joints scaled together to fit the torque limits
 run:
   duration_s: 20.0
   seed: 0

@@ -20,6 +20,7 @@ torque and the `fault` flag, never NaN.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 from firmware_py.observer import make_observer
@@ -54,7 +55,7 @@ class Controller:
     """Observer + BSM/SMC law for the two-link arm."""
 
     __slots__ = ("p", "dt", "ref", "obs", "dyn", "rec", "barrier_hits", "_ks", "_bsm", "_lsb", "_implicit",
-                 "_inv_nt", "_ff", "_delay", "_cap", "_f")
+                 "_inv_nt", "_ff", "_delay", "_cap", "_f", "_scale", "_u2", "_in_delay", "_hist")
 
     def __init__(self, p: ControllerParams) -> None:
         self.p = p
@@ -73,6 +74,11 @@ class Controller:
         self._ff = dg.disturbance_ff
         self._delay = dg.delay_compensation_s
         self._cap = dg.gain_cap
+        self._scale = dg.actuator_scaling
+        ticks = dg.observer_input_delay_s / self.dt
+        self._in_delay = (int(ticks), ticks - int(ticks)) if ticks > 0.0 else None
+        self._hist: deque[tuple[float, float]] = deque(maxlen=int(ticks) + 2)
+        self._u2 = [0.0, 0.0]
         self._f = (0.0, 0.0)  # known acceleration term of the last observer step
 
     def reset(self, t0: float, q1: float, q2: float) -> None:
@@ -82,6 +88,7 @@ class Controller:
         self.obs.reset((q1, q2), (r[2], r[3]) if x2 is None else x2)
         self.barrier_hits = [0, 0]
         self._f = (0.0, 0.0)
+        self._hist.clear()
 
     def update(self, t: float, q1: float, q2: float) -> tuple[float, float]:
         """One tick: measured joint positions at tick time t -> torque to send [N m]."""
@@ -109,6 +116,8 @@ class Controller:
             v1 -= obs.d[0]
             v2 -= obs.d[1]
         tau1, tau2 = self._input_map(q1, q2, xh1, xh2, v1, v2)
+        if self._scale:
+            tau1, tau2 = self._fit_actuators(q2, tau1, tau2, accel_map)
         if self._ff and not accel_map:  # torque-unit laws: cancel M d_hat
             m11, m12, m22 = self.dyn.mass_matrix(q2)
             tau1 -= m11 * obs.d[0] + m12 * obs.d[1]
@@ -164,6 +173,7 @@ class Controller:
             u2 = k if u2 > k else (-k if u2 < -k else u2)
         else:
             u2 = -k * sgn
+        self._u2[j] = u2
         return -hterm - p.rho[j] * d2 + ddq_ref + u2
 
     def _input_map(self, a: float, b: float, da: float, db: float, v1: float, v2: float) -> tuple[float, float]:
@@ -180,6 +190,26 @@ class Controller:
         g11, _, g22 = self.dyn.inverse_mass(b)  # decentralized: u_j = v_j / G_jj
         return v1 / g11, v2 / g22
 
+    def _fit_actuators(self, b: float, tau1: float, tau2: float, accel_map: bool) -> tuple[float, float]:
+        """Scale the switching part u2 of both joints by one factor in [0, 1] so the torque fits the
+        limits: the direction of the correction (and the model's decoupling) survives saturation."""
+        u1, u2 = self._u2
+        if accel_map:
+            m11, m12, m22 = self.dyn.mass_matrix(b)
+            du1, du2 = m11 * u1 + m12 * u2, m12 * u1 + m22 * u2
+        else:
+            du1, du2 = u1, u2
+        alpha = 1.0
+        for tau, du, lim in ((tau1, du1, self.p.torque_limit[0]), (tau2, du2, self.p.torque_limit[1])):
+            if abs(tau) > lim and du != 0.0:
+                base = tau - du  # the torque without the switching part
+                bound = lim if du > 0.0 else -lim
+                alpha = min(alpha, max(0.0, (bound - base) / du))
+        if alpha < 1.0:
+            tau1 -= (1.0 - alpha) * du1
+            tau2 -= (1.0 - alpha) * du2
+        return tau1, tau2
+
     def _limit(self, tau: float, j: int) -> float:
         lim = self.p.torque_limit[j]
         tau = lim if tau > lim else (-lim if tau < -lim else tau)
@@ -188,7 +218,14 @@ class Controller:
         return tau
 
     def _observe(self, q1: float, q2: float, tau1: float, tau2: float) -> None:
-        """Propagate the observer over the coming period with the torque just decided."""
+        """Propagate the observer over the coming period with the torque just decided, or, with
+        `observer_input_delay_s`, with the torque that was acting on the arm when q was sampled."""
+        if self._in_delay:
+            hist = self._hist
+            hist.appendleft((tau1, tau2))  # hist[i]: torque decided i ticks ago (bounded deque)
+            n, phi = self._in_delay
+            a, b = hist[n] if n < len(hist) else hist[-1], hist[n + 1] if n + 1 < len(hist) else hist[-1]
+            tau1, tau2 = (1.0 - phi) * a[0] + phi * b[0], (1.0 - phi) * a[1] + phi * b[1]
         term = self.p.observer.input_term
         if term == "none":
             f1 = f2 = 0.0

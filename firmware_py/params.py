@@ -57,6 +57,8 @@ class DigitalParams:
     disturbance_ff: bool = False         # feed the observer's lumped disturbance estimate forward
     delay_compensation_s: float = 0.0    # predict the state this far ahead (known transport delay)
     gain_cap: float = 0.0                # > 0: the switching gain k never exceeds this (actuator capacity)
+    observer_input_delay_s: float = 0.0  # the observer's model input is the torque this long ago (transport)
+    actuator_scaling: bool = False       # scale u2 of both joints together so the torque fits the limits
 
 
 @dataclass(frozen=True, slots=True)

@@ -201,7 +201,8 @@ _CONTROLLER = {"law": lambda p, v: _enum(p, v, LAWS), "rate_hz": _positive, "rho
                "input_map": lambda p, v: _enum(p, v, INPUT_MAPS), "zeta_max": _positive,
                "torque_limit": _pair(_positive), "torque_lsb": _positive, "measurement_abs_max": _positive}
 _DIGITAL = {"switching": lambda p, v: _enum(p, v, SWITCHING), "implicit_horizon": _positive,
-            "disturbance_ff": lambda p, v: _bool(p, v), "delay_compensation_s": _nonneg, "gain_cap": _nonneg}
+            "disturbance_ff": lambda p, v: _bool(p, v), "delay_compensation_s": _nonneg, "gain_cap": _nonneg,
+            "actuator_scaling": lambda p, v: _bool(p, v), "observer_input_delay_s": _nonneg}
 _RUN = {"duration_s": _positive, "seed": lambda p, v: _int(p, v, 0, 2**63 - 1)}
 _TOP = {"name", "description", "model", "plant", "sensors", "reference", "controller", "observer", "digital",
         "run"}
