@@ -140,6 +140,14 @@ class Controller:
         rec.lam2[0], rec.lam2[1] = obs.lam2
         return tau1, tau2
 
+    def coast(self) -> None:
+        """A tick without a measurement: propagate the observer one period on its model alone
+        (zero output error), with the torque still acting, so that it stays aligned in time."""
+        obs = self.obs
+        tau1, tau2 = self.rec.tau
+        x1 = obs.x1
+        self._observe(x1[0], x1[1], tau1, tau2)
+
     def _reject(self, t: float) -> tuple[float, float]:
         rec = self.rec
         rec.t, rec.fault = t, True

@@ -264,9 +264,13 @@ class Firmware:
                 if self.missed_in_row >= self.cfg.max_missed:
                     self._fault(codec.FAULT_ENCODER_TIMEOUT, f"{self.missed_in_row} encoder periods missed")
                 else:
+                    # one miss: the law does not run on old data and nothing new is sent (the drive
+                    # holds the last torque); time goes on, and the observer coasts on its model
+                    self.ctrl.coast()
                     self._log(deadline_ns, lateness_ns, t_start, -1, age)
+                    self.k += 1
                     self._maybe_status()
-                    return  # one miss: send nothing new, the drive holds the last torque
+                    return
         if self.state != ENABLED or enabled:
             if io.last_counter >= 0 or self.state != WAITING_ENCODER:
                 io.send_torque(tau1, tau2, echo, enabled)
@@ -305,7 +309,7 @@ class Firmware:
                 rec.tau_cmd[1], rec.tau[0], rec.tau[1], age, now))
 
     # --- loops ---------------------------------------------------------------------------
-    def run_realtime(self, duration_s: float | None = None, phase: float = 0.5) -> None:
+    def run_realtime(self, duration_s: float | None = None, phase: float = 0.25) -> None:
         """Fixed-rate loop. The tick phase is aligned once to the encoder stream (drive as time
         master): the first deadline falls `phase` periods after the first encoder frame arrives,
         so sampling jitter up to that margin never makes a sample miss its tick."""

@@ -217,6 +217,7 @@ class EmulatorProcess:
         t0 = time.monotonic()      # emulator clock origin (the bus is live from here)
         plant_origin = None        # monotonic time at which the plant started moving
         outbox: list[tuple[float, int, int, int]] = []   # heap of (send time, index, c1, c2)
+        sample_instant = [math.inf] * 256                  # monotonic time of each u8 sample counter
         m = 0
         next_sample = t0 + period + sched.next_jitter()  # sample m at t0 + (m + 1) T + j_m
         next_status = t0 + self.status_every_s
@@ -234,9 +235,12 @@ class EmulatorProcess:
             if msg is not None:
                 cmd = self.classify(msg)
                 if cmd is not None and not self.estopped and (plant_origin is not None or cmd[3] >= 0):
-                    tau1, tau2, counter, _ = cmd  # (the plant waits for the first enabled command)
+                    tau1, tau2, counter, echo = cmd  # (the plant waits for the first enabled command)
                     if plant_origin is None:
-                        plant_origin = now
+                        # t = 0 of the plant is the instant the controller's first sample describes
+                        # (sampled + delay_up), as in the in-process sim: the first torque then acts
+                        # after the real latency of the loop, not at a time the controller never saw
+                        plant_origin = min(now, sample_instant[echo] + d_up)
                         self.event("plant started on the first enabled torque frame")
                     t_plant = now - plant_origin
                     plant.advance_to(t_plant)
@@ -268,6 +272,7 @@ class EmulatorProcess:
                     plant.advance_to(max(t_plant, plant.t))
                 c1, c2 = enc.to_counts(plant.a), enc.to_counts(plant.b)
                 self.log_truth(m, t_plant, c1, c2)
+                sample_instant[m & 0xFF] = next_sample
                 heapq.heappush(outbox, (next_sample + d_up, m, c1, c2))
                 m += 1
                 next_sample = t0 + (m + 1) * period + sched.next_jitter()
