@@ -100,3 +100,20 @@ def test_bad_config_stops_before_any_process(tmp_path):
     bad.write_text((CONFIG / "paper.yaml").read_text().replace("m1: 0.2", "m1: -0.2"))
     r = bsm("run", "--config", str(bad), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "model.m1: must be > 0" in r.stderr and not (tmp_path / "o").exists()
+
+
+@needs_netns
+def test_digital_law_lockstep_over_the_bus_matches_the_sim_with_delays_and_jitter(tmp_path):
+    """digital-1k has transport delays, jitter and 17-bit encoders: still bit-identical in lockstep."""
+    from tools.config import load_scenario
+    from tools.hil import join_logs
+    from tools.sim import simulate
+
+    cfg = CONFIG / "digital-1k.yaml"
+    r = bsm("run", "--config", str(cfg), "--bus", "udp-netns", "--timing", "lockstep", "--duration", "1.0",
+            "--seed", "5", "--out", str(tmp_path), "--no-plots", "--quiet")
+    assert r.returncode == 0, r.stdout + r.stderr
+    sc = load_scenario(cfg).with_overrides(duration_s=1.0, seed=5)
+    over_bus = join_logs(sc, np.load(tmp_path / "controller" / "controller.npy"),
+                         np.load(tmp_path / "emulator" / "emulator.npy"))
+    assert np.array_equal(over_bus, simulate(sc).series)
