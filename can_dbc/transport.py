@@ -1,7 +1,8 @@
 """Opening the CAN bus: one spec string -> a python-can `BusABC`, whatever the transport.
 
 Spec strings (command line `--bus`, config, or python-can's CAN_INTERFACE/CAN_CHANNEL):
-    auto                    socketcan:vcan0 when SocketCAN works here, else udp-netns
+    auto                    env if CAN_INTERFACE is set, else socketcan:vcan0 when SocketCAN
+                            works here, else udp-netns
     socketcan:CHANNEL       real SocketCAN (vcan0, can0)
     udp-netns[:GROUP]       python-can udp_multicast, ONLY inside a private network
                             namespace made by the launcher (tools.netns); refused elsewhere
@@ -66,6 +67,8 @@ def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
 def parse_bus_spec(spec: str) -> BusSpec:
     kind, _, channel = spec.partition(":")
     if kind == "auto":
+        if os.environ.get("CAN_INTERFACE"):  # python-can's convention: the environment decides
+            return BusSpec("env", "")
         ok, _ = socketcan_available("vcan0")
         return BusSpec("socketcan", "vcan0") if ok else BusSpec("udp-netns", DEFAULT_UDP_GROUP)
     if kind == "socketcan":

@@ -17,6 +17,7 @@ Timing modes: `realtime` ticks on a FixedRateClock; `lockstep` ticks on each enc
 from __future__ import annotations
 
 import math
+import sys
 import time
 from array import array
 from dataclasses import dataclass
@@ -191,6 +192,7 @@ class Firmware:
         self.logged = 0
         self.stop = False
         self._status_tick = 0
+        self._warned_ns = 0
         self.clock: FixedRateClock | None = None
 
     # --- state machine -----------------------------------------------------------------
@@ -329,7 +331,12 @@ class Firmware:
             timing = clock.wait()
             if end_ns is not None and timing.deadline_ns >= end_ns:
                 break
-            self.overruns = clock.overruns
+            if clock.overruns != self.overruns:
+                self.overruns = clock.overruns
+                if timing.deadline_ns - self._warned_ns > 1_000_000_000:  # throttled: at most 1/s
+                    self._warned_ns = timing.deadline_ns
+                    print(f"firmware: overrun: {timing.missed} cycle(s) skipped, {self.overruns} in all",
+                          file=sys.stderr, flush=True)
             io.drain()
             now_epoch = time.time()
             if io.fresh:
