@@ -4,8 +4,8 @@ description: digital-500 from a reaching start, |zeta(0)| = 0.8
 model: {m1: 0.2, m2: 0.6, l1: 0.6, l2: 0.3, g: 9.8, m12: corrected, coriolis: sin, upsilon5: m2_g_l2}
 plant:
   rate_hz: 10000
-  q0: [0.2, 0.1]             # D1(0) = [0.2, 0.1], D2(0) = [0.4, 0.174]: s(0) = 0.8 Ks (reaching)
-  dq0: [1.3, 1.174]
+  q0: [0.2, 0.108]           # D1(0) = [0.2, 0.108], D2(0) = [0.4, 0.162]: s(0) = 0.8 Ks (reaching)
+  dq0: [1.3, 1.162]
   torque_limit: [12.0, 5.0]
   disturbance:
     joint1: [{amp: 0.5, omega: 30.0}]
@@ -36,7 +36,7 @@ observer:
   eso_bandwidth: 200.0      # all poles at -200 rad/s (0.2 rad per 1 ms tick)
   eso_order: 2              # estimate the disturbance and its rate
   input_term: model
-  x2_init: [1.3, 1.174]     # observer starts on the true velocity: the controller sees zeta(0) = 0.8
+  x2_init: [1.3, 1.162]     # observer starts on the true velocity: the controller sees zeta(0) = 0.8
 digital:
   switching: implicit
   implicit_horizon: 8.0     # s decays over ~8 ms inside the boundary layer

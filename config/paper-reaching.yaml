@@ -12,10 +12,10 @@ model:
   upsilon5: m2_g_l2     # A3: v5 = m2 g l2
 plant:
   rate_hz: 10000
-  # D1(0) = [0.2, 0.1], D2(0) = [0.4, 0.174] -> s(0) = [0.7, 0.324] = 0.8 Ks.
+  # D1(0) = [0.2, 0.108], D2(0) = [0.4, 0.162] -> s(0) = [0.7, 0.324] = 0.8 Ks.
   # The observer starts on the true velocity (x2_init), so the controller sees zeta(0) = 0.8 too.
-  q0: [0.2, 0.1]
-  dq0: [1.3, 1.174]
+  q0: [0.2, 0.108]
+  dq0: [1.3, 1.162]
   torque_limit: [50.0, 50.0]
   disturbance:
     joint1: [{amp: 0.5, omega: 30.0}]
@@ -45,7 +45,7 @@ controller:
   torque_lsb: 0.001
 observer:
   input_term: input     # B2: + [G(q) u]_j
-  x2_init: [1.3, 1.174]
+  x2_init: [1.3, 1.162]
 run:
   duration_s: 20.0
   seed: 0
