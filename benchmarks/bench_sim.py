@@ -52,7 +52,7 @@ def plain_rk4_step_us(sc, n: int = 20000) -> float:
     plant = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, 1e-4, 0).plant
     t0 = time.perf_counter()
     for _ in range(n):
-        plant._rk4(1e-4)
+        plant._rk4(0.0, 1e-4)
     return (time.perf_counter() - t0) / n * 1e6
 
 

@@ -86,10 +86,10 @@ class ArmPlant:
         else:
             self._torque_queue.append((t_apply, tau1, tau2))
 
-    def _rk4(self, dt: float) -> None:
+    def _rk4(self, t: float, dt: float) -> None:
         acc = self.dyn._accel
         xi = self.xi.fn
-        t, a, b, da, db = self.t, self.a, self.b, self.da, self.db
+        a, b, da, db = self.a, self.b, self.da, self.db
         u1, u2 = self.tau1, self.tau2
         hh = 0.5 * dt
         x1, x2 = xi(t)
@@ -114,18 +114,21 @@ class ArmPlant:
         h = self.h
         queue = self._torque_queue
         eps = 1e-9 * h
-        while t_end - self.t > eps:
-            t_grid = (self.n + 1) * h
-            if t_grid - self.t < 1e-12 * h:  # already on this grid point (after a split)
-                self.n += 1
+        t, n = self.t, self.n
+        rk4 = self._rk4
+        while t_end - t > eps:
+            t_grid = (n + 1) * h
+            if t_grid - t < 1e-12 * h:  # already on this grid point (after a split)
+                n += 1
                 continue
             t_next = t_grid if t_grid < t_end else t_end
             if queue and queue[0][0] < t_next:
                 t_next = queue[0][0]
-            if t_next > self.t:
-                self._rk4(t_next - self.t)
-                self.t = t_next
+            if t_next > t:
+                rk4(t, t_next - t)
+                t = t_next
             if t_next == t_grid:
-                self.n += 1
-            while queue and queue[0][0] <= self.t:
+                n += 1
+            while queue and queue[0][0] <= t:
                 _, self.tau1, self.tau2 = queue.popleft()
+        self.t, self.n = t, n
