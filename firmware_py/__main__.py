@@ -19,7 +19,9 @@ def run() -> int:
     args = p.parse_args()
     sc = load(args)
     bus = open_process_bus(args.bus)
-    fw = Firmware(sc.controller, sc.sensors.encoder_cpr, bus, FirmwareConfig(max_missed=args.max_missed),
+    capacity = int((sc.run.duration_s + 10.0) * sc.controller.rate_hz)  # the run, plus the stop margin
+    fw = Firmware(sc.controller, sc.sensors.encoder_cpr, bus,
+                  FirmwareConfig(max_missed=args.max_missed, max_ticks=capacity),
                   telemetry=TelemetrySender(args.telemetry))
     on_stop_signals(fw)
     rt = setup_realtime(cpu=args.cpu) if args.timing == "realtime" else ["lockstep: no real-time setup needed"]

@@ -48,7 +48,7 @@ class FirmwareConfig:
     max_missed: int = 2          # misses in a row before FAULT
     max_age_s: float = 0.002     # an encoder frame older than this at the tick is stale
     status_every: int = 10       # ticks between CtrlStatus frames
-    max_ticks: int = 3_600_000   # log capacity (1 h at 1 kHz); the loop keeps running past it
+    max_ticks: int = 70_000      # log capacity in ticks (sized from the run by __main__); the loop runs past it
 
 
 class Counters:
@@ -188,7 +188,8 @@ class Firmware:
         self.overruns = 0
         self.events: list[tuple[float, str]] = []   # state changes (rare; not on the normal tick path)
         n = self.cfg.max_ticks
-        self.log = array("d", bytes(8 * n * len(TICK_COLUMNS)))
+        # written once here, so every page is real before mlockall and the tick (no lazy faults later)
+        self.log = array("d", [0.0]) * (n * len(TICK_COLUMNS))
         self.logged = 0
         self.stop = False
         self._status_tick = 0

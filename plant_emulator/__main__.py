@@ -17,7 +17,9 @@ def run() -> int:
     args = p.parse_args()
     sc = load(args)
     bus = open_process_bus(args.bus)
-    emu = EmulatorProcess(sc, bus, watchdog_s=args.watchdog_ms / 1000.0, telemetry=TelemetrySender(args.telemetry))
+    capacity = int((sc.run.duration_s + 10.0) * sc.controller.rate_hz)  # one row per sample, plus margin
+    emu = EmulatorProcess(sc, bus, watchdog_s=args.watchdog_ms / 1000.0, max_rows=capacity,
+                          telemetry=TelemetrySender(args.telemetry))
     on_stop_signals(emu)
     if args.timing == "realtime":
         for line in setup_realtime(priority=70):

@@ -49,7 +49,7 @@ class EmulatorProcess:
     RX_IGNORED = frozenset({codec.ENCODER_ID, codec.CTRL_STATUS_ID, codec.EMU_STATUS_ID})
 
     def __init__(self, sc: Scenario, bus: can.BusABC, watchdog_s: float = 0.02, status_every_s: float = 0.01,
-                 max_rows: int = 3_600_000, telemetry: TelemetrySender | None = None) -> None:
+                 max_rows: int = 70_000, telemetry: TelemetrySender | None = None) -> None:
         self.sc = sc
         self.telemetry = telemetry or TelemetrySender(None)
         self.bus = bus
@@ -65,7 +65,7 @@ class EmulatorProcess:
         self.applied_counter = 0
         self.stop = False
         self.events: list[tuple[float, str]] = []
-        self.truth = array("d", bytes(8 * max_rows * len(TRUTH_COLUMNS)))
+        self.truth = array("d", [0.0]) * (max_rows * len(TRUTH_COLUMNS))  # pages written now, not on a tick
         self.rows = 0
         self.max_rows = max_rows
         self._enc_counter = 0
