@@ -1,0 +1,74 @@
+"""Host stalls in a realtime run: found in the logs and reported, never silently blamed on the law.
+
+A stall is any of: a tick that woke more than `late_frac` of a period late, skipped deadlines
+(overruns: consecutive logged deadlines more than 1.5 periods apart), a tick without a fresh sample
+(miss), or samples the emulator skipped because it was itself stalled. The report says where they
+happened in the run's time and whether a controller fault followed one closely, so a constraint
+verdict or a fault can be read against the host's behaviour.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from firmware_py.runtime import TICK_COLUMNS
+
+_C = {n: i for i, n in enumerate(TICK_COLUMNS)}
+
+
+def find_stalls(ticks: np.ndarray, period_s: float, emulator_counters: dict[str, int] | None = None,
+                final_state: str = "", late_frac: float = 0.5) -> dict[str, Any]:
+    """Summarise host stalls from the controller's per-tick log (rows of TICK_COLUMNS)."""
+    period_ns = period_s * 1e9
+    if len(ticks) == 0:
+        return {"detected": False, "stalled_ticks": 0, "episodes": []}
+    late = ticks[:, _C["lateness_ns"]]
+    deadline = ticks[:, _C["deadline_ns"]]
+    miss = ticks[:, _C["sample_index"]] < 0
+    gaps = np.diff(deadline) > 1.5 * period_ns
+    flagged = (late > late_frac * period_ns) | miss
+    flagged[1:] |= gaps
+    idx = np.flatnonzero(flagged)
+    episodes = []
+    for i in idx:
+        t = float(ticks[i, _C["t"]])
+        if episodes and t - episodes[-1]["t_end_s"] <= 5 * period_s:
+            episodes[-1]["t_end_s"] = t
+            episodes[-1]["ticks"] += 1
+            episodes[-1]["worst_lateness_us"] = max(episodes[-1]["worst_lateness_us"], float(late[i]) / 1e3)
+            continue
+        episodes.append({"t_start_s": t, "t_end_s": t, "ticks": 1, "worst_lateness_us": float(late[i]) / 1e3})
+    skipped = int(gaps.sum())
+    emu_skipped = int((emulator_counters or {}).get("samples_skipped", 0))
+    # the controller's last logged tick is the one before it faulted: a stall just before it is the cause
+    t_last = float(ticks[-1, _C["t"]])
+    fault_after_stall = bool(final_state == "FAULT" and episodes
+                             and t_last - episodes[-1]["t_end_s"] <= 10 * period_s)
+    out = {
+        "detected": bool(len(idx) or emu_skipped),
+        "stalled_ticks": int(len(idx)),
+        "late_ticks": int((late > late_frac * period_ns).sum()),
+        "missed_samples": int(miss.sum()),
+        "skipped_deadlines": skipped,
+        "emulator_samples_skipped": emu_skipped,
+        "worst_lateness_us": float(late.max()) / 1e3,
+        "episodes": episodes[:20],
+        "episodes_total": len(episodes),
+        "fault_followed_a_stall": fault_after_stall,
+    }
+    return out
+
+
+def stall_line(s: dict[str, Any]) -> str:
+    if not s.get("detected"):
+        return "host stalls: none detected"
+    where = ", ".join(f"t={e['t_start_s']:.3f}s ({e['ticks']} ticks, {e['worst_lateness_us']:.0f} us late)"
+                      for e in s["episodes"][:3])
+    more = f" and {s['episodes_total'] - 3} more" if s["episodes_total"] > 3 else ""
+    tail = ("; the controller FAULT followed a stall: read the verdict as the host's, not the law's"
+            if s["fault_followed_a_stall"] else "")
+    return (f"HOST STALL detected: {s['stalled_ticks']} ticks (late {s['late_ticks']}, missed samples "
+            f"{s['missed_samples']}, skipped deadlines {s['skipped_deadlines']}, emulator skipped "
+            f"{s['emulator_samples_skipped']} samples) at {where}{more}{tail}")
