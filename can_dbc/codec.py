@@ -63,6 +63,7 @@ FAULT_NONFINITE = 1 << 3
 FAULT_ESTOP = 1 << 4
 FAULT_OVERRUN_LIMIT = 1 << 5
 FAULT_TORQUE_LIMIT_CONFIG = 1 << 6
+FAULT_DRIVE = 1 << 7  # a real drive reported an error or did not reach closed loop (drive profiles)
 FAULT_NAMES: dict[int, str] = {
     FAULT_ENCODER_TIMEOUT: "ENCODER_TIMEOUT",
     FAULT_ENCODER_CRC: "ENCODER_CRC",
@@ -71,6 +72,7 @@ FAULT_NAMES: dict[int, str] = {
     FAULT_ESTOP: "ESTOP",
     FAULT_OVERRUN_LIMIT: "OVERRUN_LIMIT",
     FAULT_TORQUE_LIMIT_CONFIG: "TORQUE_LIMIT_CONFIG",
+    FAULT_DRIVE: "DRIVE",
 }
 
 # --- Torque.Flags ---------------------------------------------------------------------------------

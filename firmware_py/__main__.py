@@ -1,4 +1,10 @@
-"""`python -m firmware_py`: the controller firmware process (started by `bsm-hil run`)."""
+"""`python -m firmware_py`: the controller firmware process (started by `bsm-hil run`).
+
+`--dry-run` listens to a real bus (e.g. `--bus socketcan:can0`), decodes, runs the observer and the
+law and logs the torque it would send (controller.npy tau1/tau2, controller.json "dry_run"), but
+never transmits a frame (docs/deploy.md). The law runs from the first complete sample, without an
+Enable frame and without bringing any drive up.
+"""
 
 from __future__ import annotations
 
@@ -16,33 +22,41 @@ def run() -> int:
     p = process_parser("firmware_py", __doc__)
     p.add_argument("--cpu", type=int, help="pin to this CPU")
     p.add_argument("--max-missed", type=int, default=2)
+    p.add_argument("--dry-run", action="store_true", help="listen, decode, run the law, log the torque; never send")
     args = p.parse_args()
     sc = load(args)
     bus = open_process_bus(args.bus)
     capacity = int((sc.run.duration_s + 10.0) * sc.controller.rate_hz)  # the run, plus the stop margin
     fw = Firmware(sc.controller, sc.sensors.encoder_cpr, bus,
                   FirmwareConfig(max_missed=args.max_missed, max_ticks=capacity),
-                  telemetry=TelemetrySender(args.telemetry))
+                  telemetry=TelemetrySender(args.telemetry), profile=sc.bus, dry_run=args.dry_run)
     on_stop_signals(fw)
     rt = setup_realtime(cpu=args.cpu) if args.timing == "realtime" else ["lockstep: no real-time setup needed"]
     for line in rt:
         print(f"firmware: rt: {line}", flush=True)
-    print(f"firmware: bus {args.bus}, {args.timing}, {sc.controller.rate_hz:g} Hz, law {sc.controller.law}", flush=True)
+    print(f"firmware: bus {args.bus}, profile {sc.bus.profile}, {args.timing}, {sc.controller.rate_hz:g} Hz, "
+          f"law {sc.controller.law}{', DRY RUN (never transmits)' if args.dry_run else ''}", flush=True)
     print("READY", flush=True)
     t0 = time.time()
     try:
         if args.timing == "realtime":
-            fw.run_realtime()
+            fw.run_realtime(duration_s=args.duration if args.dry_run else None)  # a dry run may end by itself
         else:
             fw.run_lockstep()
     finally:
+        extra = {}
+        if args.dry_run:
+            extra["dry_run"] = {"frames_not_sent": fw.bus.would_send,
+                                "last_frames_not_sent": {f"0x{k:03x}": v.hex() for k, v in fw.bus.last.items()}}
+            print(f"firmware: dry run: {fw.bus.would_send} frames NOT sent; {fw.logged} ticks of the law logged",
+                  flush=True)
         bus.shutdown()
         write_outputs(Path(args.out), "controller", fw.tick_rows(), TICK_COLUMNS, {
             "counters": fw.counters.as_dict(), "overruns": fw.clock.overruns if fw.clock else 0,
             "final_state": STATE_NAMES[fw.state], "fault_bits": fw.fault_bits, "events": fw.events,
             "rt_setup": rt, "started": t0,
             "telemetry": {"sent": fw.telemetry.sent, "dropped": fw.telemetry.dropped},
-            "barrier_hits": fw.ctrl.barrier_hits, "period_s": fw.period})
+            "barrier_hits": fw.ctrl.barrier_hits, "period_s": fw.period, "profile": fw.profile, **extra})
     return 0
 
 

@@ -1,7 +1,9 @@
 """The controller "firmware": read() -> update() -> write() once per tick, as on a drive controller.
 
 Hardware interface (`BusIO`: frames in, frames out, counting every rejection) is kept apart
-from the control core (`firmware_py.controller`, pure). States:
+from the control core (`firmware_py.controller`, pure). `BusIO` is the project's own bus (profile
+`bsm-hil`); `firmware_py.profiles.OdriveBusIO` is the same surface for ODrive CAN Simple
+(`odrive-cansimple`, docs/deploy.md), chosen by the scenario's `bus.profile`. States:
     INIT -> WAITING_ENCODER -> ENABLED -> FAULT | ESTOPPED
 Only an explicit Enable frame with CLEAR_FAULT_AND_ENABLE leaves FAULT; ESTOPPED is final.
 
@@ -21,14 +23,19 @@ import sys
 import time
 from array import array
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import can
 
 from can_dbc import codec
 from firmware_py.controller import Controller
 from firmware_py.params import ControllerParams
+from firmware_py.profiles import FAULT_DRIVE, ListenOnlyBus, OdriveBusIO
 from firmware_py.rt import FixedRateClock
 from tools.telemetry import TelemetrySender
+
+if TYPE_CHECKING:
+    from tools.config import BusProfileConfig
 
 INIT, WAITING_ENCODER, ENABLED, FAULT, ESTOPPED = (codec.STATE_INIT, codec.STATE_WAITING_ENCODER,
                                                    codec.STATE_ENABLED, codec.STATE_FAULT, codec.STATE_ESTOPPED)
@@ -57,7 +64,7 @@ class Counters:
     __slots__ = ("encoder_ok", "encoder_bad_crc", "encoder_bad_length", "encoder_repeat", "encoder_out_of_window",
                  "encoder_lost",
                  "encoder_superseded", "encoder_stale", "unknown_id", "own_or_ignored", "enable", "estop",
-                 "misses", "torque_sent", "status_sent", "send_errors")
+                 "misses", "torque_sent", "status_sent", "send_errors", "heartbeat")
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -72,9 +79,12 @@ class BusIO:
 
     RX_IGNORED = frozenset({codec.TORQUE_ID, codec.CTRL_STATUS_ID, codec.EMU_STATUS_ID})
 
-    def __init__(self, bus: can.BusABC, counters: Counters) -> None:
+    ready = True  # no drive to bring up on the project's own bus
+
+    def __init__(self, bus: can.BusABC, counters: Counters, rad_per_count: float = 1.0) -> None:
         self.bus = bus
         self.c = counters
+        self.rad_per_count = rad_per_count
         self.last_counter = -1            # last accepted encoder SampleCounter (u8)
         self.sample_index = -1            # unwrapped sample index of the last accepted frame
         self.fresh = False                # a new accepted sample since the last take()
@@ -142,6 +152,15 @@ class BusIO:
         self.rx_time = msg.timestamp
         self.fresh = True
 
+    def q(self) -> tuple[float, float]:
+        """Joint angles [rad] of the last accepted sample."""
+        r = self.rad_per_count
+        return self.counts[0] * r, self.counts[1] * r
+
+    def service(self, state: int) -> str | None:  # noqa: ARG002
+        """Drive management per tick: none on the project's own bus."""
+        return None
+
     def drain(self) -> None:
         """read(): everything queued now, without blocking."""
         recv = self.bus.recv
@@ -172,21 +191,31 @@ class Firmware:
     """State machine + loop around one Controller."""
 
     def __init__(self, params: ControllerParams, encoder_cpr: int, bus: can.BusABC,
-                 cfg: FirmwareConfig | None = None, telemetry: TelemetrySender | None = None) -> None:
+                 cfg: FirmwareConfig | None = None, telemetry: TelemetrySender | None = None,
+                 profile: BusProfileConfig | None = None, dry_run: bool = False) -> None:
         self.params = params
         self.telemetry = telemetry or TelemetrySender(None)
         self.enc_rad_per_count = 2.0 * math.pi / encoder_cpr
         self.cfg = cfg or FirmwareConfig()
         self.ctrl = Controller(params)
         self.counters = Counters()
-        self.io = BusIO(bus, self.counters)
+        self.profile = profile.profile if profile is not None else "bsm-hil"
+        self.dry_run = dry_run
+        if dry_run:
+            bus = ListenOnlyBus(bus)
+        self.bus = bus
+        self.events: list[tuple[float, str]] = []   # state changes (rare; not on the normal tick path)
+        if self.profile == "odrive-cansimple":
+            self.io = OdriveBusIO(bus, self.counters, profile, self._event, dry_run=dry_run)
+        else:
+            self.io = BusIO(bus, self.counters, self.enc_rad_per_count)
+            self.io.enable_wanted = dry_run
         self.period = 1.0 / params.rate_hz
         self.state = WAITING_ENCODER
         self.fault_bits = 0
         self.k = 0                 # control ticks since ENABLED (the law's time is k * period)
         self.missed_in_row = 0
         self.overruns = 0
-        self.events: list[tuple[float, str]] = []   # state changes (rare; not on the normal tick path)
         n = self.cfg.max_ticks
         # written once here, so every page is real before mlockall and the tick (no lazy faults later)
         self.log = array("d", [0.0]) * (n * len(TICK_COLUMNS))
@@ -197,11 +226,13 @@ class Firmware:
         self.clock: FixedRateClock | None = None
 
     # --- state machine -----------------------------------------------------------------
+    def _event(self, text: str) -> None:
+        self.events.append((time.time(), text))
+        self.telemetry.event("controller", text)
+
     def _enter(self, state: int, why: str) -> None:
         if state != self.state:
-            text = f"{STATE_NAMES[self.state]} -> {STATE_NAMES[state]}: {why}"
-            self.events.append((time.time(), text))
-            self.telemetry.event("controller", text)
+            self._event(f"{STATE_NAMES[self.state]} -> {STATE_NAMES[state]}: {why}")
             self.state = state
 
     def _fault(self, bit: int, why: str) -> None:
@@ -234,6 +265,10 @@ class Firmware:
         t_start = time.monotonic_ns()
         io = self.io
         self._commands()
+        why = io.service(self.state)
+        if why is not None and self.state in (WAITING_ENCODER, ENABLED):
+            self._fault(FAULT_DRIVE, why)
+            io.service(self.state)  # shut the drives down now
         fresh = io.fresh
         io.fresh = False
         age = now_epoch - io.rx_time if fresh else math.inf
@@ -243,8 +278,8 @@ class Firmware:
         tau1 = tau2 = 0.0
         enabled = False
         echo = io.last_counter if io.last_counter >= 0 else 0
-        if self.state == WAITING_ENCODER and fresh and io.enable_wanted:
-            q1, q2 = self._q(io.counts)
+        if self.state == WAITING_ENCODER and fresh and io.enable_wanted and io.ready:
+            q1, q2 = io.q()
             self.ctrl.reset(0.0, q1, q2)
             self.k = 0
             self.missed_in_row = 0
@@ -252,7 +287,7 @@ class Firmware:
         if self.state == ENABLED:
             if fresh:
                 self.missed_in_row = 0
-                q1, q2 = self._q(io.counts)
+                q1, q2 = io.q()
                 tau1, tau2 = self.ctrl.update(self.k * self.period, q1, q2)
                 if self.ctrl.rec.fault:
                     self._fault(codec.FAULT_NONFINITE, "non-finite or implausible measurement/result")
@@ -284,10 +319,6 @@ class Firmware:
         if self._status_tick >= self.cfg.status_every:
             self._status_tick = 0
             self.io.send_status(self.state, self.fault_bits, self.overruns, self.missed_in_row)
-
-    def _q(self, counts: tuple[int, int]) -> tuple[float, float]:
-        r = self.enc_rad_per_count
-        return counts[0] * r, counts[1] * r
 
     def _log(self, deadline_ns: int, lateness_ns: int, t_start: int, sample_index: int, age: float) -> None:
         """Per-tick internals: into the preallocated log and out on the telemetry side channel."""

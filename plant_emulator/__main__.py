@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from firmware_py.rt import setup_realtime
-from plant_emulator.process import TRUTH_COLUMNS, EmulatorProcess
+from plant_emulator.process import TRUTH_COLUMNS, make_emulator
 from tools.proc_common import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
 from tools.telemetry import TelemetrySender
 
@@ -18,13 +18,14 @@ def run() -> int:
     sc = load(args)
     bus = open_process_bus(args.bus)
     capacity = int((sc.run.duration_s + 10.0) * sc.controller.rate_hz)  # one row per sample, plus margin
-    emu = EmulatorProcess(sc, bus, watchdog_s=args.watchdog_ms / 1000.0, max_rows=capacity,
-                          telemetry=TelemetrySender(args.telemetry))
+    emu = make_emulator(sc, bus, watchdog_s=args.watchdog_ms / 1000.0, max_rows=capacity,
+                        telemetry=TelemetrySender(args.telemetry))
     on_stop_signals(emu)
     if args.timing == "realtime":
         for line in setup_realtime(priority=70):
             print(f"emulator: rt: {line}", flush=True)
-    print(f"emulator: bus {args.bus}, {args.timing}, plant {sc.plant.rate_hz:g} Hz, seed {sc.run.seed}", flush=True)
+    print(f"emulator: bus {args.bus}, profile {sc.bus.profile}, {args.timing}, plant {sc.plant.rate_hz:g} Hz, "
+          f"seed {sc.run.seed}", flush=True)
     print("READY", flush=True)
     completed = True
     try:
@@ -37,7 +38,9 @@ def run() -> int:
         bus.shutdown()
         write_outputs(Path(args.out), "emulator", emu.truth_rows(), TRUTH_COLUMNS, {
             "counters": emu.c.as_dict(), "events": emu.events, "completed": completed,
-            "watchdog_final": emu.watchdog,
+            "watchdog_final": emu.watchdog, "profile": sc.bus.profile,
+            **({"axes": [{"node_id": a.node_id, "state": a.state, "error": a.error, "watchdog_trips": a.trips}
+                         for a in emu.axes]} if hasattr(emu, "axes") else {}),
             "telemetry": {"sent": emu.telemetry.sent, "dropped": emu.telemetry.dropped}})
     return 0 if completed else 1
 

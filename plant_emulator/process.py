@@ -23,7 +23,9 @@ from array import array
 import can
 
 from can_dbc import codec
+from can_dbc import odrive as od
 from plant_emulator.emulator import EmulatedDrive
+from plant_emulator.odrive_axis import OdriveAxis
 from tools.config import Scenario
 from tools.telemetry import TelemetrySender
 
@@ -35,7 +37,7 @@ class EmuCounters:
                  "torque_lost",
                  "torque_disabled", "torque_wrong_echo", "unknown_id", "ignored", "encoder_sent", "status_sent",
                  "watchdog_trips", "estop", "send_errors", "encoder_out_of_range",
-                 "samples_skipped")
+                 "samples_skipped", "heartbeat_sent", "axis_commands")
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -284,3 +286,230 @@ class EmulatorProcess:
                 next_status += self.status_every_s
                 if next_status < now:
                     next_status = now + self.status_every_s
+
+
+class OdriveEmulatorProcess(EmulatorProcess):
+    """Two emulated ODrive axes (CAN Simple 0.6.x, one per joint) around the same plant.
+
+    Per axis: Heartbeat at `bus.heartbeat_hz` (and on every state change), Get_Encoder_Estimates
+    every control period (the drive's encoder_msg_rate_ms = 1 at 1 kHz) as f32 rev =
+    direction * gear_ratio * counts / encoder_cpr (the encoder quantisation of sensors.encoder_cpr),
+    and the axis state machine of plant_emulator.odrive_axis (closed loop, errors, watchdog).
+    Joint torque = direction * gear_ratio * motor torque.
+
+    lockstep: the axes are brought up by the controller's start-up sequence; then sample 0 goes
+    out, and each time a Set_Input_Torque has arrived for BOTH axes after both estimates were
+    sent, the plant advances one period and the next pair goes out. No watchdog in lockstep (it
+    has no time). realtime: as EmulatorProcess.run_realtime, with each axis' watchdog.
+    """
+
+    def __init__(self, sc: Scenario, bus: can.BusABC, max_rows: int = 70_000,
+                 telemetry: TelemetrySender | None = None) -> None:
+        b = sc.bus
+        super().__init__(sc, bus, watchdog_s=b.watchdog_s, status_every_s=1.0 / b.heartbeat_hz, max_rows=max_rows,
+                         telemetry=telemetry)
+        self.axes = tuple(OdriveAxis(n, b.watchdog_s) for n in b.node_ids)
+        self.rev_per_count = tuple(b.direction[j] * b.gear_ratio[j] / sc.sensors.encoder_cpr for j in range(2))
+        self.joint_per_motor = tuple(b.direction[j] * b.gear_ratio[j] for j in range(2))
+        self.rev_per_rad = tuple(b.direction[j] * b.gear_ratio[j] / od.TWO_PI for j in range(2))
+        self._axis_of: dict[int, tuple[int, int]] = {}
+        for j, n in enumerate(b.node_ids):
+            for cmd in (od.ESTOP, od.SET_AXIS_STATE, od.SET_CONTROLLER_MODE, od.SET_INPUT_TORQUE, od.CLEAR_ERRORS):
+                self._axis_of[od.arb_id(n, cmd)] = (j, cmd)
+        self._enc_ids = tuple(od.arb_id(n, od.GET_ENCODER_ESTIMATES) for n in b.node_ids)
+        self._hb_ids = tuple(od.arb_id(n, od.HEARTBEAT) for n in b.node_ids)
+        self._own = frozenset(self._enc_ids + self._hb_ids)
+        self.watchdog = codec.WATCHDOG_WAITING
+
+    # --- frames ------------------------------------------------------------------------------
+    def send_encoder(self, c1: int, c2: int, index: int) -> None:  # noqa: ARG002
+        p = self.drive.plant
+        r, v = self.rev_per_count, self.rev_per_rad
+        self._send(self._enc_ids[0], od.encode_encoder_estimates(c1 * r[0], p.da * v[0]))
+        self._send(self._enc_ids[1], od.encode_encoder_estimates(c2 * r[1], p.db * v[1]))
+        self.c.encoder_sent += 2  # frames, as the controller counts them
+
+    def send_status(self) -> None:
+        for j, ax in enumerate(self.axes):
+            self._send(self._hb_ids[j], ax.heartbeat())
+            self.c.heartbeat_sent += 1
+        self.c.status_sent += 1
+
+    def joint_torques(self) -> tuple[float, float]:
+        a, k = self.axes, self.joint_per_motor
+        return a[0].torque() * k[0], a[1].torque() * k[1]
+
+    def handle(self, msg: can.Message, now: float) -> int:
+        """Apply one frame to its axis; returns the axis index of a Set_Input_Torque, else -1."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.c.unknown_id += 1
+            return -1
+        hit = self._axis_of.get(msg.arbitration_id)
+        if hit is None:
+            if msg.arbitration_id in self._own or msg.arbitration_id in (codec.ENABLE_ID, codec.ESTOP_ID):
+                self.c.ignored += 1  # own frames, and the operator's frames to the controller
+            else:
+                self.c.unknown_id += 1
+            return -1
+        j, cmd = hit
+        ax = self.axes[j]
+        before = (ax.state, ax.error)
+        text = ax.on_frame(cmd, bytes(msg.data), now)
+        if text is not None:
+            self.event(text)
+        if cmd == od.SET_INPUT_TORQUE:
+            return j
+        self.c.axis_commands += 1
+        if cmd == od.ESTOP:
+            self.c.estop += 1
+        if (ax.state, ax.error) != before:
+            self.send_status()  # a state change is reported at once, as the drive's heartbeat would soon
+        return -1
+
+    def check_watchdogs(self, now: float) -> bool:
+        """Each axis' watchdog; True if one tripped now."""
+        tripped = False
+        for ax in self.axes:
+            text = ax.check_watchdog(now)
+            if text is not None:
+                self.event(text)
+                self.c.watchdog_trips += 1
+                self.watchdog = codec.WATCHDOG_TRIPPED
+                tripped = True
+        if tripped:
+            self.send_status()
+        return tripped
+
+    def both_closed_loop(self) -> bool:
+        return self.axes[0].closed_loop and self.axes[1].closed_loop
+
+    # --- lockstep ----------------------------------------------------------------------------
+    def run_lockstep(self, n_ticks: int, stall_timeout_s: float = 5.0) -> bool:
+        drive = self.drive
+        while not self.stop and not (self.both_closed_loop()
+                                     and all(a.control_mode == od.CONTROL_MODE_TORQUE for a in self.axes)):
+            msg = self.bus.recv(0.05)
+            if msg is not None:
+                self.handle(msg, time.monotonic())
+        if self.stop:
+            return False
+        self.event("both axes in CLOSED_LOOP_CONTROL, torque control: lockstep starts")
+        hb_every = max(1, int(round(self.sc.controller.rate_hz / self.sc.bus.heartbeat_hz)))
+        k = 0
+        c1, c2, _ = drive.encoder_for_tick(0)
+        self.send_encoder(c1, c2, 0)
+        got = [False, False]
+        last_progress = time.monotonic()
+        while not self.stop and k < n_ticks:
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                if time.monotonic() - last_progress > stall_timeout_s:
+                    self.event(f"lockstep stalled at tick {k}")
+                    return False
+                continue
+            j = self.handle(msg, time.monotonic())
+            if j < 0:
+                continue
+            if not self.axes[j].closed_loop:
+                self.c.torque_disabled += 1
+                continue
+            if got[j]:
+                self.c.torque_repeat += 1  # a second torque for this axis before the other's: newest wins
+            got[j] = True
+            if not (got[0] and got[1]):
+                continue
+            got = [False, False]
+            self.c.torque_ok += 1
+            tau1, tau2 = self.joint_torques()
+            drive.command(k, tau1, tau2)
+            self.log_truth(k, k * self.period, c1, c2)
+            k += 1
+            c1, c2, _ = drive.encoder_for_tick(k)
+            self.send_encoder(c1, c2, k)
+            last_progress = time.monotonic()
+            if k % hb_every == 0:
+                self.send_status()
+        return k >= n_ticks
+
+    # --- realtime ----------------------------------------------------------------------------
+    def run_realtime(self, duration_s: float | None = None) -> None:
+        """Estimates every period (from the start, as a drive streams them), heartbeats, watchdogs.
+
+        The plant is held at its initial state until the first non-zero torque while both axes
+        are in closed loop; its t = 0 is the instant the newest sample sent by then describes."""
+        drive, plant, enc = self.drive, self.drive.plant, self.drive.encoder
+        s = self.sc.sensors
+        period, d_up, d_down = self.period, s.delay_up_s, s.delay_down_s
+        sched = drive.schedule
+        t0 = time.monotonic()
+        plant_origin = None
+        outbox: list[tuple[float, int, int, int]] = []
+        m = 0
+        next_sample = t0 + period + sched.next_jitter()
+        next_status = t0 + self.status_every_s
+        last_sample_instant = t0
+        end = None if duration_s is None else t0 + duration_s
+        axes = self.axes
+        while not self.stop:
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            wake = min(next_sample, next_status, outbox[0][0] if outbox else math.inf)
+            for ax in axes:
+                if ax.closed_loop:
+                    wake = min(wake, ax.last_feed + ax.watchdog_s + 1e-6)
+            msg = self.bus.recv(max(0.0, wake - now))
+            now = time.monotonic()
+            if msg is not None:
+                was_armed = self.both_closed_loop()
+                j = self.handle(msg, now)
+                if j >= 0 and axes[j].closed_loop:
+                    tau1, tau2 = self.joint_torques()
+                    if plant_origin is None and self.both_closed_loop() and (tau1 != 0.0 or tau2 != 0.0):
+                        plant_origin = min(now, last_sample_instant + d_up)
+                        self.event("plant started on the first non-zero torque in closed loop")
+                    if j == 1:
+                        self.c.torque_ok += 1
+                    if plant_origin is not None:
+                        t_plant = now - plant_origin
+                        plant.advance_to(t_plant)
+                        plant.schedule_torque(t_plant + d_down, tau1, tau2)
+                    if self.watchdog != codec.WATCHDOG_OK and self.both_closed_loop():
+                        self.watchdog = codec.WATCHDOG_OK
+                elif was_armed and not self.both_closed_loop() and plant_origin is not None:
+                    plant.advance_to(now - plant_origin)  # disarmed (IDLE / Estop): torque off now
+                    plant.schedule_torque(plant.t, *self.joint_torques())
+            if self.check_watchdogs(now) and plant_origin is not None:
+                plant.advance_to(now - plant_origin)
+                plant.schedule_torque(plant.t, *self.joint_torques())
+            if now >= next_sample + period:
+                skipped = int((now - next_sample) // period)
+                m += skipped
+                self.c.samples_skipped += skipped
+                next_sample += skipped * period
+            if now >= next_sample:
+                t_plant = (next_sample - plant_origin) if plant_origin is not None else 0.0
+                if plant_origin is not None:
+                    plant.advance_to(max(t_plant, plant.t))
+                c1, c2 = enc.to_counts(plant.a), enc.to_counts(plant.b)
+                self.log_truth(m, t_plant, c1, c2)
+                heapq.heappush(outbox, (next_sample + d_up, m, c1, c2))
+                m += 1
+                next_sample = t0 + (m + 1) * period + sched.next_jitter()
+            while outbox and outbox[0][0] <= now:
+                t_send, idx, c1, c2 = heapq.heappop(outbox)
+                last_sample_instant = t_send - d_up
+                self.send_encoder(c1, c2, idx)
+            if now >= next_status:
+                self.send_status()
+                next_status += self.status_every_s
+                if next_status < now:
+                    next_status = now + self.status_every_s
+
+
+def make_emulator(sc: Scenario, bus: can.BusABC, watchdog_s: float = 0.02, max_rows: int = 70_000,
+                  telemetry: TelemetrySender | None = None) -> EmulatorProcess:
+    """The emulator process for the scenario's bus profile."""
+    if sc.bus.profile == "odrive-cansimple":
+        return OdriveEmulatorProcess(sc, bus, max_rows=max_rows, telemetry=telemetry)
+    return EmulatorProcess(sc, bus, watchdog_s=watchdog_s, max_rows=max_rows, telemetry=telemetry)

@@ -43,6 +43,23 @@ class RunConfig:
     seed: int = 0
 
 
+BUS_PROFILES = ("bsm-hil", "odrive-cansimple")
+ODRIVE_RESERVED_NODES = (0, 1)  # ids 0x000-0x03F: the launcher's E-stop 0x010 and Enable 0x020 live there
+
+
+@dataclass(frozen=True, slots=True)
+class BusProfileConfig:
+    """Which protocol the controller and the emulator speak (docs/deploy.md)."""
+
+    profile: str = "bsm-hil"
+    node_ids: tuple[int, int] = (2, 3)             # odrive-cansimple: one axis per joint
+    gear_ratio: tuple[float, float] = (1.0, 1.0)   # motor rev per joint rev
+    direction: tuple[float, float] = (1.0, 1.0)    # +1 or -1: motor sense relative to the joint
+    heartbeat_hz: float = 10.0                     # the drive's heartbeat rate (emulator)
+    watchdog_s: float = 0.02                       # the drive's axis watchdog timeout (emulator)
+    startup_timeout_s: float = 1.0                 # heartbeats must show closed loop within this
+
+
 @dataclass(frozen=True, slots=True)
 class Scenario:
     name: str
@@ -53,6 +70,7 @@ class Scenario:
     controller: ControllerParams
     run: RunConfig
     source: str = ""
+    bus: BusProfileConfig = BusProfileConfig()
 
     @property
     def plant_model(self) -> ArmModel:
@@ -204,8 +222,33 @@ _DIGITAL = {"switching": lambda p, v: _enum(p, v, SWITCHING), "implicit_horizon"
             "disturbance_ff": lambda p, v: _bool(p, v), "delay_compensation_s": _nonneg, "gain_cap": _nonneg,
             "actuator_scaling": lambda p, v: _bool(p, v), "observer_input_delay_s": _nonneg}
 _RUN = {"duration_s": _positive, "seed": lambda p, v: _int(p, v, 0, 2**63 - 1)}
+
+
+def _node_ids(path: str, v: Any) -> tuple[int, int]:
+    if not isinstance(v, list) or len(v) != 2:
+        raise ConfigError(f"{path}: expected a list of 2 node ids, one per joint (got {v!r})")
+    ids = tuple(_int(f"{path}[{j}]", v[j], 0, 63) for j in range(2))
+    for j, n in enumerate(ids):
+        if n in ODRIVE_RESERVED_NODES:
+            raise ConfigError(f"{path}[{j}]: node ids 0 and 1 are reserved: their ids 0x000-0x03F hold the "
+                              f"launcher's Enable 0x020 and E-stop 0x010 (got {n})")
+    if ids[0] == ids[1]:
+        raise ConfigError(f"{path}: the two axes need different node ids (got {ids[0]} twice)")
+    return ids
+
+
+def _direction(path: str, v: Any) -> float:
+    v = _num(path, v)
+    if v not in (1.0, -1.0):
+        raise ConfigError(f"{path}: must be 1 or -1 (got {v:g})")
+    return v
+
+
+_BUS = {"profile": lambda p, v: _enum(p, v, BUS_PROFILES), "node_ids": _node_ids,
+        "gear_ratio": _pair(_positive), "direction": _pair(_direction), "heartbeat_hz": _positive,
+        "watchdog_s": _positive, "startup_timeout_s": _positive}
 _TOP = {"name", "description", "model", "plant", "sensors", "reference", "controller", "observer", "digital",
-        "run"}
+        "run", "bus"}
 
 
 def parse_scenario(raw: Any, source: str = "") -> Scenario:
@@ -228,7 +271,8 @@ def parse_scenario(raw: Any, source: str = "") -> Scenario:
     controller = ControllerParams(model=model, reference=reference, observer=observer, digital=digital,
                                   **_fields("controller", top.get("controller"), _CONTROLLER))
     run = RunConfig(**_fields("run", top.get("run"), _RUN))
-    sc = Scenario(name, description, model, plant, sensors, controller, run, source)
+    bus = BusProfileConfig(**_fields("bus", top.get("bus"), _BUS))
+    sc = Scenario(name, description, model, plant, sensors, controller, run, source, bus)
     _cross_checks(sc)
     return sc
 

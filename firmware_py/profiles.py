@@ -1,0 +1,264 @@
+"""Drive profiles: the hardware interface between the Firmware state machine and one bus protocol.
+
+Modelled on python-can's BusABC plugins and ros2_control's hardware interface: the control core
+(firmware_py.controller) and the Firmware state machine (firmware_py.runtime) are the same for
+every profile; only the small `*BusIO` class that turns frames into a "fresh sample" and torques
+into frames changes. Every profile offers the same surface to the Firmware:
+
+    handle(msg) / drain()            read(): classify frames, count each once (runtime.Counters)
+    fresh, sample_index, last_counter, rx_time
+                                     a new complete sample since the last tick, its index, its
+                                     u8 label (the torque echo), and the receive time of its
+                                     OLDEST part (so the age check covers every part)
+    q()                              the joint angles [rad] of that sample
+    enable_request, enable_wanted, estop
+                                     the operator's commands (the project's Enable/E-stop frames)
+    ready                            the drive can take torque (closed loop confirmed)
+    service(state) -> str | None     drive management once per tick; a reason string means FAULT
+    send_torque(), send_status()     write()
+
+Profiles:
+    bsm-hil            the project's own DBC (runtime.BusIO; CRC + counters, bit-identical lockstep)
+    odrive-cansimple   ODrive CAN Simple, firmware 0.6.x (OdriveBusIO below; docs/deploy.md)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import can
+
+from can_dbc import codec
+from can_dbc import odrive as od
+
+FAULT_DRIVE = codec.FAULT_DRIVE  # CtrlStatus.FaultBits: the drive left closed loop, reported an error or never came up
+
+# Firmware states (mirrors of codec's, kept here so this module does not import runtime)
+_WAITING, _ENABLED = codec.STATE_WAITING_ENCODER, codec.STATE_ENABLED
+
+_ENC, _HB, _OWN = 0, 1, 2
+
+
+class OdriveBusIO:
+    """Two ODrive axes (one per joint) over CAN Simple 0.6.x.
+
+    A tick's fresh sample needs a Get_Encoder_Estimates frame from BOTH axes newer than the last
+    complete pair. There is no CRC or counter: freshness is the frames' receive times (the
+    Firmware's max_age check on the older of the two) and the heartbeats; replays and corruption
+    that passes the CAN CRC cannot be detected (docs/deploy.md).
+
+    Start-up (on the operator's Enable) as ODrive's integrations do it: Clear_Errors ->
+    Set_Axis_State CLOSED_LOOP_CONTROL -> Set_Controller_Mode TORQUE/PASSTHROUGH on each axis;
+    `ready` once a heartbeat received after that shows CLOSED_LOOP_CONTROL with no error on both.
+    Shut-down (Disable, FAULT, E-stop): zero torque -> IDLE (E-stop: the drives' Estop first).
+    """
+
+    def __init__(self, bus: can.BusABC, counters: Any, cfg: Any, event: Callable[[str], None] | None = None,
+                 dry_run: bool = False) -> None:
+        self.bus = bus
+        self.c = counters
+        self.cfg = cfg
+        self.nodes = tuple(cfg.node_ids)
+        self.event = event or (lambda text: None)
+        self.dry_run = dry_run
+        self.rad_per_rev = tuple(od.TWO_PI * cfg.direction[j] / cfg.gear_ratio[j] for j in range(2))
+        self.motor_per_joint_nm = tuple(cfg.direction[j] / cfg.gear_ratio[j] for j in range(2))
+        self._dispatch: dict[int, tuple[int, int]] = {}
+        for j, n in enumerate(self.nodes):
+            self._dispatch[od.arb_id(n, od.GET_ENCODER_ESTIMATES)] = (_ENC, j)
+            self._dispatch[od.arb_id(n, od.HEARTBEAT)] = (_HB, j)
+            for cmd in (od.ESTOP, od.SET_AXIS_STATE, od.SET_CONTROLLER_MODE, od.SET_INPUT_TORQUE, od.CLEAR_ERRORS):
+                self._dispatch[od.arb_id(n, cmd)] = (_OWN, j)
+        self._torque_id = tuple(od.arb_id(n, od.SET_INPUT_TORQUE) for n in self.nodes)
+        self._pos = [0.0, 0.0]
+        self._t = [0.0, 0.0]
+        self._new = [False, False]
+        self.positions = (0.0, 0.0)
+        self.hb_state = [od.AXIS_STATE_UNDEFINED, od.AXIS_STATE_UNDEFINED]
+        self.hb_error = [0, 0]
+        self._hb_since_start = [False, False]
+        # the same surface as runtime.BusIO
+        self.last_counter = -1
+        self.sample_index = -1
+        self.fresh = False
+        self.rx_time = 0.0
+        self.enable_request = -1
+        self.enable_wanted = dry_run    # a dry run runs the law from the first sample, commanding nothing
+        self.estop = False
+        self.ready = dry_run
+        self.started = False
+        self._start_mono = 0.0
+        self.last_torque = (0.0, 0.0)   # motor-side N.m of the last Set_Input_Torque pair (sent or, dry, not)
+
+    # --- read() ------------------------------------------------------------------------------
+    def handle(self, msg: can.Message) -> None:
+        """Classify one received frame; never raises."""
+        fid = msg.arbitration_id
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.c.unknown_id += 1
+            return
+        hit = self._dispatch.get(fid)
+        if hit is not None:
+            kind, j = hit
+            if kind == _ENC:
+                self._encoder(j, msg)
+            elif kind == _HB:
+                hb = od.decode_heartbeat(msg.data)
+                if hb is None:
+                    self.c.unknown_id += 1
+                    return
+                self.c.heartbeat += 1
+                self.hb_error[j], self.hb_state[j] = hb[0], hb[1]
+                self._hb_since_start[j] = True
+            else:
+                self.c.own_or_ignored += 1
+            return
+        if fid == codec.ENABLE_ID:  # the operator's command (node ids 0 and 1 are refused in config)
+            req = codec.decode_enable(msg.data)
+            if req is None:
+                self.c.unknown_id += 1
+            else:
+                self.c.enable += 1
+                self.enable_request = req[0]
+        elif fid == codec.ESTOP_ID:
+            if codec.decode_estop(msg.data) is not None:
+                self.c.estop += 1
+                self.estop = True
+            else:
+                self.c.unknown_id += 1
+        else:
+            self.c.unknown_id += 1
+
+    def _encoder(self, j: int, msg: can.Message) -> None:
+        est = od.decode_encoder_estimates(msg.data)
+        if est is None:
+            self.c.encoder_bad_length += 1
+            return
+        if self._new[j]:
+            self.c.encoder_superseded += 1  # this axis twice before the other: only the newest is used
+        self.c.encoder_ok += 1
+        self._pos[j] = est[0]
+        self._t[j] = msg.timestamp
+        self._new[j] = True
+        if self._new[0] and self._new[1]:
+            if self.fresh:
+                self.c.encoder_superseded += 1
+            self._new[0] = self._new[1] = False
+            self.positions = (self._pos[0], self._pos[1])
+            self.rx_time = min(self._t[0], self._t[1])  # the older part decides the age
+            self.sample_index += 1
+            self.last_counter = self.sample_index & 0xFF
+            self.fresh = True
+
+    def drain(self) -> None:
+        recv = self.bus.recv
+        while (msg := recv(0.0)) is not None:
+            self.handle(msg)
+
+    def q(self) -> tuple[float, float]:
+        p, r = self.positions, self.rad_per_rev
+        return p[0] * r[0], p[1] * r[1]
+
+    # --- drive management ----------------------------------------------------------------------
+    def service(self, state: int) -> str | None:
+        """Start-up / shut-down / health of the two axes; a returned reason faults the Firmware."""
+        if self.dry_run:
+            return None
+        want = self.enable_wanted and state in (_WAITING, _ENABLED) and not self.estop
+        if want and not self.started:
+            self._startup()
+        elif not want and self.started:
+            self._shutdown("e-stop" if self.estop else ("fault" if state not in (_WAITING, _ENABLED) else "disable"))
+            return None
+        if not self.started:
+            return None
+        if not self.ready:
+            if all(self._hb_since_start[j] and self.hb_state[j] == od.AXIS_STATE_CLOSED_LOOP_CONTROL
+                   and self.hb_error[j] == 0 for j in range(2)):
+                self.ready = True
+                self.event(f"odrive: heartbeats show CLOSED_LOOP_CONTROL on nodes {self.nodes[0]} and {self.nodes[1]}")
+            elif time.monotonic() - self._start_mono > self.cfg.startup_timeout_s:
+                return self._why_not(f"not in closed loop {self.cfg.startup_timeout_s:g} s after start-up")
+            return None
+        for j in range(2):
+            if self.hb_state[j] != od.AXIS_STATE_CLOSED_LOOP_CONTROL or self.hb_error[j]:
+                return self._why_not("left closed loop")
+        return None
+
+    def _why_not(self, what: str) -> str:
+        parts = []
+        for j, n in enumerate(self.nodes):
+            name = od.AXIS_STATE_NAMES.get(self.hb_state[j], str(self.hb_state[j]))
+            err = ",".join(od.error_names(self.hb_error[j])) or "no error"
+            parts.append(f"node {n} {name} ({err})")
+        return f"odrive: {what}: " + "; ".join(parts)
+
+    def _startup(self) -> None:
+        self._hb_since_start = [False, False]
+        self.ready = False
+        for n in self.nodes:
+            self._send(od.arb_id(n, od.CLEAR_ERRORS), od.encode_clear_errors(0))
+        for n in self.nodes:
+            self._send(od.arb_id(n, od.SET_AXIS_STATE), od.encode_set_axis_state(od.AXIS_STATE_CLOSED_LOOP_CONTROL))
+        for n in self.nodes:
+            self._send(od.arb_id(n, od.SET_CONTROLLER_MODE),
+                       od.encode_set_controller_mode(od.CONTROL_MODE_TORQUE, od.INPUT_MODE_PASSTHROUGH))
+        self.started = True
+        self._start_mono = time.monotonic()
+        self.event(f"odrive: start-up sent to nodes {self.nodes[0]}, {self.nodes[1]}: Clear_Errors -> "
+                   "Set_Axis_State CLOSED_LOOP_CONTROL -> Set_Controller_Mode TORQUE/PASSTHROUGH")
+
+    def _shutdown(self, why: str) -> None:
+        if why == "e-stop":
+            for n in self.nodes:
+                self._send(od.arb_id(n, od.ESTOP), od.encode_estop())
+        for j in range(2):
+            self._send(self._torque_id[j], od.encode_set_input_torque(0.0))
+        for n in self.nodes:
+            self._send(od.arb_id(n, od.SET_AXIS_STATE), od.encode_set_axis_state(od.AXIS_STATE_IDLE))
+        self.started = False
+        self.ready = False
+        self.event(f"odrive: shut-down ({why}): {'Estop -> ' if why == 'e-stop' else ''}zero torque -> "
+                   f"Set_Axis_State IDLE on nodes {self.nodes[0]}, {self.nodes[1]}")
+
+    # --- write() -------------------------------------------------------------------------------
+    def send_torque(self, tau1: float, tau2: float, echo: int, enabled: bool) -> None:  # noqa: ARG002
+        """One Set_Input_Torque per axis (motor side, N.m); nothing while the drives were not started."""
+        if not enabled and not self.started and not self.dry_run:
+            return
+        k = self.motor_per_joint_nm
+        m1, m2 = tau1 * k[0], tau2 * k[1]
+        self._send(self._torque_id[0], od.encode_set_input_torque(m1))
+        self._send(self._torque_id[1], od.encode_set_input_torque(m2))
+        self.last_torque = (m1, m2)
+        self.c.torque_sent += 1
+
+    def send_status(self, state: int, fault_bits: int, overruns: int, missed: int) -> None:  # noqa: ARG002
+        """No CtrlStatus on a drive bus: its id 0x180 is node 12's Get_Version there."""
+
+    def _send(self, fid: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.0005)
+        except can.CanError:
+            self.c.send_errors += 1
+
+
+class ListenOnlyBus:
+    """A dry run's bus: receives as the real one, never transmits (counts what it would have sent)."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self._bus = bus
+        self.would_send = 0
+        self.last: dict[int, bytes] = {}
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        return self._bus.recv(timeout)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:  # noqa: ARG002
+        self.would_send += 1
+        self.last[msg.arbitration_id] = bytes(msg.data)
+
+    def shutdown(self) -> None:
+        self._bus.shutdown()

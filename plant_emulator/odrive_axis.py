@@ -1,0 +1,99 @@
+"""One emulated ODrive axis (CAN Simple, firmware 0.6.x): states, errors, watchdog, torque setpoint.
+
+Clock-free: every call takes `now` (seconds on any monotonic clock), so the same object runs in
+realtime, in lockstep and in unit tests. Modelled on the public behaviour of the drive:
+- IDLE <-> CLOSED_LOOP_CONTROL on Set_Axis_State; a closed-loop request with an active error is
+  refused (the axis stays IDLE, as ODrive does until Clear_Errors);
+- any frame addressed to the axis feeds its watchdog; while armed (closed loop) a silence longer
+  than `watchdog_s` sets WATCHDOG_TIMER_EXPIRED and disarms to IDLE (zero torque);
+- Estop sets ESTOP_REQUESTED and disarms; Clear_Errors clears the error word;
+- the torque setpoint acts only in closed loop with control mode TORQUE.
+"""
+
+from __future__ import annotations
+
+import math
+
+from can_dbc import odrive as od
+
+
+class OdriveAxis:
+    __slots__ = ("node_id", "watchdog_s", "state", "error", "control_mode", "input_mode", "torque_setpoint",
+                 "last_feed", "trips")
+
+    def __init__(self, node_id: int, watchdog_s: float) -> None:
+        self.node_id = node_id
+        self.watchdog_s = watchdog_s
+        self.state = od.AXIS_STATE_IDLE
+        self.error = 0
+        self.control_mode = 3         # POSITION_CONTROL: the drive's default until Set_Controller_Mode
+        self.input_mode = od.INPUT_MODE_PASSTHROUGH
+        self.torque_setpoint = 0.0
+        self.last_feed = -math.inf
+        self.trips = 0
+
+    @property
+    def closed_loop(self) -> bool:
+        return self.state == od.AXIS_STATE_CLOSED_LOOP_CONTROL
+
+    def torque(self) -> float:
+        """The torque the axis applies [N.m, motor side]."""
+        if self.closed_loop and self.control_mode == od.CONTROL_MODE_TORQUE:
+            return self.torque_setpoint
+        return 0.0
+
+    def _disarm(self) -> None:
+        self.state = od.AXIS_STATE_IDLE
+        self.torque_setpoint = 0.0
+
+    def on_frame(self, cmd: int, data: bytes, now: float) -> str | None:
+        """Apply one received command; returns a text for the event log on a state/error change."""
+        self.last_feed = now
+        if cmd == od.SET_INPUT_TORQUE:
+            v = od.decode_set_input_torque(data)
+            if v is not None and math.isfinite(v):
+                self.torque_setpoint = v
+            return None
+        name = f"node {self.node_id}"
+        if cmd == od.CLEAR_ERRORS:
+            if self.error:
+                was = ",".join(od.error_names(self.error))
+                self.error = 0
+                return f"{name}: Clear_Errors ({was} cleared)"
+            return None
+        if cmd == od.SET_AXIS_STATE:
+            want = od.decode_set_axis_state(data)
+            if want == od.AXIS_STATE_CLOSED_LOOP_CONTROL and not self.closed_loop:
+                if self.error:
+                    return f"{name}: closed loop refused: error {','.join(od.error_names(self.error))} active"
+                self.state = od.AXIS_STATE_CLOSED_LOOP_CONTROL
+                self.torque_setpoint = 0.0
+                return f"{name}: IDLE -> CLOSED_LOOP_CONTROL (requested)"
+            if want == od.AXIS_STATE_IDLE and self.closed_loop:
+                self._disarm()
+                return f"{name}: CLOSED_LOOP_CONTROL -> IDLE (requested)"
+            return None
+        if cmd == od.SET_CONTROLLER_MODE:
+            modes = od.decode_set_controller_mode(data)
+            if modes is not None and modes != (self.control_mode, self.input_mode):
+                self.control_mode, self.input_mode = modes
+                return f"{name}: controller mode {modes[0]}, input mode {modes[1]}"
+            return None
+        if cmd == od.ESTOP:
+            self.error |= od.ERROR_ESTOP_REQUESTED
+            was = self.closed_loop
+            self._disarm()
+            return f"{name}: Estop -> ESTOP_REQUESTED" + (", CLOSED_LOOP_CONTROL -> IDLE" if was else "")
+        return None
+
+    def check_watchdog(self, now: float) -> str | None:
+        if self.closed_loop and now - self.last_feed > self.watchdog_s:
+            self.error |= od.ERROR_WATCHDOG_TIMER_EXPIRED
+            self.trips += 1
+            self._disarm()
+            return (f"node {self.node_id}: watchdog expired (no frame for {self.watchdog_s * 1e3:g} ms): "
+                    "WATCHDOG_TIMER_EXPIRED, CLOSED_LOOP_CONTROL -> IDLE, torque zero")
+        return None
+
+    def heartbeat(self) -> bytes:
+        return od.encode_heartbeat(self.error, self.state, 0, False)
