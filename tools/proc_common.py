@@ -34,12 +34,25 @@ def load(args: argparse.Namespace) -> Scenario:
     return sc.with_overrides(law=args.law, ctrl_hz=args.ctrl_hz, seed=args.seed, duration_s=args.duration)
 
 
+def die_with_parent() -> None:
+    """Ask the kernel for SIGTERM when the launcher dies, so no child outlives a crashed parent
+    (Linux prctl PR_SET_PDEATHSIG); the SIGTERM handler then finishes the tick and writes the logs."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
 def on_stop_signals(obj: Any) -> None:
     """SIGINT/SIGTERM set obj.stop; the loop finishes its tick and the logs are written."""
     def handler(signum, frame):  # noqa: ANN001, ARG001
         obj.stop = True
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    die_with_parent()
 
 
 def write_outputs(out: Path, name: str, rows: np.ndarray, columns: tuple[str, ...], info: dict) -> None:
