@@ -79,6 +79,42 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return sweep(args)
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    from tools.recorder import run_record
+
+    return run_record(args)
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from tools.analyze import cmd_analyze as analyze
+
+    return analyze(args)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from tools.export import cmd_export as export
+
+    return export(args)
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from tools.mcap_log import recover
+
+    src = Path(args.file)
+    if not src.exists():
+        print(f"bsm-hil recover: {src}: no such file", file=sys.stderr)
+        return 2
+    dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
+    try:
+        res = recover(src, dst)
+    except (OSError, ValueError) as e:
+        print(f"bsm-hil recover: {e}", file=sys.stderr)
+        return 2
+    how = "the file was complete" if res.complete else f"stopped at byte {res.stopped_at}: {res.reason}"
+    print(f"recovered {res.messages} messages to {dst} ({how})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bsm-hil", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -102,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     r.add_argument("--check", action="store_true", help="exit 1 unless all constraints held")
     r.add_argument("--quiet", action="store_true", help="no progress, no summary")
+    r.add_argument("--no-record", dest="record", action="store_false",
+                   help="do not record the run to OUT/run.mcap (the recorder is on by default)")
     r.set_defaults(func=cmd_run)
 
     w = sub.add_parser("sweep", help="a scenario over seeds and plant perturbations (side by side for several)")
@@ -114,6 +152,24 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--check", action="store_true", help="exit 1 unless every run of the first config held")
     w.add_argument("--quiet", action="store_true")
     w.set_defaults(func=cmd_sweep)
+
+    from tools import recording_args as ra
+
+    rec = sub.add_parser("record", help="record a CAN bus (and the telemetry side channel) to MCAP")
+    ra.add_record_arguments(rec)
+    rec.set_defaults(func=cmd_record)
+
+    a = sub.add_parser("analyze", help="latency, jitter, loss, bus load and constraints of recorded runs")
+    ra.add_analyze_arguments(a)
+    a.set_defaults(func=cmd_analyze)
+
+    rv = sub.add_parser("recover", help="rewrite a truncated MCAP file (e.g. after kill -9) into a valid one")
+    ra.add_recover_arguments(rv)
+    rv.set_defaults(func=cmd_recover)
+
+    e = sub.add_parser("export", help="export the raw frames of an MCAP run to candump .log, .asc or .blf")
+    ra.add_export_arguments(e)
+    e.set_defaults(func=cmd_export)
     return p
 
 

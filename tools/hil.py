@@ -1,10 +1,12 @@
 """`bsm-hil run`: the controller and the emulator as two processes that meet only on a CAN bus.
 
 The launcher picks the bus (auto: SocketCAN vcan0 if this kernel has it, else python-can's
-udp_multicast inside a private network namespace it makes itself), starts the controller
-first (so it sees the emulator's first encoder frame), then the emulator, enables the
-controller with an Enable frame, supervises both, and stops them cleanly: Disable (zero
-torque) first, then SIGTERM, and an E-stop frame if one of them died. It then joins the
+udp_multicast inside a private network namespace it makes itself), starts the recorder first
+(tools/recorder.py: it hears every frame and binds the telemetry socket before anyone sends;
+`--no-record` skips it), then the controller (so it sees the emulator's first encoder frame),
+then the emulator, enables the controller with an Enable frame, supervises both, and stops
+them cleanly: Disable (zero torque) first, then SIGTERM, and an E-stop frame if one of them
+died; the recorder is stopped last and finishes OUT/run.mcap. It then joins the
 controller's per-tick log with the emulator's ground truth into the same outputs as
 `bsm-hil sim` plus `hil.json` (timing, frames lost, counters) and prints a summary.
 """
@@ -82,9 +84,13 @@ def _start(name: str, module: str, argv: list[str], quiet: bool) -> Child:
     return Child(name, proc, quiet)
 
 
+LAUNCHER_SENT: dict[str, int] = {"enable": 0, "estop": 0}  # frames this launcher put on the bus (for hil.json)
+
+
 def _send(bus: can.BusABC, fid: int, data: bytes) -> None:
     try:
         bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.01)
+        LAUNCHER_SENT["estop" if fid == codec.ESTOP_ID else "enable"] += 1
     except can.CanError:
         pass
 
@@ -95,15 +101,45 @@ def _stop(children: list[Child], bus: can.BusABC | None, estop: bool) -> None:
             _send(bus, codec.ESTOP_ID, codec.encode_estop(codec.SOURCE_LAUNCHER, 1, 0))
         _send(bus, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_DISABLE, 1))
         time.sleep(0.05)  # a few ticks of zero torque before the processes go
+    _terminate(children)
+
+
+def _terminate(children: list[Child], timeout: float = 10) -> None:
     for c in children:
         if c.proc.poll() is None:
             c.proc.send_signal(signal.SIGTERM)
     for c in children:
         try:
-            c.proc.wait(timeout=10)
+            c.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             c.proc.kill()
             c.proc.wait()
+
+
+def _telemetry_path(out: Path) -> Path:
+    """out/telemetry.sock, or a short private directory when that path is too long for AF_UNIX (108 bytes)."""
+    p = out.resolve() / "telemetry.sock"
+    if len(str(p).encode()) < 100:
+        return p
+    import tempfile
+
+    return Path(tempfile.mkdtemp(prefix="bsm-hil-")) / "telemetry.sock"
+
+
+def _start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool) -> Child:
+    """The recorder first, so it hears every frame and has bound the telemetry socket before anyone sends."""
+    argv = ["--bus", str(spec), "--out", str(out / "run.mcap"), "--telemetry", str(sock), "--config", str(args.config),
+            "--stats", str(out / "recorder.json"), "--meta", f"timing={args.timing}", "--meta", "launcher=bsm-hil run"]
+    profile = getattr(getattr(sc, "bus", None), "profile", "bsm-hil")
+    if profile == "odrive-cansimple":  # decode that profile's frames (every frame is recorded raw either way)
+        nodes = ",".join(str(n) for n in sc.bus.node_ids)
+        argv += ["--dbc", str(codec.DBC_PATH.with_name("odrive_cansimple.dbc")), "--dbc-nodes", nodes,
+                 "--meta", f"bus_profile={profile}"]
+    for flag, val in (("--law", args.law), ("--ctrl-hz", args.ctrl_hz), ("--seed", args.seed),
+                      ("--run-duration", args.duration)):
+        if val is not None:
+            argv += [flag, str(val)]
+    return _start("recorder", "tools.recorder", argv, quiet)
 
 
 def _load(out: Path, name: str) -> tuple[np.ndarray, dict]:
@@ -167,15 +203,28 @@ def run_hil(args: Any, sc: Scenario) -> int:
     children: list[Child] = []
     died = None
     interrupted = False
+    LAUNCHER_SENT.update(enable=0, estop=0)
+    for stale in ("recorder.json", "run.mcap"):  # this run's recording replaces any earlier one
+        (out / stale).unlink(missing_ok=True)
+    recorder: Child | None = None
+    tele: list[str] = []
     try:
-        ctrl_args = _child_args(args, spec, out / "controller")
+        if getattr(args, "record", True):
+            sock = _telemetry_path(out)
+            recorder = _start_recorder(args, sc, spec, out, sock, quiet)
+            tele = ["--telemetry", str(sock)]
+            if not recorder.wait_ready(20):
+                died = "recorder"
+        ctrl_args = _child_args(args, spec, out / "controller") + tele
         if args.timing == "realtime" and args.cpu is not None:
             ctrl_args += ["--cpu", str(args.cpu)]
-        children.append(_start("controller", "firmware_py", ctrl_args, quiet))
-        if not children[0].wait_ready(20):
-            died = "controller"
-        else:
-            children.append(_start("emulator", "plant_emulator", _child_args(args, spec, out / "emulator"), quiet))
+        if died is None:
+            children.append(_start("controller", "firmware_py", ctrl_args, quiet))
+            if not children[0].wait_ready(20):
+                died = "controller"
+        if died is None:
+            children.append(_start("emulator", "plant_emulator",
+                                   _child_args(args, spec, out / "emulator") + tele, quiet))
             if not children[1].wait_ready(20):
                 died = "emulator"
         if died is None:
@@ -200,6 +249,9 @@ def run_hil(args: Any, sc: Scenario) -> int:
     finally:
         _stop(children, bus, estop=died is not None or interrupted)
         bus.shutdown()
+        if recorder is not None:  # last: it must hear everything, then finish() the MCAP on SIGTERM
+            _terminate([recorder], timeout=600)  # it may still be writing a backlog
+            children.append(recorder)
     for c in children:
         if c.proc.returncode not in (0, None) and not quiet:
             print(f"  {c.name} exited with {c.proc.returncode}: " + " | ".join(c.lines[-3:]))
@@ -241,11 +293,21 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool)
         "torque_frames": {"sent": cc["torque_sent"], "accepted_enabled": ec["torque_ok"], "lost": ec["torque_lost"],
                           "bad_crc": ec["torque_bad_crc"], "repeat": ec["torque_repeat"],
                           "wrong_echo": ec["torque_wrong_echo"]},
+        "status_frames": {"ctrl_sent": cc["status_sent"], "emu_sent": ec["status_sent"]},
+        "launcher_frames": dict(LAUNCHER_SENT),
         "watchdog_trips": ec["watchdog_trips"],
         "controller": {"final_state": cinfo["final_state"], "fault_bits": codec.fault_names(cinfo["fault_bits"]),
                        "events": cinfo["events"], "rt_setup": cinfo["rt_setup"]},
         "emulator": {"events": einfo["events"], "completed": einfo["completed"]},
     }
+    rec_stats = out / "recorder.json"
+    if rec_stats.exists():
+        st = json.loads(rec_stats.read_text())
+        hil["recording"] = {"file": "run.mcap", "frames": st["frames"], "frames_by_id": st["frames_by_id"],
+                            "telemetry": st["telemetry"], "messages": st["messages"], "queue_max": st["queue_max"],
+                            "bus_socket_drops": st["bus_socket_drops"],
+                            "telemetry_dropped_by_senders": {"controller": cinfo.get("telemetry", {}).get("dropped"),
+                                                             "emulator": einfo.get("telemetry", {}).get("dropped")}}
     (out / "hil.json").write_text(json.dumps(hil, indent=1) + "\n")
     if not args.quiet:
         print(summary.split("\nwrote")[0].replace(" sim 0.00 s wall", ""))

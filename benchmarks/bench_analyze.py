@@ -1,0 +1,80 @@
+"""Analysis speed on a large recording: ~7 million MCAP records (target: the whole analysis in <= 60 s).
+
+Generates a synthetic run with the recorder's conventions (tools/mcap_synth.py: per 1 kHz cycle an
+Encoder and a Torque frame raw and decoded, /ctrl/loop, /ctrl/state, /plant/truth; status frames at
+100 Hz: ~7.4 records per cycle), cached under the temp directory, then times `bsm-hil analyze`'s
+steps. Figures only, never an assertion.
+
+Usage: python benchmarks/bench_analyze.py [--records 7000000] [--keep] [--no-plots]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from tools import analyze as an  # noqa: E402
+from tools.mcap_synth import Synthetic, write_synthetic_run  # noqa: E402
+
+RECORDS_PER_CYCLE = 7.4
+REFERENCE = "target: ~7 million records (one hour at 1 kHz of frames) analysed in <= 60 s"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--records", type=int, default=7_000_000)
+    ap.add_argument("--keep", action="store_true", help="keep the generated file for the next run")
+    ap.add_argument("--no-plots", action="store_true")
+    args = ap.parse_args()
+    cycles = math.ceil(args.records / RECORDS_PER_CYCLE)
+    path = Path(tempfile.gettempdir()) / f"bsm-bench-analyze-{cycles}.mcap"
+    print(f"bench_analyze: Python {platform.python_version()}, {os.cpu_count()} CPUs; {REFERENCE}")
+    if not path.exists():
+        t0 = time.perf_counter()
+        syn = write_synthetic_run(path, Synthetic(cycles, drop_encoder={10, 1000}, dup_torque={20},
+                                                   late={5: 200_000}))
+        print(f"generated {syn.messages} records ({cycles} cycles = {cycles / 1000 / 60:.1f} min at 1 kHz) in "
+              f"{time.perf_counter() - t0:.1f} s: {path.stat().st_size / 1e6:.0f} MB")
+    else:
+        print(f"using cached {path} ({path.stat().st_size / 1e6:.0f} MB)")
+    t0 = time.perf_counter()
+    rd = an.load(path)
+    t_load = time.perf_counter() - t0
+    total = sum(rd.counts.values())
+    t0 = time.perf_counter()
+    a = an.analyze(rd)
+    t_an = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        images = [] if args.no_plots else an.write_plots(Path(d), [a])
+        an.write_html(Path(d), [a], images)
+        t_out = time.perf_counter() - t0
+    read = len(rd.frames) + len(rd.state or ()) + len(rd.truth or ())
+    t_all = t_load + t_an + t_out
+    print(f"records in file {total}; parsed (/can/rx, /ctrl/state, /plant/truth) {read}")
+    print(f"  read + columns {t_load:6.1f} s  ({total / t_load / 1e6:.2f} M records/s through the file, "
+          f"{read / t_load / 1e6:.2f} M parsed/s)")
+    print(f"  analysis       {t_an:6.1f} s")
+    print(f"  plots + HTML   {t_out:6.1f} s")
+    print(f"  total          {t_all:6.1f} s   (target <= 60 s for ~7 M records)")
+    hour = 3_600_000 * RECORDS_PER_CYCLE
+    print(f"  extrapolated to one hour of the full topic set ({hour / 1e6:.1f} M records): "
+          f"~{t_all * hour / total:.0f} s")
+    r = a.report
+    print(f"  check: frames lost {sum(v.get('lost', 0) for v in r['frames']['per_id'].values())} (2 injected), "
+          f"duplicates {sum(v.get('duplicate', 0) for v in r['frames']['per_id'].values())} (1 injected), "
+          f"lateness max {r['loop']['lateness_us']['max']} us (200 injected)")
+    if not args.keep:
+        path.unlink()
+
+
+if __name__ == "__main__":
+    main()

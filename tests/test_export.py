@@ -1,0 +1,139 @@
+"""Interchange: MCAP -> candump .log / .asc / .blf through python-can's writers, and python-can's own
+tools reading and writing MCAP through the entry-point plugins."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from can_dbc import codec
+from tests.conftest import ROOT
+from tools import mcap_log as ml
+from tools.can_io_plugins import MCAPReader, MCAPWriter
+from tools.export import export, mcap_messages
+
+T0 = 1_797_000_000.0  # an epoch time with all its microseconds representable
+
+
+def frames() -> list[can.Message]:
+    """Every kind of frame a bus carries, with timestamps on a microsecond grid plus sub-us noise."""
+    out = []
+    for k in range(300):
+        t = T0 + k * 0.000731 + 0.0000004
+        out.append(can.Message(timestamp=t, arbitration_id=codec.ENCODER_ID, is_extended_id=False,
+                               data=codec.encode_encoder(k * 11, -k, k)))
+        out.append(can.Message(timestamp=t + 0.00021, arbitration_id=codec.TORQUE_ID, is_extended_id=False,
+                               data=codec.encode_torque(0.01 * k, -0.02 * k, k, k, 1)))
+    t = T0 + 1.0
+    out += [
+        can.Message(timestamp=t, arbitration_id=0x1ABCDE42 & 0x1FFFFFFF, is_extended_id=True, data=b"\x01\x02\x03"),
+        can.Message(timestamp=t + 0.001, arbitration_id=0x123, is_extended_id=False, is_remote_frame=True, dlc=4),
+        can.Message(timestamp=t + 0.002, arbitration_id=0, is_extended_id=False, is_error_frame=True),
+        can.Message(timestamp=t + 0.003, arbitration_id=0x321, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                    data=bytes(range(12))),
+        can.Message(timestamp=t + 0.004, arbitration_id=0x1F00, is_extended_id=True, is_fd=True,
+                    error_state_indicator=True, data=bytes(range(64))),
+        can.Message(timestamp=t + 0.005, arbitration_id=0x7FF, is_extended_id=False, data=b""),
+    ]
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> tuple[Path, list[can.Message]]:
+    path = tmp_path_factory.mktemp("ex") / "frames.mcap"
+    msgs = frames()
+    with can.Logger(str(path)) as w:  # the .mcap writer plugin, found by suffix through the entry point
+        assert isinstance(w, MCAPWriter)
+        for m in msgs:
+            w(m)
+    return path, msgs
+
+
+def _same_frame(a: can.Message, b: can.Message, fmt: str) -> list[str]:
+    if a.is_error_frame:  # an error frame is its flag: ID and payload are the error class, format-specific
+        return [] if b.is_error_frame else ["is_error_frame"]
+    diff = [k for k in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame")
+            if getattr(a, k) != getattr(b, k)]
+    if fmt == "log" and a.is_remote_frame:
+        return diff  # python-can's candump writer drops an RTR frame's DLC ("123#R")
+    diff += [k for k in ("is_fd", "bitrate_switch", "error_state_indicator") if getattr(a, k) != getattr(b, k)]
+    if bytes(a.data) != bytes(b.data) or a.dlc != b.dlc:
+        diff.append("data/dlc")
+    return diff
+
+
+def test_mcap_plugin_round_trip(recorded):
+    path, msgs = recorded
+    back = list(can.LogReader(str(path)))
+    assert isinstance(can.LogReader(str(path)), MCAPReader)
+    assert len(back) == len(msgs)
+    for a, b in zip(msgs, back, strict=True):  # exact but for the float seconds' ulp (0.24 us at this epoch)
+        assert a.equals(b, timestamp_delta=3e-7, check_channel=False), (a, b)
+    log = ml.read_run(path)
+    assert log.finished and log.counts["/can/Encoder"] == 300 and log.counts["/can/Torque"] == 300
+
+
+@pytest.mark.parametrize("fmt", ["log", "asc", "blf"])
+def test_export_then_import_keeps_every_frame(recorded, tmp_path, fmt):
+    path, msgs = recorded
+    dst = tmp_path / f"out.{fmt}"
+    assert export(path, fmt, dst) == len(msgs)
+    kw = {"relative_timestamp": False} if fmt == "asc" else {}
+    back = list(can.LogReader(str(dst), **kw))
+    assert len(back) == len(msgs)
+    for a, b in zip(msgs, back, strict=True):
+        assert not _same_frame(a, b, fmt), (fmt, a, b, _same_frame(a, b, fmt))
+    t_a = [m.timestamp for m in msgs]
+    t_b = [m.timestamp for m in back]
+    rel = max(abs((x - t_a[0]) - (y - t_b[0])) for x, y in zip(t_a, t_b, strict=True))
+    absolute = max(abs(x - y) for x, y in zip(t_a, t_b, strict=True))
+    # resolution of each format (plus the float seconds' 0.24 us ulp): candump 1 us absolute; ASC 1 us relative
+    # to a start time kept to 1 ms; BLF ns relative to its start (python-can keeps the start exactly)
+    ulp = 2.4e-7
+    assert rel <= 1e-6 + 2 * ulp
+    assert absolute <= {"log": 0.5e-6 + ulp, "asc": 1e-3 + 1e-6, "blf": 1e-6}[fmt]
+
+
+def test_export_cli_default_name(recorded, tmp_path):
+    path, msgs = recorded
+    src = tmp_path / "run.mcap"
+    src.write_bytes(path.read_bytes())
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "export", str(src), "--format", "log"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert f"wrote {len(msgs)} frames" in r.stdout and (tmp_path / "run.log").exists()
+
+
+def test_can_logconvert_reads_and_writes_mcap(recorded, tmp_path):
+    path, msgs = recorded
+    exe = Path(sys.executable).with_name("can_logconvert")
+    r = subprocess.run([str(exe), str(path), str(tmp_path / "a.log")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([str(exe), str(tmp_path / "a.log"), str(tmp_path / "b.mcap")], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    back = list(mcap_messages(tmp_path / "b.mcap"))
+    assert len(back) == len(msgs)
+    assert all(not _same_frame(a, b, "log") for a, b in zip(msgs, back, strict=True))
+
+
+def test_can_logger_records_mcap_and_finishes_on_ctrl_c(tmp_path):
+    out = tmp_path / "logger.mcap"
+    exe = Path(sys.executable).with_name("can_logger")
+    p = subprocess.Popen([str(exe), "-i", "virtual", "-c", "plug", "-f", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 20
+    while not out.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=20)
+    log = ml.read_run(out)
+    assert log.finished, err  # stop() ran finish(): the summary is there
+    assert log.library.startswith("bsm-hil python-can plugin")
