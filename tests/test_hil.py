@@ -75,8 +75,9 @@ def test_realtime_run_mechanics(tmp_path):
     assert t["sent"] > 1000 and t["accepted_enabled"] > 0 and t["bad_crc"] == 0
     if hil["controller"]["final_state"] == "FAULT":
         print("controller faulted (host stall?):", hil.get("host_stalls"))
-    # every frame is accounted for: sent = accepted + lost (+ in flight at the stop)
-    assert 0 <= e["sent"] - e["accepted"] - e["lost"] <= 5
+    # every frame is accounted for: accepted ones were sent; a counter gap is a loss or a sample the
+    # emulator skipped in a host stall (never sent), so accepted + lost covers what was sent
+    assert e["accepted"] <= e["sent"] and e["accepted"] + e["lost"] >= e["sent"] - 5
     assert hil["wake_lateness_us"]["p50"] >= 0.0
     print("lateness [us]", hil["wake_lateness_us"], "work [us]", hil["work_us"])
 

@@ -33,6 +33,7 @@ from firmware_py.runtime import TICK_COLUMNS
 from plant_emulator.process import TRUTH_COLUMNS
 from tools.config import Scenario
 from tools.sim import COLUMNS, SimResult
+from tools.stalls import find_stalls, stall_line
 
 
 @dataclass
@@ -300,6 +301,9 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool)
                        "events": cinfo["events"], "rt_setup": cinfo["rt_setup"]},
         "emulator": {"events": einfo["events"], "completed": einfo["completed"]},
     }
+    if args.timing == "realtime":  # lockstep is immune to host stalls by construction
+        hil["host_stalls"] = find_stalls(ctrl, cinfo["period_s"], ec, cinfo["final_state"])
+        hil["duration_covered_s"] = float(series[-1, 0]) if len(series) else 0.0
     rec_stats = out / "recorder.json"
     if rec_stats.exists():
         st = json.loads(rec_stats.read_text())
@@ -322,6 +326,11 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool)
               f"misses {e['controller_misses']};  torque frames: sent {t['sent']}, applied {t['accepted_enabled']}, "
               f"lost {t['lost']};  watchdog trips {hil['watchdog_trips']}")
         print(f"controller final state {cinfo['final_state']} {hil['controller']['fault_bits'] or ''}")
+        if "host_stalls" in hil:
+            print(stall_line(hil["host_stalls"]))
+            if hil["duration_covered_s"] < 0.95 * sc.run.duration_s:
+                print(f"NOTE: the law ran for {hil['duration_covered_s']:.2f} s of {sc.run.duration_s:g} s; "
+                      "the verdicts above cover only that part")
         print(f"wrote metrics.json, timeseries.csv, hil.json and figures to {out}")
     if interrupted:
         return 130

@@ -47,6 +47,7 @@ from typing import Any
 
 from can_dbc import codec
 from tools import mcap_log as ml
+from tools.proc_common import die_with_parent
 from tools.telemetry import CTRL_FIELDS, CTRL_STRUCT, TRUTH_STRUCT
 
 SO_TIMESTAMPNS = 35          # Linux; also SCM_TIMESTAMPNS
@@ -693,6 +694,7 @@ def run_record(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    die_with_parent()  # the launcher's death ends the recording cleanly (SIGTERM -> finish())
     dbc = Path(args.dbc) if args.dbc else codec.DBC_PATH
     extra = dict(kv.split("=", 1) for kv in args.meta if "=" in kv)
     overrides = {"law": args.law, "ctrl_hz": args.ctrl_hz, "seed": args.seed, "duration_s": args.run_duration}

@@ -44,6 +44,16 @@ class TelemetrySender:
         if path:
             self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
             self.sock.setblocking(False)
+            # a few MiB of send buffer: the margin that rides out a recorder's pause (~160 datagrams
+            # with the default); FORCE past rmem_max when root, else what the kernel allows
+            for opt in (getattr(socket, "SO_SNDBUFFORCE", None), socket.SO_SNDBUF):
+                if opt is None:
+                    continue
+                try:
+                    self.sock.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)
+                    break
+                except OSError:
+                    continue
 
     def _send(self, data: bytes) -> None:
         if self.sock is None:
