@@ -88,9 +88,9 @@ def test_sigint_stops_everything_and_keeps_the_logs(tmp_path):
                           "--duration", "30", "--out", str(tmp_path), "--no-plots", "--quiet"],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 30
-    while not (tmp_path / "controller").exists() and time.monotonic() < deadline:
+    while not (tmp_path / "run.mcap").exists() and time.monotonic() < deadline:  # the recorder is up
         time.sleep(0.1)
-    time.sleep(1.5)
+    time.sleep(4.0)  # controller and emulator started and enabled, well before the 30 s run ends
     os.kill(p.pid, signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, out + err
