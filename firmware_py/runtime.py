@@ -10,7 +10,9 @@ Only an explicit Enable frame with CLEAR_FAULT_AND_ENABLE leaves FAULT; ESTOPPED
 Never stale: the law runs only on an encoder sample that is new this tick, passed its CRC and
 counter checks and is younger than `max_age_s`. Each tick without one is a miss; after
 `max_missed` misses in a row the controller sends zero torque and faults. While not ENABLED
-it sends zero torque with the enabled flag clear.
+it sends zero torque with the enabled flag clear. A host stall that made the realtime clock skip
+`max_skipped` (10) cycles or more faults too (OVERRUN_LIMIT), before anything is sent on resume:
+the drive's watchdog may have tripped meanwhile (docs/safety.md).
 
 Timing modes: `realtime` ticks on a FixedRateClock; `lockstep` ticks on each encoder frame
 (the emulator advances one period per torque frame), so the loop is deterministic.
@@ -54,6 +56,8 @@ TICK_COLUMNS = ("k", "t", "deadline_ns", "lateness_ns", "work_ns", "state", "sam
 class FirmwareConfig:
     max_missed: int = 2          # misses in a row before FAULT
     max_age_s: float = 0.002     # an encoder frame older than this at the tick is stale
+    max_skipped: int = 10        # cycles skipped by one host stall (realtime) that fault: the drive's watchdog
+                                 # (20 ms) may have tripped meanwhile, so the loop must not resume silently
     status_every: int = 10       # ticks between CtrlStatus frames
     max_ticks: int = 70_000      # log capacity in ticks (sized from the run by __main__); the loop runs past it
 
@@ -223,6 +227,7 @@ class Firmware:
         self.stop = False
         self._status_tick = 0
         self._warned_ns = 0
+        self.recheck_age = False  # realtime: the sample's age is checked again just before the torque is sent
         self.clock: FixedRateClock | None = None
 
     # --- state machine -----------------------------------------------------------------
@@ -296,6 +301,14 @@ class Firmware:
                     enabled = True
                 self._log(deadline_ns, lateness_ns, t_start, io.sample_index, age)
                 self.k += 1
+                if enabled and self.recheck_age and time.time() - io.rx_time > self.cfg.max_age_s:
+                    # the tick itself stalled (preempted, SIGSTOP) between the age check and now: this torque
+                    # comes from a sample older than max_age_s, so it is not sent; the tick counts as a miss
+                    self.counters.encoder_stale += 1
+                    self.counters.misses += 1
+                    self.missed_in_row = 1
+                    self._maybe_status()
+                    return
             else:
                 self.missed_in_row += 1
                 self.counters.misses += 1
@@ -357,6 +370,7 @@ class Firmware:
         clock = FixedRateClock(self.period, start_ns=arrival + int(phase * self.period * 1e9))
         end_ns = None if duration_s is None else clock.start_ns + int(duration_s * 1e9)
         self.clock = clock
+        self.recheck_age = True
         target = phase * self.period
         max_step = int(self.period * 1e9 * PHASE_MAX_STEP)
         while not self.stop:
@@ -369,6 +383,8 @@ class Firmware:
                     self._warned_ns = timing.deadline_ns
                     print(f"firmware: overrun: {timing.missed} cycle(s) skipped, {self.overruns} in all",
                           file=sys.stderr, flush=True)
+            if timing.missed >= self.cfg.max_skipped and self.state == ENABLED:
+                self._fault(codec.FAULT_OVERRUN_LIMIT, f"host stall: {timing.missed} control periods skipped")
             io.drain()
             now_epoch = time.time()
             if io.fresh:

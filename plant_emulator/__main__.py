@@ -6,6 +6,8 @@ import sys
 from pathlib import Path
 
 from firmware_py.rt import setup_realtime
+from plant_emulator.injection import InjectionError
+from plant_emulator.injection import parse as parse_injection
 from plant_emulator.process import TRUTH_COLUMNS, make_emulator
 from tools.proc_common import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
 from tools.telemetry import TelemetrySender
@@ -14,12 +16,19 @@ from tools.telemetry import TelemetrySender
 def run() -> int:
     p = process_parser("plant_emulator", __doc__)
     p.add_argument("--watchdog-ms", type=float, default=20.0)
+    p.add_argument("--inject", action="append", default=[], help="fault injection spec (plant_emulator/injection.py)")
     args = p.parse_args()
     sc = load(args)
     bus = open_process_bus(args.bus)
     capacity = int((sc.run.duration_s + 10.0) * sc.controller.rate_hz)  # one row per sample, plus margin
     emu = make_emulator(sc, bus, watchdog_s=args.watchdog_ms / 1000.0, max_rows=capacity,
                         telemetry=TelemetrySender(args.telemetry))
+    try:
+        specs = [parse_injection(x) for x in args.inject]
+    except InjectionError as e:
+        print(f"plant_emulator: {e}", file=sys.stderr)
+        return 2
+    emu.set_injections(specs)
     on_stop_signals(emu)
     if args.timing == "realtime":
         for line in setup_realtime(priority=70):
@@ -41,6 +50,7 @@ def run() -> int:
             "watchdog_final": emu.watchdog, "profile": sc.bus.profile,
             **({"axes": [{"node_id": a.node_id, "state": a.state, "error": a.error, "watchdog_trips": a.trips}
                          for a in emu.axes]} if hasattr(emu, "axes") else {}),
+            "injected": emu.injector.counts if emu.injector is not None else {},
             "telemetry": {"sent": emu.telemetry.sent, "dropped": emu.telemetry.dropped}})
     return 0 if completed else 1
 

@@ -25,6 +25,7 @@ import can
 from can_dbc import codec
 from can_dbc import odrive as od
 from plant_emulator.emulator import EmulatedDrive
+from plant_emulator.injection import EncoderInjector, Injection, flip_bit
 from plant_emulator.odrive_axis import OdriveAxis
 from tools.config import Scenario
 from tools.telemetry import TelemetrySender
@@ -72,6 +73,14 @@ class EmulatorProcess:
         self.max_rows = max_rows
         self._enc_counter = 0
         self._status_counter = 0
+        self.injector: EncoderInjector | None = None
+
+    def set_injections(self, specs: list[Injection]) -> None:
+        """Encoder-side fault injection (plant_emulator/injection.py); each injection is an event."""
+        emu = [s for s in specs if s.emulator]
+        if emu:
+            self.injector = EncoderInjector(emu, self.sc.run.seed, self.event)
+            self.event("injections armed: " + "; ".join(s.text for s in emu))
 
     # --- frames ------------------------------------------------------------------------------
     def _send(self, fid: int, data: bytes) -> None:
@@ -87,8 +96,15 @@ class EmulatorProcess:
                 self.event(f"encoder counts ({c1}, {c2}) beyond int24: saturated")
             self.c.encoder_out_of_range += 1
             c1, c2 = min(max(c1, lo), hi), min(max(c2, lo), hi)
-        self._send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, index & 0xFF))
-        self.c.encoder_sent += 1
+        if self.injector is None:
+            self._send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, index & 0xFF))
+            self.c.encoder_sent += 1
+            return
+        for f1, f2, idx, bit in self.injector.frame(c1, c2, index, time.monotonic()):
+            f1, f2 = min(max(f1, lo), hi), min(max(f2, lo), hi)
+            data = codec.encode_encoder(f1, f2, idx & 0xFF)
+            self._send(codec.ENCODER_ID, data if bit < 0 else flip_bit(data, bit))
+            self.c.encoder_sent += 1
 
     def send_status(self) -> None:
         rejected = (self.c.torque_bad_crc + self.c.torque_bad_length + self.c.torque_repeat + self.c.unknown_id)
@@ -244,6 +260,8 @@ class EmulatorProcess:
                         # after the real latency of the loop, not at a time the controller never saw
                         plant_origin = min(now, sample_instant[echo] + d_up)
                         self.event("plant started on the first enabled torque frame")
+                        if self.injector is not None:
+                            self.injector.start(now)
                     t_plant = now - plant_origin
                     plant.advance_to(t_plant)
                     plant.schedule_torque(t_plant + d_down, tau1, tau2)
@@ -320,6 +338,12 @@ class OdriveEmulatorProcess(EmulatorProcess):
         self._hb_ids = tuple(od.arb_id(n, od.HEARTBEAT) for n in b.node_ids)
         self._own = frozenset(self._enc_ids + self._hb_ids)
         self.watchdog = codec.WATCHDOG_WAITING
+
+    def set_injections(self, specs: list[Injection]) -> None:
+        """Encoder-side injection is implemented for the bsm-hil profile only: say so, inject nothing."""
+        emu = [s for s in specs if s.emulator]
+        if emu:
+            self.event("injections NOT applied (odrive-cansimple profile): " + "; ".join(s.text for s in emu))
 
     # --- frames ------------------------------------------------------------------------------
     def send_encoder(self, c1: int, c2: int, index: int) -> None:  # noqa: ARG002

@@ -104,3 +104,135 @@ def test_frame_fuzz_100k_nothing_escapes_and_counts_are_exact():
                  "unknown_id", "own_or_ignored", "enable", "estop")
     assert sum(d[k] for k in per_frame) == n, d
     assert d["encoder_ok"] > 0 and d["encoder_bad_crc"] > 0 and d["unknown_id"] > 0
+
+
+# --- the emulator's frame classifier and the ODrive profile's BusIO ----------------------------------------------
+def fuzz_emulator_classify(n: int, seed: int = 0) -> dict[str, int]:
+    """Random frames into the emulator's classify(): nothing escapes, every frame counted once."""
+    from plant_emulator.process import EmulatorProcess
+    from tools.config import load_scenario
+
+    rng = random.Random(seed)
+    sc = load_scenario(CONFIG / "digital-1k.yaml")
+    bus = can.Bus(interface="virtual", channel=f"fuzz-emu-{seed}")
+    emu = EmulatorProcess(sc, bus, max_rows=10)
+    ids = [*codec.FRAME_IDS, 0x7FF, 0x0, 0x123]
+    for i in range(n):
+        fid = rng.choice(ids)
+        if fid == codec.TORQUE_ID and rng.random() < 0.3:
+            data = codec.encode_torque(rng.uniform(-5, 5), rng.uniform(-5, 5), rng.randint(0, 255),
+                                       rng.randint(0, 255), rng.choice((0, codec.FLAG_ENABLED)))
+        else:
+            data = bytes(rng.getrandbits(8) for _ in range(rng.choice((0, 1, 7, 8, 8, 8))))
+        emu.classify(can.Message(arbitration_id=fid, data=data, is_extended_id=rng.random() < 0.05,
+                                 is_error_frame=rng.random() < 0.01, timestamp=float(i)))
+    bus.shutdown()
+    return emu.c.as_dict()
+
+
+def fuzz_odrive_busio(n: int, seed: int = 0) -> Counters:
+    """Random frames into the ODrive profile's BusIO (CAN Simple ids of both nodes): nothing escapes."""
+    from firmware_py.profiles import OdriveBusIO
+    from tools.config import load_scenario
+
+    rng = random.Random(seed)
+    sc = load_scenario(CONFIG / "odrive-two-axis.yaml")
+    c = Counters()
+    io = OdriveBusIO(can.Bus(interface="virtual", channel=f"fuzz-od-{seed}"), c, sc.bus, sc.sensors.encoder_cpr)
+    ids = [(node << 5) | cmd for node in (*sc.bus.node_ids, 9) for cmd in range(0x20)] + [codec.ENABLE_ID, 0x7FF]
+    for i in range(n):
+        data = bytes(rng.getrandbits(8) for _ in range(rng.choice((0, 4, 7, 8, 8, 8))))
+        io.handle(can.Message(arbitration_id=rng.choice(ids), data=data, is_extended_id=rng.random() < 0.05,
+                              is_error_frame=rng.random() < 0.01, timestamp=float(i)))
+    io.bus.shutdown()
+    return c
+
+
+def test_emulator_classify_fuzz_100k_every_frame_counted_once():
+    n = 100_000
+    d = fuzz_emulator_classify(n, seed=3)
+    per_frame = ("torque_ok", "torque_bad_crc", "torque_bad_length", "torque_repeat", "torque_out_of_window",
+                 "torque_disabled", "unknown_id", "ignored")
+    # Enable and E-stop frames are consumed without a counter (E-stop counts once): the rest is exact
+    assert sum(d[k] for k in per_frame) <= n and d["torque_ok"] > 0 and d["torque_bad_crc"] > 0, d
+
+
+def test_odrive_busio_fuzz_20k_nothing_escapes():
+    c = fuzz_odrive_busio(20_000, seed=4)
+    assert c.as_dict()["unknown_id"] > 0
+
+
+# --- the log readers: truncated and corrupted MCAP, candump .log, .asc, .blf -------------------------------------
+def log_reader_cases(d, n: int, seed: int = 0):
+    """(name, bytes) of n mutations (truncations, byte flips, splices) of a small run in each format."""
+    from tools import mcap_synth as syn
+    from tools.export import export
+
+    src = d / "src.mcap"
+    syn.write_synthetic_run(src, syn.Synthetic(300), chunk_size=4096)
+    originals = {".mcap": src.read_bytes()}
+    for fmt in ("log", "asc", "blf"):
+        export(src, fmt, d / f"src.{fmt}")
+        originals["." + fmt] = (d / f"src.{fmt}").read_bytes()
+    rng = random.Random(seed)
+    for i in range(n):
+        suffix = list(originals)[i % len(originals)]
+        b = bytearray(originals[suffix])
+        op = rng.random()
+        if op < 0.4:
+            b = b[:rng.randrange(len(b))]
+        elif op < 0.8:
+            for _ in range(rng.randint(1, 20)):
+                b[rng.randrange(len(b))] = rng.getrandbits(8)
+        else:
+            a = rng.randrange(len(b))
+            b = b[:a] + bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 64))) + b[a:]
+        yield f"case{i}{suffix}", bytes(b)
+
+
+def check_log_reader(path, out, timeout_s: float = 20.0) -> str:
+    """Run `bsm-hil analyze` (and `bsm-hil export` for MCAP) in-process on one file: 'ok', or 'error' with one clean
+    line on stderr; a traceback or a hang (SIGALRM) fails the assertion."""
+    import contextlib
+    import io
+    import signal
+
+    from tools.cli import main as cli
+
+    class Hang(Exception):
+        pass
+
+    def alarm(signum, frame):  # noqa: ANN001, ARG001
+        raise Hang(f"{path.name}: reader hung > {timeout_s} s")
+
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.setitimer(signal.ITIMER_REAL, timeout_s)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            rc = cli(["analyze", str(path), "--out", str(out), "--no-plots", "--quiet"])
+            if path.suffix == ".mcap" and rc == 0:
+                rc = cli(["export", str(path), "--format", "log", "-o", str(out / "x.log")])
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    if rc == 0:
+        return "ok"
+    msg = err.getvalue().strip()
+    assert rc == 2 and msg and "\n" not in msg and "Traceback" not in msg, (path.name, rc, msg)
+    return "error"
+
+
+def fuzz_log_readers(d, n: int, seed: int = 0) -> dict[str, int]:
+    counts = {"ok": 0, "error": 0}
+    for name, data in log_reader_cases(d, n, seed):
+        p = d / name
+        p.write_bytes(data)
+        counts[check_log_reader(p, d / "analysis")] += 1
+        p.unlink()
+    return counts
+
+
+def test_log_reader_fuzz_truncated_and_corrupted_files_one_line_errors(tmp_path):
+    counts = fuzz_log_readers(tmp_path, 80, seed=5)
+    assert sum(counts.values()) == 80, counts

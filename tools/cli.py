@@ -85,16 +85,38 @@ def cmd_record(args: argparse.Namespace) -> int:
     return run_record(args)
 
 
+def _reader_guard(name: str, files: list[str], fn, args: argparse.Namespace) -> int:  # noqa: ANN001
+    """A hostile or damaged input file is one line and exit 2, never a traceback: the readers raise ValueError
+    for what they recognise; anything else they raise on corrupt bytes (a zstd/lz4 chunk that does not
+    decompress, a struct error) is reported here with its type."""
+    try:
+        return fn(args)
+    except (KeyboardInterrupt, SystemExit, MemoryError):
+        raise
+    except Exception as e:  # noqa: BLE001 - the guard's purpose
+        if isinstance(e, BufferError) and e.__context__ is not None:
+            e = e.__context__  # mmap close failing while unwinding hides the reader's own error
+        text = " ".join(str(e).split())[:200]
+        print(f"bsm-hil {name}: {', '.join(files)}: unreadable ({type(e).__name__}: {text})", file=sys.stderr)
+        return 2
+
+
 def cmd_analyze(args: argparse.Namespace) -> int:
     from tools.analyze import cmd_analyze as analyze
 
-    return analyze(args)
+    return _reader_guard("analyze", args.files, analyze, args)
 
 
 def cmd_export(args: argparse.Namespace) -> int:
     from tools.export import cmd_export as export
 
-    return export(args)
+    return _reader_guard("export", [args.file], export, args)
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    from tools.faults import cmd_faults as faults
+
+    return faults(args)
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
@@ -138,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     r.add_argument("--check", action="store_true", help="exit 1 unless all constraints held")
     r.add_argument("--quiet", action="store_true", help="no progress, no summary")
+    r.add_argument("--inject", action="append", metavar="SPEC",
+                   help="fault injection, repeatable: e.g. drop-burst@0.8:n=3, corrupt@0.8, pause-controller@0.8:ms=50 "
+                        "(docs/safety.md)")
     r.add_argument("--no-record", dest="record", action="store_false",
                    help="do not record the run to OUT/run.mcap (the recorder is on by default)")
     r.set_defaults(func=cmd_run)
@@ -152,6 +177,13 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--check", action="store_true", help="exit 1 unless every run of the first config held")
     w.add_argument("--quiet", action="store_true")
     w.set_defaults(func=cmd_sweep)
+
+    f = sub.add_parser("faults", help="run every row of the safety table against the real processes")
+    f.add_argument("--out", default="out/faults", help="output directory (default: out/faults)")
+    f.add_argument("--bus", default="auto", help="bus of the runs (default: auto)")
+    f.add_argument("--only", action="append", help="run only rows whose inject spec contains this (repeatable)")
+    f.add_argument("--quiet", action="store_true", help="no per-row progress")
+    f.set_defaults(func=cmd_faults)
 
     from tools import recording_args as ra
 

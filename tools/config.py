@@ -41,6 +41,7 @@ class ConfigError(ValueError):
 class RunConfig:
     duration_s: float = 20.0
     seed: int = 0
+    inject: tuple[str, ...] = ()   # fault injection specs for `bsm-hil run` (plant_emulator/injection.py)
 
 
 BUS_PROFILES = ("bsm-hil", "odrive-cansimple")
@@ -221,7 +222,20 @@ _CONTROLLER = {"law": lambda p, v: _enum(p, v, LAWS), "rate_hz": _positive, "rho
 _DIGITAL = {"switching": lambda p, v: _enum(p, v, SWITCHING), "implicit_horizon": _positive,
             "disturbance_ff": lambda p, v: _bool(p, v), "delay_compensation_s": _nonneg, "gain_cap": _nonneg,
             "actuator_scaling": lambda p, v: _bool(p, v), "observer_input_delay_s": _nonneg}
-_RUN = {"duration_s": _positive, "seed": lambda p, v: _int(p, v, 0, 2**63 - 1)}
+def _inject(path: str, v: Any) -> tuple[str, ...]:
+    from plant_emulator.injection import InjectionError, parse
+
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        raise ConfigError(f"{path}: expected a list of injection specs such as 'drop-burst@0.8:n=3' (got {v!r})")
+    for i, x in enumerate(v):
+        try:
+            parse(x)
+        except InjectionError as e:
+            raise ConfigError(f"{path}[{i}]: {str(e).removeprefix('--inject ')}") from None
+    return tuple(v)
+
+
+_RUN = {"duration_s": _positive, "seed": lambda p, v: _int(p, v, 0, 2**63 - 1), "inject": _inject}
 
 
 def _node_ids(path: str, v: Any) -> tuple[int, int]:

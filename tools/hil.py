@@ -143,6 +143,59 @@ def _start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Pat
     return _start("recorder", "tools.recorder", argv, quiet)
 
 
+class ProcessInjector:
+    """Launcher-side injections (kill-*, pause-controller) on timers from the Enable frame; each is an event
+    (injections.json, and the /events topic through the telemetry socket when recording)."""
+
+    def __init__(self, specs: list, children: dict[str, Child], telemetry: str | None) -> None:
+        from tools.telemetry import TelemetrySender
+
+        self.specs, self.children = specs, children
+        self.tele = TelemetrySender(telemetry)
+        self.events: list[tuple[float, str]] = []
+        self.killed: set[str] = set()
+        self.timers: list[threading.Timer] = []
+
+    def event(self, text: str, t: float | None = None) -> None:
+        self.events.append((time.time() if t is None else t, text))
+        self.tele.event("launcher", text)
+
+    def arm(self) -> None:
+        for s in self.specs:
+            t = threading.Timer(s.at, self._fire, (s,))
+            t.daemon = True
+            t.start()
+            self.timers.append(t)
+
+    def disarm(self) -> None:
+        for t in self.timers:
+            t.cancel()
+        for t in self.timers:
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(2.0)
+        self.tele.close()
+
+    def _fire(self, s) -> None:  # noqa: ANN001
+        what, _, name = s.kind.partition("-")
+        c = self.children.get(name)
+        if c is None or c.proc.poll() is not None:
+            self.event(f"inject {s.kind}: {name} not running, skipped")
+            return
+        if what == "kill":
+            self.killed.add(name)
+            t = time.time()  # taken before the signal: this thread may be scheduled late after it
+            c.proc.send_signal(signal.SIGKILL)
+            self.event(f"inject {s.kind}: SIGKILL to {name} pid {c.proc.pid}", t)
+        else:
+            ms = s.get("ms", 50.0)
+            t = time.time()
+            c.proc.send_signal(signal.SIGSTOP)
+            self.event(f"inject {s.kind}: SIGSTOP to {name} pid {c.proc.pid} for {ms:g} ms", t)
+            time.sleep(ms / 1e3)
+            c.proc.send_signal(signal.SIGCONT)
+            self.event(f"inject {s.kind}: SIGCONT to {name}")
+
+
 def _load(out: Path, name: str) -> tuple[np.ndarray, dict]:
     info = json.loads((out / f"{name}.json").read_text())
     return np.load(out / f"{name}.npy"), info
@@ -189,8 +242,17 @@ def run_hil(args: Any, sc: Scenario) -> int:
         except NetnsError as e:
             print(f"bsm-hil: {e}", file=sys.stderr)
             return 2
+    from plant_emulator.injection import InjectionError
+    from plant_emulator.injection import parse as parse_injection
+
+    try:
+        injections = [parse_injection(x) for x in (*sc.run.inject, *(getattr(args, "inject", None) or []))]
+    except InjectionError as e:
+        print(f"bsm-hil: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "injections.json").unlink(missing_ok=True)
     quiet = args.quiet
     duration = sc.run.duration_s
     say = (lambda *a: None) if quiet else print
@@ -208,6 +270,7 @@ def run_hil(args: Any, sc: Scenario) -> int:
     for stale in ("recorder.json", "run.mcap"):  # this run's recording replaces any earlier one
         (out / stale).unlink(missing_ok=True)
     recorder: Child | None = None
+    injector: ProcessInjector | None = None
     tele: list[str] = []
     try:
         if getattr(args, "record", True):
@@ -224,22 +287,27 @@ def run_hil(args: Any, sc: Scenario) -> int:
             if not children[0].wait_ready(20):
                 died = "controller"
         if died is None:
+            emu_inject = [a for i in injections if i.emulator for a in ("--inject", i.text)]
             children.append(_start("emulator", "plant_emulator",
-                                   _child_args(args, spec, out / "emulator") + tele, quiet))
+                                   _child_args(args, spec, out / "emulator") + tele + emu_inject, quiet))
             if not children[1].wait_ready(20):
                 died = "emulator"
         if died is None:
             time.sleep(0.05)
             _send(bus, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
+            injector = ProcessInjector([i for i in injections if not i.emulator],
+                                       {c.name: c for c in [*children, *([recorder] if recorder else [])]},
+                                       tele[1] if tele else None)
+            injector.arm()
             t_end = time.monotonic() + (duration + 0.5 if args.timing == "realtime" else max(60.0, 20 * duration + 30))
             emu = children[1]
             while time.monotonic() < t_end:
                 if args.timing == "lockstep" and emu.proc.poll() is not None:
                     break
-                if children[0].proc.poll() is not None:
+                if children[0].proc.poll() is not None and "controller" not in injector.killed:
                     died = "controller"
                     break
-                if emu.proc.poll() is not None:
+                if emu.proc.poll() is not None and "emulator" not in injector.killed:
                     died = "emulator"
                     break
                 time.sleep(0.02)
@@ -248,6 +316,10 @@ def run_hil(args: Any, sc: Scenario) -> int:
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        if injector is not None:
+            injector.disarm()
+            (out / "injections.json").write_text(json.dumps({"injections": [i.text for i in injections],
+                                                              "events": injector.events}, indent=1) + "\n")
         _stop(children, bus, estop=died is not None or interrupted)
         bus.shutdown()
         if recorder is not None:  # last: it must hear everything, then finish() the MCAP on SIGTERM
@@ -256,6 +328,10 @@ def run_hil(args: Any, sc: Scenario) -> int:
     for c in children:
         if c.proc.returncode not in (0, None) and not quiet:
             print(f"  {c.name} exited with {c.proc.returncode}: " + " | ".join(c.lines[-3:]))
+    if injector is not None and injector.killed & {"controller", "emulator"}:
+        if not quiet:
+            print(f"killed by injection: {', '.join(sorted(injector.killed))}; logs in {out} (no report)")
+        return 0 if died is None else 1
     if died is not None:
         print(f"bsm-hil: {died} stopped unexpectedly; e-stop sent, all processes stopped", file=sys.stderr)
         for c in children:
@@ -307,9 +383,10 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool)
     rec_stats = out / "recorder.json"
     if rec_stats.exists():
         st = json.loads(rec_stats.read_text())
-        hil["recording"] = {"file": "run.mcap", "frames": st["frames"], "frames_by_id": st["frames_by_id"],
-                            "telemetry": st["telemetry"], "messages": st["messages"], "queue_max": st["queue_max"],
-                            "bus_socket_drops": st["bus_socket_drops"],
+        hil["recording"] = {"file": "run.mcap", "frames": st.get("frames"), "frames_by_id": st.get("frames_by_id"),
+                            "telemetry": st.get("telemetry"), "messages": st.get("messages"),
+                            "queue_max": st.get("queue_max"), "bus_socket_drops": st.get("bus_socket_drops"),
+                            "complete": "bus_socket_drops" in st,
                             "telemetry_dropped_by_senders": {"controller": cinfo.get("telemetry", {}).get("dropped"),
                                                              "emulator": einfo.get("telemetry", {}).get("dropped")}}
     (out / "hil.json").write_text(json.dumps(hil, indent=1) + "\n")

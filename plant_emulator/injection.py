@@ -1,0 +1,186 @@
+"""Fault injection: seeded, on the emulator's encoder frames (bus side) and on the processes (launcher side).
+
+A spec is `KIND[@AT][:key=value,...]`, AT in seconds (emulator kinds: after the plant started; process
+kinds: after the launcher's Enable frame). Every injection is an event (the emulator's `event()`: emulator.json
+events and the /events MCAP topic; the launcher's: injections.json and /events).
+
+Emulator (encoder frames, 0x100):
+  drop:rate=R            drop each frame with probability R (seeded)
+  drop-burst@AT:n=N      drop N consecutive frames
+  delay@AT:ms=D          hold every frame for D ms, then send them late (a delay spike)
+  corrupt@AT:n=N         flip one random bit in N consecutive frames (the CRC catches it)
+  replay@AT              send again a valid frame from 12 samples ago (only the counter catches it)
+  duplicate@AT:n=N       send N consecutive frames twice
+  stuck@AT:ms=D          freeze the counts at their value at AT for D ms (frames stay valid)
+  noise@AT:ms=D,counts=C add seeded uniform noise of +-C counts for D ms
+Launcher (processes):
+  kill-controller@AT, kill-emulator@AT, kill-recorder@AT   SIGKILL
+  pause-controller@AT:ms=D                                 SIGSTOP for D ms, then SIGCONT (a host stall)
+Not injectable here: bus error frames and bus-off (udp_multicast and vcan have neither).
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+EMULATOR_KINDS = ("drop", "drop-burst", "delay", "corrupt", "replay", "duplicate", "stuck", "noise")
+PROCESS_KINDS = ("kill-controller", "kill-emulator", "kill-recorder", "pause-controller")
+KEYS = {"drop": {"rate"}, "drop-burst": {"n"}, "delay": {"ms"}, "corrupt": {"n"}, "replay": set(),
+        "duplicate": {"n"}, "stuck": {"ms"}, "noise": {"ms", "counts"}, "kill-controller": set(),
+        "kill-emulator": set(), "kill-recorder": set(), "pause-controller": {"ms"}}
+
+
+class InjectionError(ValueError):
+    pass
+
+
+@dataclass
+class Injection:
+    kind: str
+    at: float = 0.0
+    params: dict[str, float] = field(default_factory=dict)
+    text: str = ""
+
+    @property
+    def emulator(self) -> bool:
+        return self.kind in EMULATOR_KINDS
+
+    def get(self, key: str, default: float) -> float:
+        return self.params.get(key, default)
+
+
+def parse(spec: str) -> Injection:
+    """One spec; InjectionError (one line, naming the spec) if it is malformed."""
+    text = spec.strip()
+    head, _, tail = text.partition(":")
+    kind, _, at = head.partition("@")
+    if kind not in KEYS:
+        raise InjectionError(f"--inject {spec!r}: unknown kind {kind!r} (one of {', '.join(KEYS)})")
+    try:
+        at_s = float(at) if at else 0.0
+        params = {}
+        for kv in filter(None, tail.split(",")):
+            k, eq, v = kv.partition("=")
+            if not eq or k not in KEYS[kind]:
+                raise InjectionError(f"--inject {spec!r}: {kind} takes {sorted(KEYS[kind]) or 'no keys'}, not {k!r}")
+            params[k] = float(v)
+    except ValueError as e:
+        if isinstance(e, InjectionError):
+            raise
+        raise InjectionError(f"--inject {spec!r}: not a number ({e})") from None
+    if not (at_s >= 0.0) or any(not (v >= 0.0) or v != v for v in params.values()):
+        raise InjectionError(f"--inject {spec!r}: times and values must be >= 0")
+    if kind == "drop" and not params.get("rate", 0.0) <= 1.0:
+        raise InjectionError(f"--inject {spec!r}: rate must be in [0, 1]")
+    return Injection(kind, at_s, params, text)
+
+
+class EncoderInjector:
+    """Applies the emulator injections to each outgoing encoder frame.
+
+    `frame(c1, c2, index, now)` returns the list of (c1, c2, index, corrupt_bit) frames to send now
+    (possibly none, possibly several); `encode` is applied by the caller."""
+
+    def __init__(self, specs: list[Injection], seed: int, event: Callable[[str], None]) -> None:
+        self.specs = [s for s in specs if s.emulator]
+        self.rng = random.Random(0x1AFE ^ seed)
+        self.event = event
+        self.t0: float | None = None
+        self.history: deque[tuple[int, int, int]] = deque(maxlen=12)
+        self.held: list[tuple[int, int, int]] = []
+        self.state: dict[int, float] = {}   # per spec: frames still to affect / end time
+        self.started: set[int] = set()
+        self.counts = {k: 0 for k in EMULATOR_KINDS}
+        self.stuck_value: tuple[int, int] | None = None
+
+    def start(self, now: float) -> None:
+        if self.t0 is None:
+            self.t0 = now
+
+    def _begin(self, i: int, s: Injection, what: str) -> None:
+        self.started.add(i)
+        self.event(f"inject {s.kind}: {what}")
+
+    def frame(self, c1: int, c2: int, index: int, now: float) -> list[tuple[int, int, int, int]]:
+        if self.t0 is None or not self.specs:
+            self.history.append((c1, c2, index))
+            return [(c1, c2, index, -1)]
+        t = now - self.t0
+        out: list[tuple[int, int, int, int]] = []
+        send = True
+        bit = -1
+        extra: list[tuple[int, int, int, int]] = []
+        for i, s in enumerate(self.specs):
+            k = s.kind
+            if k == "drop":
+                if i not in self.started and t >= s.at:
+                    self._begin(i, s, f"random drop, rate {s.get('rate', 0.0):g} (seeded)")
+                if t >= s.at and self.rng.random() < s.get("rate", 0.0):
+                    send = False
+                    self.counts[k] += 1
+                    if self.counts[k] <= 20:
+                        self.event(f"inject drop: encoder frame counter {index & 0xFF} dropped")
+                continue
+            if t < s.at:
+                continue
+            if k in ("drop-burst", "corrupt", "duplicate"):
+                if i not in self.started:
+                    n = int(s.get("n", 1))
+                    self.state[i] = n
+                    self._begin(i, s, f"{n} frame(s) from counter {index & 0xFF}")
+                if self.state[i] > 0:
+                    self.state[i] -= 1
+                    self.counts[k] += 1
+                    if k == "drop-burst":
+                        send = False
+                    elif k == "corrupt":
+                        bit = self.rng.randrange(64)
+                    else:
+                        extra.append((c1, c2, index, -1))
+            elif k == "replay":
+                if i not in self.started and len(self.history) == self.history.maxlen:
+                    old = self.history[0]
+                    self._begin(i, s, f"valid frame counter {old[2] & 0xFF} resent before counter {index & 0xFF}")
+                    out.append((*old, -1))
+                    self.counts[k] += 1
+            elif k in ("delay", "stuck", "noise"):
+                end = s.at + s.get("ms", 10.0) / 1e3
+                if i not in self.started:
+                    self._begin(i, s, f"for {s.get('ms', 10.0):g} ms from counter {index & 0xFF}"
+                                + (f", +-{s.get('counts', 100):g} counts" if k == "noise" else ""))
+                    if k == "stuck":
+                        self.stuck_value = (c1, c2)
+                if t < end:
+                    self.counts[k] += 1
+                    if k == "delay":
+                        self.held.append((c1, c2, index))
+                        send = False
+                    elif k == "stuck" and self.stuck_value is not None:
+                        c1, c2 = self.stuck_value
+                    elif k == "noise":
+                        a = int(s.get("counts", 100))
+                        c1 += self.rng.randint(-a, a)
+                        c2 += self.rng.randint(-a, a)
+                elif k == "delay" and self.held:
+                    self.event(f"inject delay: {len(self.held)} held frame(s) released late")
+                    out.extend((*h, -1) for h in self.held)
+                    self.held.clear()
+        self.history.append((c1, c2, index))
+        if send:
+            out.append((c1, c2, index, bit))
+            out.extend(extra)
+        return out
+
+
+def flip_bit(data: bytes, bit: int) -> bytes:
+    b = bytearray(data)
+    b[bit // 8 % len(b)] ^= 1 << (bit % 8)
+    return bytes(b)
+
+
+def now() -> float:
+    return time.monotonic()

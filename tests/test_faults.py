@@ -1,0 +1,140 @@
+"""Fault injection (plant_emulator/injection.py) and the safety table, row by row (`bsm-hil faults`)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import can
+import pytest
+
+from can_dbc import codec
+from firmware_py.runtime import BusIO, Counters
+from plant_emulator.injection import EncoderInjector, InjectionError, flip_bit, parse
+from tests.conftest import ROOT
+from tools.netns import probe
+
+NETNS_OK, NETNS_WHY = probe()
+needs_netns = pytest.mark.skipif(not NETNS_OK, reason=f"no private network namespace here: {NETNS_WHY}")
+
+
+def test_spec_parsing_and_one_line_errors():
+    s = parse("drop-burst@0.8:n=3")
+    assert (s.kind, s.at, s.params, s.emulator) == ("drop-burst", 0.8, {"n": 3.0}, True)
+    assert not parse("pause-controller@1:ms=50").emulator
+    for bad, what in (("teleport@1", "unknown kind"), ("drop:rate=2", "rate"), ("delay@x", "not a number"),
+                      ("corrupt@1:ms=3", "takes"), ("delay@-1", ">= 0")):
+        with pytest.raises(InjectionError, match=what) as e:
+            parse(bad)
+        assert "\n" not in str(e.value)
+
+
+def _frames(specs: list[str], n: int = 40, seed: int = 1) -> tuple[list[bytes], list[str]]:
+    events: list[str] = []
+    inj = EncoderInjector([parse(x) for x in specs], seed, events.append)
+    inj.start(0.0)
+    out = []
+    for k in range(n):
+        for c1, c2, idx, bit in inj.frame(100 + k, -k, k, k * 1e-3):
+            data = codec.encode_encoder(c1, c2, idx & 0xFF)
+            out.append(data if bit < 0 else flip_bit(data, bit))
+    return out, events
+
+
+def _controller_counts(frames: list[bytes]) -> dict[str, int]:
+    c = Counters()
+    io = BusIO(can.Bus(interface="virtual", channel="test_faults_unit"), c)
+    for d in frames:
+        io.handle(can.Message(arbitration_id=codec.ENCODER_ID, data=d, is_extended_id=False, timestamp=0.0))
+    return c.as_dict()
+
+
+@pytest.mark.parametrize(("spec", "counter", "n"), [
+    ("corrupt@0.01:n=3", "encoder_bad_crc", 3), ("replay@0.02", "encoder_out_of_window", 1),
+    ("duplicate@0.01:n=2", "encoder_repeat", 2), ("drop-burst@0.01:n=2", "encoder_lost", 2)])
+def test_every_injected_frame_is_detected_by_the_controller_decoder(spec, counter, n):
+    frames, events = _frames([spec])
+    c = _controller_counts(frames)
+    assert c[counter] == n, c
+    assert any(e.startswith("inject ") for e in events)
+
+
+def test_seeded_random_drop_is_reproducible_and_counted():
+    a, _ = _frames(["drop:rate=0.2"], n=250, seed=7)
+    b, _ = _frames(["drop:rate=0.2"], n=250, seed=7)
+    assert a == b and 150 < len(a) < 240
+    first, last = (codec.decode_encoder_checked(a[i])[1][2] for i in (0, -1))
+    assert _controller_counts(a)["encoder_lost"] == (last - first + 1) - len(a)
+
+
+def test_stuck_and_noise_keep_frames_valid():
+    frames, _ = _frames(["stuck@0.005:ms=10", "noise@0.02:ms=5,counts=50"])
+    c = _controller_counts(frames)
+    assert c["encoder_ok"] == len(frames) == 40 and c["encoder_bad_crc"] == 0
+
+
+def test_bad_inject_spec_is_one_line_exit_2():
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--config", "config/digital-1k.yaml",
+                        "--inject", "teleport@1"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "unknown kind" in p.stderr
+
+
+@needs_netns
+def test_bsm_hil_faults_every_row_meets_its_bounds(tmp_path):
+    """The whole safety table against the real processes on the default bus (CI-sized: ~50 s)."""
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "faults", "--out", str(tmp_path)], capture_output=True,
+                       text=True, timeout=240, cwd=ROOT)
+    assert p.returncode == 0, p.stdout + p.stderr
+    rows = json.loads((tmp_path / "faults.json").read_text())
+    assert len(rows) >= 12 and all(not r["misses"] for r in rows)
+    assert "rows met their bounds" in p.stdout
+    by = {r["inject"].split("@")[0].split(":")[0]: r for r in rows}
+    assert by["pause-controller"]["detect_ms"] <= 21.0 and by["kill-controller"]["detect_ms"] <= 21.0
+    assert by["drop-burst"]["detect_ms"] <= 3.0 and by["kill-emulator"]["detect_ms"] <= 4.0
+    for k in ("corrupt", "replay", "duplicate", "drop", "drop-burst"):
+        assert by[k]["detected"] >= by[k]["injected"] > 0
+
+
+def test_injections_selectable_from_config():
+    import yaml
+
+    from tools.config import ConfigError, parse_scenario
+
+    doc = yaml.safe_load((ROOT / "config" / "digital-1k.yaml").read_text())
+    doc["run"]["inject"] = ["corrupt@0.5", "pause-controller@1:ms=30"]
+    assert parse_scenario(doc).run.inject == ("corrupt@0.5", "pause-controller@1:ms=30")
+    doc["run"]["inject"] = ["zap@1"]
+    with pytest.raises(ConfigError, match=r"run\.inject\[0\]: 'zap@1': unknown kind"):
+        parse_scenario(doc)
+
+
+@pytest.mark.parametrize("recheck", [False, True])
+def test_a_tick_stalled_after_its_age_check_sends_no_torque_from_old_data(paper, recheck):
+    """A SIGSTOP that lands mid-tick (after the age check, before the send) must not put a torque computed from a
+    sample older than max_age_s on the bus (realtime re-checks the age just before sending)."""
+    import time
+
+    from firmware_py.runtime import ENABLED, Firmware, FirmwareConfig
+
+    fw_bus = can.Bus(interface="virtual", channel=f"stall-{recheck}")
+    peer = can.Bus(interface="virtual", channel=f"stall-{recheck}")
+    fw = Firmware(paper.controller, paper.sensors.encoder_cpr, fw_bus, FirmwareConfig())
+    fw.recheck_age = recheck
+    fw.state = ENABLED
+    fw.ctrl.reset(0.0, 0.0, 0.0)
+    io = fw.io
+    io.counts, io.last_counter, io.sample_index, io.fresh = (0, 0), 5, 5, True
+    io.rx_time = time.time() - 0.05  # the sample arrived 50 ms ago (the tick was stopped since)...
+    fw.tick(time.monotonic_ns(), 0, io.rx_time + 0.0005)  # ...but it was 0.5 ms old at the tick's age check
+    sent = []
+    while (m := peer.recv(0.0)) is not None:
+        if m.arbitration_id == codec.TORQUE_ID:
+            sent.append(codec.decode_torque_checked(m.data)[1])
+    fw_bus.shutdown()
+    peer.shutdown()
+    enabled = [v for v in sent if v[4] & codec.FLAG_ENABLED]
+    if recheck:
+        assert enabled == [] and fw.counters.encoder_stale == 1 and fw.missed_in_row == 1
+    else:
+        assert len(enabled) == 1  # lockstep / the old behaviour: sent (lockstep is immune to host stalls)

@@ -1,0 +1,263 @@
+"""`bsm-hil faults`: every row of the safety table (docs/safety.md) against the real processes.
+
+Each row is one short realtime `bsm-hil run` of config/digital-1k.yaml at 1 kHz on the given bus with one
+`--inject` spec; the times are measured from the logs afterwards:
+- the injection instant: the emulator's `inject ...` event (emulator.json, epoch) or the launcher's
+  (injections.json, epoch);
+- detection: the controller's `ENABLED -> FAULT` event (controller.json), the emulator's `watchdog tripped`
+  event, or the controller's frame counters (every corrupted, lost, repeated, replayed frame counted);
+- reaction: the emulator's applied torque (truth rows' tau1 = tau2 = 0), truth time t mapped to epoch through
+  the emulator's `plant started` event (the plant's t = 0 is at most one delay_up before it).
+The controller is pinned to CPU 1 (`--cpu 1`). A timed row whose controller faulted on its own (a host stall) before the
+injection proves nothing and is run again (up to RETRIES times); the attempts are shown.
+Bounds are the design bounds plus a stated host allowance (a 2-vCPU VM wakes up late by up to ~1 ms).
+Exit 0 if every row met its bounds, 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant_emulator.process import TRUTH_COLUMNS
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config" / "digital-1k.yaml"
+T = 1e-3                 # control period of digital-1k
+HOST_MS = 1.0            # wake-up allowance of this host on top of the design bounds [ms]
+WATCHDOG_MS = 20.0
+AT = 0.15                # injection instant after Enable / plant start [s]
+MAX_AGE_S = 0.002        # firmware max_age_s
+RETRIES = 8              # attempts per row when the controller faulted on its own before the injection
+
+
+@dataclass
+class Row:
+    name: str
+    inject: str
+    fault: str                 # what is injected, in words
+    detection: str             # how it is detected
+    reaction: str
+    det_bound_ms: float | None  # detection bound (design), None: counted, not timed
+    react_bound_ms: float | None
+    expect_fault: bool          # the controller must end in FAULT (and never leave it)
+    counter: str | None = None  # controller counter that must count every injected frame
+    record: bool = False
+    gap: bool = False           # no detection claimed: the row is run to show what happens (docs/safety.md)
+    duration: float = 0.6
+
+
+ROWS = [
+    Row("encoder silence (emulator killed)", "kill-emulator@0.15", "SIGKILL to the emulator",
+        "controller: 2 ticks without a fresh sample -> FAULT ENCODER_TIMEOUT",
+        "controller sends zero torque (enabled flag clear) in that tick", 3 * T * 1e3, None, True),
+    Row("encoder frames lost (burst of 3)", "drop-burst@0.15:n=3", "3 consecutive encoder frames dropped",
+        "controller: 2 misses -> FAULT ENCODER_TIMEOUT; the gap counted as lost",
+        "zero torque; the emulator applies it after delay_down", 2 * T * 1e3, 4 * T * 1e3, True, "encoder_lost"),
+    Row("encoder frames lost (random 2 %)", "drop@0.05:rate=0.02", "each frame dropped with p = 0.02 (seeded)",
+        "controller: counter gap counted as lost; one miss coasts the observer, 2 in a row fault",
+        "no torque from old data; FAULT if two in a row", None, None, False, "encoder_lost"),
+    Row("payload corrupted (bit flip)", "corrupt@0.15:n=1", "one random bit flipped in one frame",
+        "controller: CRC-8 mismatch -> frame rejected (encoder_bad_crc); the tick is a miss",
+        "nothing new sent that tick (drive holds the last torque)", None, None, False, "encoder_bad_crc"),
+    Row("replayed valid frame", "replay@0.15", "a valid frame from 12 samples ago resent",
+        "controller: counter jump > 8 -> rejected as out of window (CRC is valid)",
+        "frame ignored", None, None, False, "encoder_out_of_window"),
+    Row("duplicated frame", "duplicate@0.15:n=1", "one frame sent twice",
+        "controller: counter repeat -> rejected (encoder_repeat)", "frame ignored", None, None, False,
+        "encoder_repeat"),
+    Row("delay spike (5 ms)", "delay@0.15:ms=5", "encoder frames held 5 ms, then released late",
+        "controller: misses, then stale (older than max_age 2 ms) -> FAULT ENCODER_TIMEOUT",
+        "zero torque; never a torque from data older than 2 ms", 2 * T * 1e3, 4 * T * 1e3, True),
+    Row("controller paused (50 ms host stall)", "pause-controller@0.15:ms=50", "SIGSTOP to the controller for 50 ms",
+        "emulator watchdog: no valid command for 20 ms -> TRIPPED; the controller on resume: stale -> FAULT",
+        "emulator zero torque at the trip; the controller stays in FAULT", WATCHDOG_MS, WATCHDOG_MS + 1, True),
+    Row("controller killed", "kill-controller@0.15", "SIGKILL to the controller",
+        "emulator watchdog: no valid command for 20 ms -> TRIPPED",
+        "emulator zero torque at the trip", WATCHDOG_MS, WATCHDOG_MS + 1, False),
+    Row("stuck encoder value (100 ms)", "stuck@0.15:ms=100", "counts frozen for 100 ms, frames stay valid",
+        "none in the firmware (valid frames, plausible values): a gap", "the law acts on the frozen value",
+        None, None, False, gap=True),
+    Row("encoder noise burst (+-200 counts, 50 ms)", "noise@0.15:ms=50,counts=200",
+        "seeded uniform noise on the counts for 50 ms, frames stay valid",
+        "none unless the result is non-finite/implausible (FAULT NONFINITE): a gap",
+        "the law acts on the noisy value (torque saturates at the limits)", None, None, False, gap=True),
+    Row("recorder killed", "kill-recorder@0.15", "SIGKILL to the recorder",
+        "launcher: none needed (the recorder is not in the loop)", "the loop runs on; the recording is partial",
+        None, None, False, record=True),
+]
+
+
+def _events(path: Path) -> list[tuple[float, str]]:
+    if not path.exists():
+        return []
+    return [tuple(e) for e in json.loads(path.read_text()).get("events", [])]
+
+
+def _first(events: list[tuple[float, str]], needle: str, after: float = 0.0) -> float | None:
+    for t, text in events:
+        if needle in text and t >= after:
+            return t
+    return None
+
+
+def _run(row: Row, out: Path, bus: str) -> tuple[int, float]:
+    cmd = [sys.executable, "-m", "tools.cli", "run", "--config", str(CONFIG), "--bus", bus, "--duration",
+           str(row.duration), "--out", str(out), "--quiet", "--no-plots", "--cpu", "1", "--inject", row.inject]
+    if not row.record:
+        cmd.append("--no-record")
+    t0 = time.monotonic()
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    (out / "faults-run.log").write_text(p.stdout + p.stderr)
+    return p.returncode, time.monotonic() - t0
+
+
+def measure(row: Row, out: Path, rc: int) -> dict[str, Any]:
+    """The row's measured times and checks from its logs."""
+    res: dict[str, Any] = {"row": row.name, "inject": row.inject, "rc": rc, "misses": [], "detect_ms": None,
+                           "react_ms": None}
+    miss = res["misses"]
+    cj, ej = out / "controller" / "controller.json", out / "emulator" / "emulator.json"
+    cinfo = json.loads(cj.read_text()) if cj.exists() else None
+    einfo = json.loads(ej.read_text()) if ej.exists() else None
+    cev, eev, lev = _events(cj), _events(ej), _events(out / "injections.json")
+    t_inj = _first(eev + lev, "inject ")
+    if rc != 0:
+        miss.append(f"run exit code {rc}")
+    if t_inj is None:
+        miss.append("no injection event logged")
+        return res
+    res["inject_event"] = next(text for _, text in sorted(eev + lev) if "inject " in text)
+    early = _first(cev, "-> FAULT")
+    res["faulted_early"] = early is not None and early < t_inj
+    # a counted row is still proved after a natural fault (frames are classified and counted in every state);
+    # a timed row, a gap row and the recorder row are not: run again
+    if res["faulted_early"] and (row.counter is None or row.det_bound_ms is not None):
+        res["faulted_before_injection"] = True
+        miss.append("controller faulted before the injection (a host stall); row not exercised")
+        return res
+    t_fault = _first(cev, "-> FAULT", after=t_inj)
+    res["faulted"] = t_fault is not None
+    res["fault_reason"] = next((x.split(": ", 1)[-1] for t, x in cev if "-> FAULT" in x and t >= t_inj), None)
+    if res["faulted_early"]:
+        t_fault = None
+    t_wd = _first(eev, "watchdog tripped", after=t_inj)
+    kind = row.inject.split("@")[0].split(":")[0]
+    if kind in ("pause-controller", "kill-controller"):
+        t_det = t_wd
+    else:
+        t_det = t_fault
+    if row.det_bound_ms is not None:
+        if t_det is None:
+            miss.append("not detected")
+        else:
+            res["detect_ms"] = (t_det - t_inj) * 1e3
+            if res["detect_ms"] > row.det_bound_ms + HOST_MS:
+                miss.append(f"detection {res['detect_ms']:.2f} ms > {row.det_bound_ms:g} + {HOST_MS:g} ms")
+    if row.react_bound_ms is not None and einfo is not None:
+        truth = np.load(out / "emulator" / "emulator.npy")
+        ti = {n: i for i, n in enumerate(TRUTH_COLUMNS)}
+        t_start = _first(eev, "plant started")
+        if t_start is None or len(truth) == 0:
+            miss.append("no truth rows")
+        else:
+            ep = t_start + truth[:, ti["t"]]
+            before = (ep < t_inj) & (truth[:, ti["t"]] > 0)
+            if not before.any() or (truth[before][-1, ti["tau1"]] == 0.0 and truth[before][-1, ti["tau2"]] == 0.0):
+                res["faulted_before_injection"] = True
+                miss.append("applied torque already zero before the injection (a host stall); row not exercised")
+                return res
+            zero = (truth[:, ti["tau1"]] == 0.0) & (truth[:, ti["tau2"]] == 0.0) & (ep >= t_inj)
+            if not zero.any():
+                miss.append("applied torque never went to zero")
+            else:
+                res["react_ms"] = float(ep[np.argmax(zero)] - t_inj) * 1e3
+                # sampled once per period: the zero shows at the next sample, up to one period later
+                if res["react_ms"] > row.react_bound_ms + T * 1e3 + HOST_MS:
+                    miss.append(f"reaction {res['react_ms']:.2f} ms > {row.react_bound_ms:g} + 1 sample + "
+                                f"{HOST_MS:g} ms")
+                if not zero[np.argmax(zero):].all() and row.expect_fault:
+                    miss.append("applied torque came back after the fault")
+    if cinfo is not None:
+        cc = cinfo["counters"]
+        if row.counter is not None:
+            n_inj = (einfo or {}).get("injected", {}).get(kind, 0)
+            res["injected"] = n_inj
+            res["detected"] = cc[row.counter]
+            if n_inj == 0:
+                miss.append("nothing injected")
+            elif cc[row.counter] < n_inj:
+                miss.append(f"{row.counter} {cc[row.counter]} < {n_inj} injected")
+        if row.expect_fault:
+            if cinfo["final_state"] != "FAULT":
+                miss.append(f"controller final state {cinfo['final_state']}, not FAULT")
+            if t_fault is not None and _first(cev, "-> ENABLED", after=t_fault) is not None:
+                miss.append("controller left FAULT without a re-enable")
+        ticks = np.load(out / "controller" / "controller.npy")
+        from firmware_py.runtime import TICK_COLUMNS
+
+        ci = {n: i for i, n in enumerate(TICK_COLUMNS)}
+        law = ticks[ticks[:, ci["sample_index"]] >= 0]
+        res["max_age_ms"] = float(law[:, ci["rx_age_s"]].max() * 1e3) if len(law) else None
+        if len(law) and law[:, ci["rx_age_s"]].max() > MAX_AGE_S:
+            miss.append(f"torque computed from data {res['max_age_ms']:.2f} ms old")
+        res["final_state"] = cinfo["final_state"]
+    elif kind != "kill-controller":
+        miss.append("no controller log")
+    return res
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def table(results: list[dict[str, Any]]) -> str:
+    lines = ["| fault | injected as | detection [ms] (bound) | reaction [ms] (bound) | frames injected / detected | "
+             "max sample age used [ms] | verdict |", "|---|---|---|---|---|---|---|"]
+    for r, row in results:
+        name = row.name + (f" ({r['attempts']} attempts)" if r.get("attempts", 1) > 1 else "")
+        db = "counted" if row.det_bound_ms is None else f"{row.det_bound_ms:g}+{HOST_MS:g}"
+        rb = "-" if row.react_bound_ms is None else f"{row.react_bound_ms:g}+1 sample+{HOST_MS:g}"
+        cnt = f"{r.get('injected')} / {r.get('detected')}" if "injected" in r else "-"
+        verdict = "ok" if not r["misses"] else "MISS: " + "; ".join(r["misses"])
+        if row.gap and not r["misses"]:
+            verdict = "gap: " + (f"the controller faulted ({r.get('fault_reason')}; not a detection of this fault)"
+                                 if r.get("faulted") else "not detected (as documented)")
+        lines.append(f"| {name} | `{row.inject}` | {_fmt(r['detect_ms'])} ({db}) | {_fmt(r['react_ms'])} ({rb}) | "
+                     f"{cnt} | {_fmt(r.get('max_age_ms'))} | {verdict} |")
+    return "\n".join(lines)
+
+
+def cmd_faults(args: Any) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [r for r in ROWS if not args.only or any(o in r.inject for o in args.only)]
+    results = []
+    t0 = time.monotonic()
+    for i, row in enumerate(rows):
+        d = out / f"row{i:02d}"
+        for attempt in range(1, RETRIES + 1):  # a natural host-stall fault before the injection: run it again
+            rc, wall = _run(row, d, args.bus)
+            r = measure(row, d, rc)
+            r["wall_s"], r["attempts"] = wall, attempt
+            if not r.get("faulted_before_injection"):
+                break
+        results.append((r, row))
+        if not args.quiet:
+            print(f"[{i + 1}/{len(rows)}] {row.name}: {'ok' if not r['misses'] else 'MISS ' + '; '.join(r['misses'])}"
+                  f" ({wall:.1f} s)", flush=True)
+    text = table(results)
+    (out / "faults.md").write_text(text + "\n")
+    (out / "faults.json").write_text(json.dumps([r for r, _ in results], indent=1) + "\n")
+    missed = [r for r, _ in results if r["misses"]]
+    print(text)
+    print(f"{len(results) - len(missed)}/{len(results)} rows met their bounds ({time.monotonic() - t0:.1f} s); "
+          f"wrote {out / 'faults.md'} and faults.json")
+    return 1 if missed else 0
