@@ -383,8 +383,10 @@ class Firmware:
                     self._warned_ns = timing.deadline_ns
                     print(f"firmware: overrun: {timing.missed} cycle(s) skipped, {self.overruns} in all",
                           file=sys.stderr, flush=True)
-            if timing.missed >= self.cfg.max_skipped and self.state == ENABLED:
-                self._fault(codec.FAULT_OVERRUN_LIMIT, f"host stall: {timing.missed} control periods skipped")
+            # a stall shows either as skipped deadlines or, when it hit during the sleep, as this tick's lateness
+            stalled = timing.missed + (timing.woke_ns - timing.deadline_ns) // clock.period_ns
+            if stalled >= self.cfg.max_skipped and self.state == ENABLED:
+                self._fault(codec.FAULT_OVERRUN_LIMIT, f"host stall: {stalled} control periods lost")
             io.drain()
             now_epoch = time.time()
             if io.fresh:

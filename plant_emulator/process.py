@@ -264,13 +264,23 @@ class EmulatorProcess:
                             self.injector.start(now)
                     t_plant = now - plant_origin
                     plant.advance_to(t_plant)
+                    enabled_cmd = echo >= 0
+                    if self.watchdog == codec.WATCHDOG_TRIPPED:
+                        # latched like ODrive's axis error: torque stays zero until the controller shows it
+                        # has seen its fault (a not-enabled command) and re-enables; an enabled command
+                        # that merely resumes (a controller waking from a stall) does not clear it
+                        if not enabled_cmd:
+                            self.event("watchdog: cleared by a not-enabled command; waiting for re-enable")
+                            self.watchdog = codec.WATCHDOG_WAITING
+                        tau1 = tau2 = 0.0
+                    elif self.watchdog == codec.WATCHDOG_WAITING and enabled_cmd and last_valid is not None:
+                        self.event("watchdog: re-enabled")
+                        self.watchdog = codec.WATCHDOG_OK
+                    elif self.watchdog == codec.WATCHDOG_WAITING and last_valid is None:
+                        self.watchdog = codec.WATCHDOG_OK  # the very first command of the run
                     plant.schedule_torque(t_plant + d_down, tau1, tau2)
                     self.applied_counter = counter
                     last_valid = now
-                    if self.watchdog != codec.WATCHDOG_OK:
-                        if self.watchdog == codec.WATCHDOG_TRIPPED:
-                            self.event("watchdog: valid commands resumed")
-                        self.watchdog = codec.WATCHDOG_OK
                 if self.estopped and plant_origin is not None:
                     plant.advance_to(now - plant_origin)
                     plant.schedule_torque(plant.t, 0.0, 0.0)
