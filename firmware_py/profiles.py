@@ -32,6 +32,7 @@ import can
 
 from can_dbc import codec
 from can_dbc import odrive as od
+from firmware_py.operator_frames import handle_operator_frame
 
 FAULT_DRIVE = codec.FAULT_DRIVE  # CtrlStatus.FaultBits: the drive left closed loop, reported an error or never came up
 
@@ -115,20 +116,8 @@ class OdriveBusIO:
             else:
                 self.c.own_or_ignored += 1
             return
-        if fid == codec.ENABLE_ID:  # the operator's command (node ids 0 and 1 are refused in config)
-            req = codec.decode_enable(msg.data)
-            if req is None:
-                self.c.unknown_id += 1
-            else:
-                self.c.enable += 1
-                self.enable_request = req[0]
-        elif fid == codec.ESTOP_ID:
-            if codec.decode_estop(msg.data) is not None:
-                self.c.estop += 1
-                self.estop = True
-            else:
-                self.c.unknown_id += 1
-        else:
+        # the operator's commands (node ids 0 and 1, whose ids would collide, are refused in config)
+        if not handle_operator_frame(self, msg):
             self.c.unknown_id += 1
 
     def _encoder(self, j: int, msg: can.Message) -> None:

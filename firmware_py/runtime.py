@@ -31,6 +31,7 @@ import can
 
 from can_dbc import codec
 from firmware_py.controller import Controller
+from firmware_py.operator_frames import handle_operator_frame
 from firmware_py.params import ControllerParams
 from firmware_py.profiles import FAULT_DRIVE, ListenOnlyBus, OdriveBusIO
 from firmware_py.rt import FixedRateClock
@@ -108,19 +109,8 @@ class BusIO:
             return
         if fid == codec.ENCODER_ID:
             self._encoder(msg)
-        elif fid == codec.ENABLE_ID:
-            req = codec.decode_enable(msg.data)
-            if req is None:
-                self.c.unknown_id += 1
-            else:
-                self.c.enable += 1
-                self.enable_request = req[0]
-        elif fid == codec.ESTOP_ID:
-            if codec.decode_estop(msg.data) is not None:
-                self.c.estop += 1
-                self.estop = True
-            else:
-                self.c.unknown_id += 1
+        elif handle_operator_frame(self, msg):
+            pass
         elif fid in self.RX_IGNORED:
             self.c.own_or_ignored += 1
         else:

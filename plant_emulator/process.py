@@ -226,9 +226,33 @@ class EmulatorProcess:
         return k >= n_ticks
 
     # --- realtime ----------------------------------------------------------------------------
+    def _sample_if_due(self, now: float, m: int, next_sample: float, t0: float, plant_origin: float | None,
+                       outbox: list) -> tuple[int, float, float | None]:
+        """Realtime sampling, shared by every profile: skip whole periods lost to a stall (counted, no
+        burst), take sample m if its instant has come (truth logged, frame queued delay_up later).
+        Returns (m, next sample instant, the instant taken or None)."""
+        period = self.period
+        if now >= next_sample + period:
+            skipped = int((now - next_sample) // period)
+            m += skipped
+            self.c.samples_skipped += skipped
+            next_sample += skipped * period
+        if now < next_sample:
+            return m, next_sample, None
+        plant, enc = self.drive.plant, self.drive.encoder
+        t_plant = (next_sample - plant_origin) if plant_origin is not None else 0.0
+        if plant_origin is not None:
+            plant.advance_to(max(t_plant, plant.t))
+        c1, c2 = enc.to_counts(plant.a), enc.to_counts(plant.b)
+        self.log_truth(m, t_plant, c1, c2)
+        heapq.heappush(outbox, (next_sample + self.sc.sensors.delay_up_s, m, c1, c2))
+        taken = next_sample
+        m += 1
+        return m, t0 + (m + 1) * period + self.drive.schedule.next_jitter(), taken
+
     def run_realtime(self, duration_s: float | None = None) -> None:
         """Event loop on CLOCK_MONOTONIC: samples, delayed sends, delayed torque, watchdog, status."""
-        drive, plant, enc = self.drive, self.drive.plant, self.drive.encoder
+        drive, plant = self.drive, self.drive.plant
         s = self.sc.sensors
         period, d_up, d_down = self.period, s.delay_up_s, s.delay_down_s
         sched = drive.schedule
@@ -291,21 +315,9 @@ class EmulatorProcess:
                 self.watchdog = codec.WATCHDOG_TRIPPED
                 self.c.watchdog_trips += 1
                 self.event(f"watchdog tripped: no command for {self.watchdog_s * 1e3:g} ms")
-            if now >= next_sample + period:  # stalled past whole sample periods: skip them, no burst
-                skipped = int((now - next_sample) // period)
-                m += skipped
-                self.c.samples_skipped += skipped
-                next_sample += skipped * period
-            if now >= next_sample:
-                t_plant = (next_sample - plant_origin) if plant_origin is not None else 0.0
-                if plant_origin is not None:
-                    plant.advance_to(max(t_plant, plant.t))
-                c1, c2 = enc.to_counts(plant.a), enc.to_counts(plant.b)
-                self.log_truth(m, t_plant, c1, c2)
-                sample_instant[m & 0xFF] = next_sample
-                heapq.heappush(outbox, (next_sample + d_up, m, c1, c2))
-                m += 1
-                next_sample = t0 + (m + 1) * period + sched.next_jitter()
+            m, next_sample, taken = self._sample_if_due(now, m, next_sample, t0, plant_origin, outbox)
+            if taken is not None:
+                sample_instant[(m - 1) & 0xFF] = taken
             while outbox and outbox[0][0] <= now:
                 _, idx, c1, c2 = heapq.heappop(outbox)
                 self.send_encoder(c1, c2, idx)
@@ -471,7 +483,7 @@ class OdriveEmulatorProcess(EmulatorProcess):
 
         The plant is held at its initial state until the first non-zero torque while both axes
         are in closed loop; its t = 0 is the instant the newest sample sent by then describes."""
-        drive, plant, enc = self.drive, self.drive.plant, self.drive.encoder
+        drive, plant = self.drive, self.drive.plant
         s = self.sc.sensors
         period, d_up, d_down = self.period, s.delay_up_s, s.delay_down_s
         sched = drive.schedule
@@ -516,20 +528,7 @@ class OdriveEmulatorProcess(EmulatorProcess):
             if self.check_watchdogs(now) and plant_origin is not None:
                 plant.advance_to(now - plant_origin)
                 plant.schedule_torque(plant.t, *self.joint_torques())
-            if now >= next_sample + period:
-                skipped = int((now - next_sample) // period)
-                m += skipped
-                self.c.samples_skipped += skipped
-                next_sample += skipped * period
-            if now >= next_sample:
-                t_plant = (next_sample - plant_origin) if plant_origin is not None else 0.0
-                if plant_origin is not None:
-                    plant.advance_to(max(t_plant, plant.t))
-                c1, c2 = enc.to_counts(plant.a), enc.to_counts(plant.b)
-                self.log_truth(m, t_plant, c1, c2)
-                heapq.heappush(outbox, (next_sample + d_up, m, c1, c2))
-                m += 1
-                next_sample = t0 + (m + 1) * period + sched.next_jitter()
+            m, next_sample, _ = self._sample_if_due(now, m, next_sample, t0, plant_origin, outbox)
             while outbox and outbox[0][0] <= now:
                 t_send, idx, c1, c2 = heapq.heappop(outbox)
                 last_sample_instant = t_send - d_up
