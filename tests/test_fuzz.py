@@ -236,3 +236,42 @@ def fuzz_log_readers(d, n: int, seed: int = 0) -> dict[str, int]:
 def test_log_reader_fuzz_truncated_and_corrupted_files_one_line_errors(tmp_path):
     counts = fuzz_log_readers(tmp_path, 80, seed=5)
     assert sum(counts.values()) == 80, counts
+
+
+def _chunk_payload_offsets(data: bytes) -> list[tuple[int, int]]:
+    """(start, length) of each Chunk record's compressed payload in an MCAP file (top-level walk)."""
+    import struct
+
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        op, ln = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+        if op == 0x06:  # Chunk: start u64, end u64, size u64, crc u32, compression str, records u64-prefixed
+            body = pos + 9
+            (clen,) = struct.unpack_from("<I", data, body + 28)
+            p = body + 32 + clen
+            (n,) = struct.unpack_from("<Q", data, p)
+            out.append((p + 8, n))
+        pos += 9 + ln
+    return out
+
+
+def test_damaged_zstd_chunk_is_a_partial_read_inside_the_reader(tmp_path):
+    """A chunk that no longer decompresses ends the read there (truncated, earlier chunks kept): the reader
+    itself never raises ZstdError or BufferError (found by the log-reader fuzz)."""
+    from tools import mcap_log as ml
+    from tools import mcap_synth as syn
+
+    src = tmp_path / "src.mcap"
+    syn.write_synthetic_run(src, syn.Synthetic(300), chunk_size=4096)
+    data = src.read_bytes()
+    whole = ml.read_run(src)
+    chunks = _chunk_payload_offsets(data)
+    assert len(chunks) >= 4 and not whole.truncated
+    start, n = chunks[2]
+    bad = bytearray(data)
+    for i in range(start, start + n, 7):  # wreck the third chunk's zstd frame
+        bad[i] ^= 0x5A
+    (tmp_path / "bad.mcap").write_bytes(bytes(bad))
+    log = ml.read_run(tmp_path / "bad.mcap")
+    assert log.truncated and 0 < log.records < whole.records
+    assert not log.finished

@@ -64,7 +64,9 @@ _UNITS = {
     "mono_ns": "ns CLOCK_MONOTONIC",
     "rx_age_s": "s", "q1": "rad", "q2": "rad", "q1_hat": "rad", "q2_hat": "rad", "dq1_hat": "rad/s",
     "dq2_hat": "rad/s", "qd1": "rad", "qd2": "rad", "dqd1": "rad/s", "dqd2": "rad/s", "dq1": "rad/s", "dq2": "rad/s",
-    "tau1_cmd": "N.m", "tau2_cmd": "N.m", "tau1": "N.m", "tau2": "N.m", "counts1": "count", "counts2": "count",
+    "tau1_cmd": "N.m", "tau2_cmd": "N.m", "residual1": "N.m unexplained by the nominal model (plausibility)",
+    "residual2": "N.m unexplained by the nominal model (plausibility)",
+    "tau1": "N.m", "tau2": "N.m", "counts1": "count", "counts2": "count",
     "t_rx_ns": "ns CLOCK_REALTIME (kernel receive time at the recorder)",
 }
 
@@ -800,7 +802,9 @@ class _Walker:
                     if self._pending is not None:
                         (cid,) = _U16.unpack_from(mm, body)
                         (nbytes,) = _U32.unpack_from(mm, body + 2)
-                        pairs = np.frombuffer(mm, dtype="<u8", count=nbytes // 8, offset=body + 6).reshape(-1, 2)
+                        # a copy (bytes slice), never a view: no buffer export may outlive mm.close()
+                        raw = mm[body + 6:body + 6 + (nbytes // 16) * 16]
+                        pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2)
                         self._pending[1].append((cid, pairs.astype(np.int64)))
                     pos = end
                     continue
@@ -830,7 +834,12 @@ class _Walker:
         _, _, usize, crc = _CHUNK_HEAD.unpack_from(mm, body)
         compression, p = _string(mm, body + _CHUNK_HEAD.size)
         (n,) = _U64.unpack_from(mm, p)
-        data = _decompress(compression, memoryview(mm)[p + 8:p + 8 + n], usize)
+        try:  # a copy of the compressed bytes (no view of mm survives an exception)
+            data = _decompress(compression, mm[p + 8:p + 8 + n], usize)
+        except ValueError:
+            raise
+        except Exception as e:  # noqa: BLE001 - zstandard.ZstdError, lz4's RuntimeError: a damaged chunk
+            raise zlib.error(f"chunk does not decompress ({type(e).__name__}: {e})") from None
         if crc and zlib.crc32(data) != crc:
             raise zlib.error("chunk CRC mismatch")
         return data
