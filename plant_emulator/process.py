@@ -274,6 +274,11 @@ class EmulatorProcess:
                 wake = min(wake, last_valid + self.watchdog_s)
             msg = self.bus.recv(max(0.0, wake - now))
             now = time.monotonic()
+            # a sample that fell due is taken first, at its own instant: handling a frame advances the plant
+            # to `now`, and a late emulator would otherwise sample the plant at the wrong time
+            m, next_sample, taken = self._sample_if_due(now, m, next_sample, t0, plant_origin, outbox)
+            if taken is not None:
+                sample_instant[(m - 1) & 0xFF] = taken
             if msg is not None:
                 cmd = self.classify(msg)
                 if cmd is not None and not self.estopped and (plant_origin is not None or cmd[3] >= 0):
@@ -315,9 +320,6 @@ class EmulatorProcess:
                 self.watchdog = codec.WATCHDOG_TRIPPED
                 self.c.watchdog_trips += 1
                 self.event(f"watchdog tripped: no command for {self.watchdog_s * 1e3:g} ms")
-            m, next_sample, taken = self._sample_if_due(now, m, next_sample, t0, plant_origin, outbox)
-            if taken is not None:
-                sample_instant[(m - 1) & 0xFF] = taken
             while outbox and outbox[0][0] <= now:
                 _, idx, c1, c2 = heapq.heappop(outbox)
                 self.send_encoder(c1, c2, idx)
@@ -506,6 +508,7 @@ class OdriveEmulatorProcess(EmulatorProcess):
                     wake = min(wake, ax.last_feed + ax.watchdog_s + 1e-6)
             msg = self.bus.recv(max(0.0, wake - now))
             now = time.monotonic()
+            m, next_sample, _ = self._sample_if_due(now, m, next_sample, t0, plant_origin, outbox)  # first: see above
             if msg is not None:
                 was_armed = self.both_closed_loop()
                 j = self.handle(msg, now)
@@ -528,7 +531,6 @@ class OdriveEmulatorProcess(EmulatorProcess):
             if self.check_watchdogs(now) and plant_origin is not None:
                 plant.advance_to(now - plant_origin)
                 plant.schedule_torque(plant.t, *self.joint_torques())
-            m, next_sample, _ = self._sample_if_due(now, m, next_sample, t0, plant_origin, outbox)
             while outbox and outbox[0][0] <= now:
                 t_send, idx, c1, c2 = heapq.heappop(outbox)
                 last_sample_instant = t_send - d_up
