@@ -64,6 +64,8 @@ FAULT_ESTOP = 1 << 4
 FAULT_OVERRUN_LIMIT = 1 << 5
 FAULT_TORQUE_LIMIT_CONFIG = 1 << 6
 FAULT_DRIVE = 1 << 7  # a real drive reported an error or did not reach closed loop (drive profiles)
+FAULT_ENCODER_IMPLAUSIBLE = 1 << 8  # valid frames whose positions break the joints' speed/acceleration limits
+FAULT_MODEL_RESIDUAL = 1 << 9  # measured motion does not match the torque sent (stuck encoder, jammed joint)
 FAULT_NAMES: dict[int, str] = {
     FAULT_ENCODER_TIMEOUT: "ENCODER_TIMEOUT",
     FAULT_ENCODER_CRC: "ENCODER_CRC",
@@ -73,6 +75,8 @@ FAULT_NAMES: dict[int, str] = {
     FAULT_OVERRUN_LIMIT: "OVERRUN_LIMIT",
     FAULT_TORQUE_LIMIT_CONFIG: "TORQUE_LIMIT_CONFIG",
     FAULT_DRIVE: "DRIVE",
+    FAULT_ENCODER_IMPLAUSIBLE: "ENCODER_IMPLAUSIBLE",
+    FAULT_MODEL_RESIDUAL: "MODEL_RESIDUAL",
 }
 
 # --- Torque.Flags ---------------------------------------------------------------------------------

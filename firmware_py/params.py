@@ -62,6 +62,22 @@ class DigitalParams:
 
 
 @dataclass(frozen=True, slots=True)
+class PlausibilityParams:
+    """Encoder plausibility checks (firmware_py.plausibility, docs/safety.md)."""
+
+    enabled: bool = True
+    max_speed: tuple[float, float] = (10.0, 10.0)        # [rad/s] the joints' physical speed limits
+    max_accel: tuple[float, float] | None = None         # [rad/s^2]; None: 2x what the torque limits reach
+    sample_jitter_s: float = 1e-4                        # uncertainty of the sampling instant
+    max_implausible: int = 2                             # implausible samples within `window` that fault
+    window: int = 20                                     # [samples]
+    residual_limit: tuple[float, float] = (4.0, 2.0)     # [N m] torque the nominal model may leave unexplained
+    residual_bandwidth: float = 50.0                     # [rad/s] poles of the residual observer
+    residual_hold: int = 3                               # samples in a row over the limit that fault
+    settle_s: float = 0.1                                # the residual is judged from this long after enable
+
+
+@dataclass(frozen=True, slots=True)
 class ControllerParams:
     law: str = "bsm"
     rate_hz: float = 10000.0
@@ -84,6 +100,7 @@ class ControllerParams:
     reference: ReferenceParams = field(default_factory=ReferenceParams)
     observer: ObserverParams = field(default_factory=ObserverParams)
     digital: DigitalParams = field(default_factory=DigitalParams)
+    plausibility: PlausibilityParams = field(default_factory=PlausibilityParams)
 
     @property
     def ks(self) -> tuple[float, float]:

@@ -56,6 +56,8 @@ class OdriveBusIO:
     Shut-down (Disable, FAULT, E-stop): zero torque -> IDLE (E-stop: the drives' Estop first).
     """
 
+    resynced = False  # no sample counter in CAN Simple: never a counter resync
+
     def __init__(self, bus: can.BusABC, counters: Any, cfg: Any, event: Callable[[str], None] | None = None,
                  dry_run: bool = False) -> None:
         self.bus = bus

@@ -33,6 +33,7 @@ from can_dbc import codec
 from firmware_py.controller import Controller
 from firmware_py.operator_frames import handle_operator_frame
 from firmware_py.params import ControllerParams
+from firmware_py.plausibility import OK, RESIDUAL, EncoderMonitor
 from firmware_py.profiles import FAULT_DRIVE, ListenOnlyBus, OdriveBusIO
 from firmware_py.rt import FixedRateClock
 from tools.telemetry import TelemetrySender
@@ -50,7 +51,8 @@ PHASE_MAX_STEP = 0.02   # at most this fraction of a period per tick
 
 # columns of the per-tick log (preallocated, flat array of doubles)
 TICK_COLUMNS = ("k", "t", "deadline_ns", "lateness_ns", "work_ns", "state", "sample_index", "q1", "q2",
-                "dq1_hat", "dq2_hat", "qd1", "qd2", "s1", "s2", "tau1", "tau2", "missed_in_row", "rx_age_s")
+                "dq1_hat", "dq2_hat", "qd1", "qd2", "s1", "s2", "tau1", "tau2", "missed_in_row", "rx_age_s",
+                "residual1", "residual2")
 
 
 @dataclass
@@ -67,9 +69,9 @@ class Counters:
     """Every frame is counted once: accepted, or rejected for one reason."""
 
     __slots__ = ("encoder_ok", "encoder_bad_crc", "encoder_bad_length", "encoder_repeat", "encoder_out_of_window",
-                 "encoder_lost",
-                 "encoder_superseded", "encoder_stale", "unknown_id", "own_or_ignored", "enable", "estop",
-                 "misses", "torque_sent", "status_sent", "send_errors", "heartbeat")
+                 "encoder_lost", "encoder_superseded", "encoder_stale", "encoder_implausible", "encoder_resync",
+                 "unknown_id", "own_or_ignored", "enable", "estop", "misses", "torque_sent", "status_sent",
+                 "send_errors", "heartbeat")
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -79,8 +81,16 @@ class Counters:
         return {name: getattr(self, name) for name in self.__slots__}
 
 
+RESYNC_RUN = 3  # consecutive in-sequence frames, all out of the old window, that restart the counter
+
+
 class BusIO:
-    """The hardware interface: drains the bus, validates frames, sends torque and status."""
+    """The hardware interface: drains the bus, validates frames, sends torque and status.
+
+    Counter window: a frame 1..8 ahead of the last accepted one is taken (a gap counted as lost); a repeat or
+    a jump > 8 is rejected (a replay). After an outage longer than 8 frames every new frame is out of that
+    window, so RESYNC_RUN (3) consecutive in-sequence frames restart the count (`encoder_resync`; the gap is
+    unknown). A resync while ENABLED faults (ENCODER_COUNTER): the samples in between are lost."""
 
     RX_IGNORED = frozenset({codec.TORQUE_ID, codec.CTRL_STATUS_ID, codec.EMU_STATUS_ID})
 
@@ -98,6 +108,9 @@ class BusIO:
         self.enable_request = -1
         self.enable_wanted = False        # an Enable request is pending or in force
         self.estop = False
+        self.resynced = False             # the counter restarted since the last tick (see the class docstring)
+        self._resync_counter = -1
+        self._resync_run = 0
         self._torque_counter = 0
         self._status_counter = 0
 
@@ -131,12 +144,23 @@ class BusIO:
                 self.c.encoder_repeat += 1
                 return
             if kind == codec.CounterStatus.JUMP:
-                if step > codec.MAX_COUNTER_GAP:  # far out of sequence: a replayed old frame, not a loss
+                if step > codec.MAX_COUNTER_GAP:  # far out of sequence: a replayed old frame, not a loss...
                     self.c.encoder_out_of_window += 1
-                    return
-                self.c.encoder_lost += step - 1
+                    in_run = self._resync_counter >= 0 and counter == (self._resync_counter + 1) & 0xFF
+                    self._resync_run = self._resync_run + 1 if in_run else 1
+                    self._resync_counter = counter
+                    if self._resync_run < RESYNC_RUN:
+                        return
+                    # ...unless it is a new stream after a long outage: frames keep coming in sequence
+                    self.c.encoder_out_of_window -= 1
+                    self.c.encoder_resync += 1
+                    self.resynced = True
+                    step = 256  # the gap is unknown (at least MAX_COUNTER_GAP + 1): index it one wrap on
+                else:
+                    self.c.encoder_lost += step - 1
         else:
             step = counter + 1  # first frame: index its counter value from zero
+        self._resync_counter, self._resync_run = -1, 0
         if self.fresh:
             self.c.encoder_superseded += 1  # two in one tick: only the newest is used
         self.c.encoder_ok += 1
@@ -192,6 +216,9 @@ class Firmware:
         self.enc_rad_per_count = 2.0 * math.pi / encoder_cpr
         self.cfg = cfg or FirmwareConfig()
         self.ctrl = Controller(params)
+        pp = params.plausibility
+        self.monitor = (EncoderMonitor(pp, params.model, params.rate_hz, self.enc_rad_per_count, params.torque_limit)
+                        if pp.enabled else None)
         self.counters = Counters()
         self.profile = profile.profile if profile is not None else "bsm-hil"
         self.dry_run = dry_run
@@ -264,6 +291,11 @@ class Firmware:
         if why is not None and self.state in (WAITING_ENCODER, ENABLED):
             self._fault(FAULT_DRIVE, why)
             io.service(self.state)  # shut the drives down now
+        if io.resynced:
+            io.resynced = False
+            if self.state == ENABLED:
+                self._fault(codec.FAULT_ENCODER_COUNTER, "encoder counter resynchronised after a gap of more than "
+                            f"{codec.MAX_COUNTER_GAP} frames")
         fresh = io.fresh
         io.fresh = False
         age = now_epoch - io.rx_time if fresh else math.inf
@@ -276,9 +308,21 @@ class Firmware:
         if self.state == WAITING_ENCODER and fresh and io.enable_wanted and io.ready:
             q1, q2 = io.q()
             self.ctrl.reset(0.0, q1, q2)
+            if self.monitor is not None:
+                self.monitor.reset(q1, q2, tuple(self.ctrl.obs.x2), io.sample_index)
             self.k = 0
             self.missed_in_row = 0
             self._enter(ENABLED, "enabled on a fresh encoder sample")
+        mon = self.monitor
+        if self.state == ENABLED and fresh and mon is not None:
+            q1, q2 = io.q()
+            if mon.check(io.sample_index, q1, q2) != OK:
+                # valid frame, impossible motion: never reaches the law; the tick is a miss
+                self.counters.encoder_implausible += 1
+                fresh = False
+                if mon.implausible_fault:
+                    self._fault(codec.FAULT_ENCODER_IMPLAUSIBLE,
+                                f"{self._implausible_text()}; last: sample {io.sample_index}, {mon.why}")
         if self.state == ENABLED:
             if fresh:
                 self.missed_in_row = 0
@@ -286,6 +330,12 @@ class Firmware:
                 tau1, tau2 = self.ctrl.update(self.k * self.period, q1, q2)
                 if self.ctrl.rec.fault:
                     self._fault(codec.FAULT_NONFINITE, "non-finite or implausible measurement/result")
+                    tau1 = tau2 = 0.0
+                elif mon is not None and mon.step(q1, q2, tau1, tau2) == RESIDUAL:
+                    r1, r2 = mon.st.residual
+                    self._fault(codec.FAULT_MODEL_RESIDUAL, f"model residual [{r1:.2f}, {r2:.2f}] N m over the "
+                                f"limit {list(mon.lim)} for {mon.p.residual_hold} samples: measured motion does "
+                                "not match the torque (stuck encoder, jammed joint, drive not applying torque)")
                     tau1 = tau2 = 0.0
                 else:
                     enabled = True
@@ -308,6 +358,8 @@ class Firmware:
                     # one miss: the law does not run on old data and nothing new is sent (the drive
                     # holds the last torque); time goes on, and the observer coasts on its model
                     self.ctrl.coast()
+                    if mon is not None:
+                        mon.coast()
                     self._log(deadline_ns, lateness_ns, t_start, -1, age)
                     self.k += 1
                     self._maybe_status()
@@ -316,6 +368,12 @@ class Firmware:
             if io.last_counter >= 0 or self.state != WAITING_ENCODER:
                 io.send_torque(tau1, tau2, echo, enabled)
         self._maybe_status()
+
+    def _implausible_text(self) -> str:
+        p = self.monitor.p
+        return (f"{p.max_implausible} encoder samples within {p.window} beyond the joints' speed/acceleration "
+                f"limits (max_speed {list(p.max_speed)} rad/s, max_accel "
+                f"{[round(a) for a in self.monitor.amax]} rad/s^2)")
 
     def _maybe_status(self) -> None:
         self._status_tick += 1
@@ -328,6 +386,7 @@ class Firmware:
         rec = self.ctrl.rec
         now = time.monotonic_ns()
         age = age if age != math.inf else -1.0
+        res = self.monitor.st.residual if self.monitor is not None else (0.0, 0.0)
         t = self.k * self.period
         i = self.logged
         if i < self.cfg.max_ticks:
@@ -335,7 +394,7 @@ class Firmware:
             self.log[i * n:(i + 1) * n] = array("d", (
                 self.k, t, deadline_ns, lateness_ns, now - t_start, self.state, sample_index, rec.q[0], rec.q[1],
                 rec.dq_hat[0], rec.dq_hat[1], rec.q_ref[0], rec.q_ref[1], rec.s[0], rec.s[1], rec.tau[0],
-                rec.tau[1], self.missed_in_row, age))
+                rec.tau[1], self.missed_in_row, age, res[0], res[1]))
             self.logged = i + 1
         if self.telemetry.sock is not None:
             self.telemetry.ctrl((
@@ -343,7 +402,7 @@ class Firmware:
                 rec.q[0], rec.q[1], rec.q_hat[0], rec.q_hat[1], rec.dq_hat[0], rec.dq_hat[1], rec.q_ref[0],
                 rec.q_ref[1], rec.dq_ref[0], rec.dq_ref[1], rec.s[0], rec.s[1], rec.zeta[0], rec.zeta[1],
                 rec.k[0], rec.k[1], rec.lam1[0], rec.lam1[1], rec.lam2[0], rec.lam2[1], rec.tau_cmd[0],
-                rec.tau_cmd[1], rec.tau[0], rec.tau[1], age, now))
+                rec.tau_cmd[1], rec.tau[0], rec.tau[1], res[0], res[1], age, now))
 
     # --- loops ---------------------------------------------------------------------------
     def run_realtime(self, duration_s: float | None = None, phase: float = 0.25) -> None:

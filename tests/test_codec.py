@@ -199,7 +199,7 @@ def test_value_tables_match_constants(db):
 
 
 def test_fault_bits():
-    assert [b.bit_length() - 1 for b in c.FAULT_NAMES] == list(range(8))
+    assert [b.bit_length() - 1 for b in c.FAULT_NAMES] == list(range(10))
     assert c.fault_names(c.FAULT_DRIVE) == ["DRIVE"]
     assert c.fault_names(c.FAULT_ESTOP | c.FAULT_ENCODER_TIMEOUT) == ["ENCODER_TIMEOUT", "ESTOP"]
     assert c.fault_names(0) == []

@@ -94,6 +94,9 @@ def test_bsm_hil_faults_every_row_meets_its_bounds(tmp_path):
     assert by["drop-burst"]["detect_ms"] <= 3.0 and by["kill-emulator"]["detect_ms"] <= 4.0
     for k in ("corrupt", "replay", "duplicate", "drop", "drop-burst"):
         assert by[k]["detected"] >= by[k]["injected"] > 0
+    # valid frames with wrong values: caught by the firmware's plausibility monitor, as the fault they are
+    assert by["stuck"]["detect_ms"] <= 31.0 and "model residual" in by["stuck"]["fault_reason"]
+    assert by["noise"]["detect_ms"] <= 6.0 and "speed/acceleration" in by["noise"]["fault_reason"]
 
 
 def test_injections_selectable_from_config():

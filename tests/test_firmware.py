@@ -141,3 +141,43 @@ def test_status_frame_reports_state_and_faults(rig):
         encoder(peer, k)
         statuses += [codec.decode_ctrl_status(m.data) for m in step() if m.arbitration_id == codec.CTRL_STATUS_ID]
     assert len(statuses) == 2 and statuses[-1][0] == WAITING_ENCODER
+
+
+def test_counter_resyncs_after_a_long_outage_but_a_single_replay_stays_rejected(rig):
+    """A jump > 8 is a replay and rejected; 3 in-sequence frames out of the old window are a new stream after an
+    outage (emulator restarted): the counter restarts, and re-enabling works without waiting for the wrap."""
+    fw, peer, step = rig
+    enable(peer)
+    for k in range(6):
+        encoder(peer, k)
+        step()
+    assert fw.state == ENABLED
+    encoder(peer, 200)  # one far-off frame: a replay
+    step()
+    encoder(peer, 6)
+    step()
+    assert fw.counters.encoder_out_of_window == 1 and fw.state == ENABLED and fw.counters.encoder_resync == 0
+    for k in range(100, 110):  # outage: the stream comes back 94 frames later
+        encoder(peer, k)
+        step()
+    assert fw.counters.encoder_resync == 1 and fw.counters.encoder_out_of_window == 1 + 2
+    assert fw.state == FAULT  # two ticks without an accepted sample (and the resync itself) fault
+    enable(peer, codec.REQUEST_CLEAR_FAULT_AND_ENABLE)
+    encoder(peer, 110)
+    step()
+    encoder(peer, 111)
+    (t,) = torques(step())
+    assert fw.state == ENABLED and t[4] & codec.FLAG_ENABLED and t[3] == 111
+
+
+def test_resync_while_enabled_faults(rig):
+    fw, peer, step = rig
+    enable(peer)
+    encoder(peer, 0)
+    step()
+    for k in (50, 51):  # two rejected frames in one tick each would fault by timeout first: send them together
+        encoder(peer, k)
+    encoder(peer, 52)
+    step()
+    assert fw.counters.encoder_resync == 1 and fw.state == FAULT
+    assert fw.fault_bits & codec.FAULT_ENCODER_COUNTER

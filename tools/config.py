@@ -26,6 +26,7 @@ from firmware_py.params import (
     ControllerParams,
     DigitalParams,
     ObserverParams,
+    PlausibilityParams,
     ReferenceParams,
 )
 from plant_emulator.dynamics import CORIOLIS_READINGS, M12_READINGS, UPSILON5_READINGS, ArmModel
@@ -222,6 +223,17 @@ _CONTROLLER = {"law": lambda p, v: _enum(p, v, LAWS), "rate_hz": _positive, "rho
 _DIGITAL = {"switching": lambda p, v: _enum(p, v, SWITCHING), "implicit_horizon": _positive,
             "disturbance_ff": lambda p, v: _bool(p, v), "delay_compensation_s": _nonneg, "gain_cap": _nonneg,
             "actuator_scaling": lambda p, v: _bool(p, v), "observer_input_delay_s": _nonneg}
+def _max_accel(path: str, v: Any) -> tuple[float, float] | None:
+    return None if v in (None, "auto") else _pair(_positive)(path, v)
+
+
+_PLAUSIBILITY = {"enabled": lambda p, v: _bool(p, v), "max_speed": _pair(_positive), "max_accel": _max_accel,
+                 "sample_jitter_s": _nonneg, "max_implausible": lambda p, v: _int(p, v, 1, 1000),
+                 "window": lambda p, v: _int(p, v, 1, 100_000), "residual_limit": _pair(_positive),
+                 "residual_bandwidth": _positive, "residual_hold": lambda p, v: _int(p, v, 1, 100_000),
+                 "settle_s": _nonneg}
+
+
 def _inject(path: str, v: Any) -> tuple[str, ...]:
     from plant_emulator.injection import InjectionError, parse
 
@@ -262,7 +274,7 @@ _BUS = {"profile": lambda p, v: _enum(p, v, BUS_PROFILES), "node_ids": _node_ids
         "gear_ratio": _pair(_positive), "direction": _pair(_direction), "heartbeat_hz": _positive,
         "watchdog_s": _positive, "startup_timeout_s": _positive}
 _TOP = {"name", "description", "model", "plant", "sensors", "reference", "controller", "observer", "digital",
-        "run", "bus"}
+        "run", "bus", "plausibility"}
 
 
 def parse_scenario(raw: Any, source: str = "") -> Scenario:
@@ -282,7 +294,9 @@ def parse_scenario(raw: Any, source: str = "") -> Scenario:
     reference = ReferenceParams(**_fields("reference", top.get("reference"), _REFERENCE))
     observer = ObserverParams(**_fields("observer", top.get("observer"), _OBSERVER))
     digital = DigitalParams(**_fields("digital", top.get("digital"), _DIGITAL))
+    plausibility = PlausibilityParams(**_fields("plausibility", top.get("plausibility"), _PLAUSIBILITY))
     controller = ControllerParams(model=model, reference=reference, observer=observer, digital=digital,
+                                  plausibility=plausibility,
                                   **_fields("controller", top.get("controller"), _CONTROLLER))
     run = RunConfig(**_fields("run", top.get("run"), _RUN))
     bus = BusProfileConfig(**_fields("bus", top.get("bus"), _BUS))
@@ -308,6 +322,13 @@ def _cross_checks(sc: Scenario) -> None:
     if s.jitter_s >= period:
         raise ConfigError(f"sensors.jitter_s: must be shorter than the control period {period:g} s "
                           f"(got {s.jitter_s:g})")
+    pl = c.plausibility
+    if pl.enabled and pl.sample_jitter_s < s.jitter_s:
+        raise ConfigError(f"plausibility.sample_jitter_s: must cover sensors.jitter_s {s.jitter_s:g} s "
+                          f"(got {pl.sample_jitter_s:g})")
+    if pl.enabled and pl.max_implausible > pl.window:
+        raise ConfigError(f"plausibility.max_implausible: must not exceed plausibility.window {pl.window} "
+                          f"(got {pl.max_implausible})")
     if c.rate_hz > sc.plant.rate_hz:
         raise ConfigError(f"controller.rate_hz: must not exceed plant.rate_hz {sc.plant.rate_hz:g} "
                           f"(got {c.rate_hz:g})")

@@ -35,6 +35,8 @@ HOST_MS = 1.0            # wake-up allowance of this host on top of the design b
 WATCHDOG_MS = 20.0
 AT = 0.15                # injection instant after Enable / plant start [s]
 MAX_AGE_S = 0.002        # firmware max_age_s
+STUCK_DET_MS = 30.0      # stuck encoder on a moving joint (measured 15-16 ms in-process, tests/test_plausibility.py)
+NOISE_DET_MS = 5.0       # noise burst of +-200 counts at 17 bit (measured 3 ms in-process)
 RETRIES = 8              # attempts per row when the controller faulted on its own before the injection
 
 
@@ -50,7 +52,7 @@ class Row:
     expect_fault: bool          # the controller must end in FAULT (and never leave it)
     counter: str | None = None  # controller counter that must count every injected frame
     record: bool = False
-    gap: bool = False           # no detection claimed: the row is run to show what happens (docs/safety.md)
+    reason: str | None = None   # the FAULT event must say this (the fault was detected as this fault)
     duration: float = 0.6
 
 
@@ -82,13 +84,16 @@ ROWS = [
     Row("controller killed", "kill-controller@0.15", "SIGKILL to the controller",
         "emulator watchdog: no valid command for 20 ms -> TRIPPED",
         "emulator zero torque at the trip", WATCHDOG_MS, WATCHDOG_MS + 1, False),
-    Row("stuck encoder value (100 ms)", "stuck@0.15:ms=100", "counts frozen for 100 ms, frames stay valid",
-        "none in the firmware (valid frames, plausible values): a gap", "the law acts on the frozen value",
-        None, None, False, gap=True),
+    Row("stuck encoder value (100 ms, joint moving)", "stuck@0.15:ms=100",
+        "counts frozen for 100 ms while the arm moves, frames stay valid",
+        "controller: model residual (torque the nominal model cannot explain) over its limit for 3 samples "
+        "-> FAULT MODEL_RESIDUAL", "zero torque; the emulator applies it after delay_down",
+        STUCK_DET_MS, STUCK_DET_MS + 1, True, reason="model residual"),
     Row("encoder noise burst (+-200 counts, 50 ms)", "noise@0.15:ms=50,counts=200",
         "seeded uniform noise on the counts for 50 ms, frames stay valid",
-        "none unless the result is non-finite/implausible (FAULT NONFINITE): a gap",
-        "the law acts on the noisy value (torque saturates at the limits)", None, None, False, gap=True),
+        "controller: sample beyond the speed/acceleration limits -> rejected (a miss); 2 within 20 samples "
+        "-> FAULT ENCODER_IMPLAUSIBLE", "zero torque; no noisy sample beyond the limits reaches the law",
+        NOISE_DET_MS, NOISE_DET_MS + 1, True, reason="speed/acceleration limits"),
     Row("recorder killed", "kill-recorder@0.15", "SIGKILL to the recorder",
         "launcher: none needed (the recorder is not in the loop)", "the loop runs on; the recording is partial",
         None, None, False, record=True),
@@ -138,7 +143,7 @@ def measure(row: Row, out: Path, rc: int) -> dict[str, Any]:
     early = _first(cev, "-> FAULT")
     res["faulted_early"] = early is not None and early < t_inj
     # a counted row is still proved after a natural fault (frames are classified and counted in every state);
-    # a timed row, a gap row and the recorder row are not: run again
+    # a timed row and the recorder row are not: run again
     if res["faulted_early"] and (row.counter is None or row.det_bound_ms is not None):
         res["faulted_before_injection"] = True
         miss.append("controller faulted before the injection (a host stall); row not exercised")
@@ -148,6 +153,8 @@ def measure(row: Row, out: Path, rc: int) -> dict[str, Any]:
     res["fault_reason"] = next((x.split(": ", 1)[-1] for t, x in cev if "-> FAULT" in x and t >= t_inj), None)
     if res["faulted_early"]:
         t_fault = None
+    if row.reason is not None and t_fault is not None and row.reason not in (res["fault_reason"] or ""):
+        miss.append(f"faulted for another reason: {res['fault_reason']}")
     t_wd = _first(eev, "watchdog tripped", after=t_inj)
     kind = row.inject.split("@")[0].split(":")[0]
     if kind in ("pause-controller", "kill-controller"):
@@ -227,9 +234,6 @@ def table(results: list[dict[str, Any]]) -> str:
         rb = "-" if row.react_bound_ms is None else f"{row.react_bound_ms:g}+1 sample+{HOST_MS:g}"
         cnt = f"{r.get('injected')} / {r.get('detected')}" if "injected" in r else "-"
         verdict = "ok" if not r["misses"] else "MISS: " + "; ".join(r["misses"])
-        if row.gap and not r["misses"]:
-            verdict = "gap: " + (f"the controller faulted ({r.get('fault_reason')}; not a detection of this fault)"
-                                 if r.get("faulted") else "not detected (as documented)")
         lines.append(f"| {name} | `{row.inject}` | {_fmt(r['detect_ms'])} ({db}) | {_fmt(r['react_ms'])} ({rb}) | "
                      f"{cnt} | {_fmt(r.get('max_age_ms'))} | {verdict} |")
     return "\n".join(lines)

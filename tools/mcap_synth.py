@@ -96,7 +96,7 @@ def write_synthetic_run(path: str | Path, syn: Synthetic, chunk_size: int = ml.C
         s2 = RHO[1] * (q2 - qd2) + (dq2_hat - dqd2)
         vals = (m, t, sampled + DEADLINE_NS, lat, WORK_NS, 0, codec.STATE_ENABLED, m, c1 * rad, c2 * rad, q1, q2,
                 dq1_hat, dq2_hat, qd1, qd2, dqd1, dqd2, s1, s2, 0.1, 0.1, 1.0, 1.0, 1.0, 1.0, 400.0, 400.0,
-                tau[0], tau[1], tau[0], tau[1], (start - ctrl_rx) / 1e9, done)
+                tau[0], tau[1], tau[0], tau[1], 0.1, -0.05, (start - ctrl_rx) / 1e9, done)
         ctrl_seq += 1
         t_ctrl = done + 2_000 + OFFSET_NS
         sink.write(loop, t_ctrl, f_loop((ctrl_seq, *[vals[i] for i in loop_idx])), None, ctrl_seq)

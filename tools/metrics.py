@@ -68,8 +68,17 @@ def compute_metrics(res: SimResult) -> dict[str, Any]:
         held = held and all(m["holds"].values())
         held_true = held_true and all(m["holds_true"].values())
         joints.append(m)
-    return {"law": c.law, "joints": joints, "all_constraints_held": held,
-            "all_true_constraints_held": held_true, "controller_faults": res.faults}
+    out = {"law": c.law, "joints": joints, "all_constraints_held": held,
+           "all_true_constraints_held": held_true, "controller_faults": res.faults}
+    if res.plausibility is not None:  # report mode: what the firmware's encoder monitor would have done
+        p = res.plausibility
+        out["plausibility"] = {
+            "residual_max": [_r(x) for x in p["residual_max"]], "residual_limit": list(p["residual_limit"]),
+            "residual_margin": [_r(a / b) for a, b in zip(p["residual_max"], p["residual_limit"], strict=True)],
+            "max_accel": [_r(x) for x in p["max_accel"]], "implausible_samples": p["implausible_samples"],
+            "would_fault_at_s": None if p["would_fault_at_s"] is None else _r(p["would_fault_at_s"]),
+            "would_fault_reason": p["would_fault_reason"]}
+    return out
 
 
 def settings(res: SimResult) -> dict[str, Any]:

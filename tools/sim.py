@@ -16,6 +16,7 @@ import numpy as np
 
 from can_dbc import codec
 from firmware_py.controller import Controller
+from firmware_py.plausibility import OK, VERDICT_NAMES, EncoderMonitor
 from plant_emulator.emulator import EmulatedDrive
 from tools.config import Scenario
 
@@ -29,6 +30,8 @@ class SimResult:
     barrier_hits: tuple[int, int]
     faults: int
     wall_s: float
+    plausibility: dict | None = None  # report mode: what the firmware's encoder monitor would have done
+
 
     def column(self, name: str) -> np.ndarray:
         return self.series[:, COLUMNS.index(name)]
@@ -45,6 +48,9 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
     quantize = codec.quantize_torque
     plant = drive.plant
     rec = ctrl.rec
+    pp = c.plausibility
+    mon = EncoderMonitor(pp, c.model, c.rate_hz, enc.rad_per_count, c.torque_limit) if pp.enabled else None
+    first_fault: tuple[float, str] | None = None
     rows: list[tuple[float, ...]] = []
     append = rows.append
     faults = 0
@@ -56,9 +62,19 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
         t_k = k * period
         if k == 0:
             ctrl.reset(t_k, q1, q2)
+            if mon is not None:
+                mon.reset(q1, q2, tuple(ctrl.obs.x2))
         a, b, da, db = plant.a, plant.b, plant.da, plant.db  # truth at the tick
+        verdict = OK if mon is None else mon.check(k, q1, q2)
         tau1, tau2 = ctrl.update(t_k, q1, q2)
         faults += rec.fault
+        if mon is not None:  # report mode: the law is not stopped (the firmware would fault)
+            if verdict == OK:
+                verdict = mon.step(q1, q2, tau1, tau2)
+                if verdict != OK and first_fault is None:
+                    first_fault = (t_k, VERDICT_NAMES[verdict])
+            elif mon.implausible_fault and first_fault is None:
+                first_fault = (t_k, VERDICT_NAMES[verdict])
         drive.command(k, quantize(tau1), quantize(tau2))  # what decode(encode()) on the bus gives
         append((t_k, a, b, da, db, rec.q_ref[0], rec.q_ref[1], rec.dq_hat[0], rec.dq_hat[1], rec.s[0], rec.s[1],
                 plant.tau1, plant.tau2))
@@ -67,4 +83,10 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
     if progress is not None:
         progress(1.0)
     series = np.array(rows, dtype=float)
-    return SimResult(sc, series, tuple(ctrl.barrier_hits), faults, time.perf_counter() - t0)
+    plaus = None
+    if mon is not None:
+        plaus = {"residual_max": list(mon.st.residual_max), "residual_limit": list(pp.residual_limit),
+                 "implausible_samples": mon.st.implausible, "max_accel": list(mon.amax),
+                 "would_fault_at_s": None if first_fault is None else first_fault[0],
+                 "would_fault_reason": None if first_fault is None else first_fault[1]}
+    return SimResult(sc, series, tuple(ctrl.barrier_hits), faults, time.perf_counter() - t0, plaus)

@@ -63,6 +63,10 @@ def _one(job: tuple[str, int, dict[str, float], float | None]) -> dict[str, Any]
                            "all_constraints_held": m["all_constraints_held"],
                            "all_true_constraints_held": m["all_true_constraints_held"],
                            "controller_faults": m["controller_faults"]}
+    pl = m.get("plausibility")
+    if pl is not None:  # a false alarm of the firmware's encoder monitor would show here
+        row["plausibility_would_fault_at_s"] = pl["would_fault_at_s"]
+        row["plausibility_residual_margin_max"] = max(pl["residual_margin"])
     for j, jm in enumerate(m["joints"], start=1):
         for key, val in jm.items():
             if isinstance(val, dict):
@@ -109,6 +113,10 @@ def summary(rows: list[dict[str, Any]]) -> str:
         lines.append(f"{name}: {held}/{len(rs)} runs held all constraints ({held_true}/{len(rs)} on the true "
                      f"velocity); worst margins " + ", ".join(f"{k} {v:.3f}" for k, v in worst.items())
                      + f"; median torque TV {tv[len(tv) // 2]:.4g} N m")
+        if all("plausibility_would_fault_at_s" in r for r in rs):
+            alarms = sum(r["plausibility_would_fault_at_s"] is not None for r in rs)
+            lines.append(f"  encoder monitor: {alarms}/{len(rs)} runs would have faulted; worst residual "
+                         f"{max(r['plausibility_residual_margin_max'] for r in rs):.2f} of its limit")
     return "\n".join(lines)
 
 

@@ -23,7 +23,7 @@ import time
 CTRL_FIELDS = ("k", "t", "deadline_ns", "lateness_ns", "work_ns", "overruns", "state", "sample_index",
                "q1", "q2", "q1_hat", "q2_hat", "dq1_hat", "dq2_hat", "qd1", "qd2", "dqd1", "dqd2",
                "s1", "s2", "zeta1", "zeta2", "k1", "k2", "lambda1_1", "lambda1_2", "lambda2_1", "lambda2_2",
-               "tau1_cmd", "tau2_cmd", "tau1", "tau2", "rx_age_s", "mono_ns")
+               "tau1_cmd", "tau2_cmd", "tau1", "tau2", "residual1", "residual2", "rx_age_s", "mono_ns")
 TRUTH_FIELDS = ("index", "t", "q1", "q2", "dq1", "dq2", "tau1", "tau2", "xi1", "xi2", "counts1", "counts2",
                 "mono_ns")
 
