@@ -17,7 +17,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-MODULES = {"controller": "firmware_py", "emulator": "plant_emulator", "recorder": "tools.recorder"}
+MODULES = {"controller": "firmware_py", "emulator": "plant_emulator", "recorder": "tools.recorder",
+           "recorder-writer": "tools.recorder"}  # the recorder is two processes: receiver and writer (--writer)
 
 
 def _children(pid: int) -> list[int]:
@@ -47,7 +48,7 @@ def _find(pid: int) -> dict[str, int]:
         except OSError:
             continue
         for name, mod in MODULES.items():
-            if b"-m" in argv and mod.encode() in argv:
+            if b"-m" in argv and mod.encode() in argv and (b"--writer" in argv) == name.endswith("-writer"):
                 found[name] = p
     return found
 

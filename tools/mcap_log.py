@@ -19,6 +19,7 @@ import math
 import mmap
 import os
 import struct
+import tempfile
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -379,7 +380,10 @@ class McapSink:
         self._chunk_bytes = 0
         self._index: dict[int, list[int]] = {}   # channel -> flat [log_time, offset, ...] in the open chunk
         self._chunk_start = self._chunk_end = 0
-        self._chunk_indexes: list[bytes] = []
+        # ChunkIndex records wait for the summary in an anonymous temporary file, not in memory: one per chunk
+        # (~170 B) would grow the recorder by ~0.8 MB per 10 min at 1 kHz (measured); unlinked, so even a kill
+        # leaves nothing behind
+        self._chunk_indexes = tempfile.TemporaryFile(prefix="bsm-hil-chunk-index-")
         self._metadata_indexes: list[bytes] = []
         self._counts: dict[int, int] = {}
         self._first_time: int | None = None
@@ -469,7 +473,7 @@ class McapSink:
             pos += len(rec)
         self._file.write(b"".join(parts))
         offs = b"".join(offsets)
-        self._chunk_indexes.append(_record(0x08, struct.pack("<QQQQ", self._chunk_start, self._chunk_end,
+        self._chunk_indexes.write(_record(0x08, struct.pack("<QQQQ", self._chunk_start, self._chunk_end,
                                                                 start_offset, chunk_length)
                                            + _U32.pack(len(offs)) + offs + _U64.pack(pos - index_start)
                                            + _str(self._compression) + _U64.pack(len(packed))
@@ -503,8 +507,11 @@ class McapSink:
                  + _U32.pack(0) + _U32.pack(len(self._metadata_indexes)) + _U32.pack(self.chunks)
                  + _U64.pack(self._first_time or 0) + _U64.pack(self.last_log_time if self.messages else 0)
                  + _U32.pack(len(counts)) + counts)
+        self._chunk_indexes.seek(0)
+        chunk_indexes = [self._chunk_indexes.read()] if self.chunks else []
+        self._chunk_indexes.close()
         for op, recs in ((_OP_SCHEMA, self._schemas), (_OP_CHANNEL, self._channels),
-                         (0x0B, [_record(0x0B, stats)]), (0x08, self._chunk_indexes),
+                         (0x0B, [_record(0x0B, stats)]), (0x08, chunk_indexes),
                          (0x0D, self._metadata_indexes)):
             if recs:
                 groups.append((op, b"".join(recs)))
