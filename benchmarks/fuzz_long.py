@@ -1,7 +1,8 @@
 """The hostile-input fuzzers of tests/test_fuzz.py at long size (not in CI).
 
 Defaults: 20k config mutations, 1M random frames into the firmware's BusIO, 1M into the emulator's classify(),
-200k into the ODrive profile's BusIO, 1000 mutated log files (MCAP, candump .log, .asc, .blf) through
+200k into the ODrive profile's BusIO, 200k firmware ticks on hostile frames, 1000 mutated log files (MCAP,
+candump .log, .asc, .blf) through
 `bsm-hil analyze`/`export` with a per-file timeout. Prints counts and wall time; exit 1 if anything escaped.
 Usage: python benchmarks/fuzz_long.py [--scale F] [--seed N]
 """
@@ -21,6 +22,7 @@ from tests.test_fuzz import (  # noqa: E402
     fuzz_frames,
     fuzz_log_readers,
     fuzz_odrive_busio,
+    fuzz_ticks,
 )
 
 
@@ -30,13 +32,16 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=100)
     a = p.parse_args()
     n = {k: max(1, int(v * a.scale)) for k, v in
-         {"configs": 20_000, "frames": 1_000_000, "emulator": 1_000_000, "odrive": 200_000, "logs": 1000}.items()}
+         {"configs": 20_000, "frames": 1_000_000, "emulator": 1_000_000, "odrive": 200_000, "logs": 1000,
+                                       "ticks": 200_000}.items()}
     failed = False
     jobs = [("config mutations", "configs", lambda k: f"accepted/rejected {fuzz_configs(k, a.seed)}"),
             ("firmware BusIO frames", "frames", lambda k: f"encoder_ok {fuzz_frames(k, a.seed).encoder_ok}"),
             ("emulator classify frames", "emulator",
              lambda k: f"torque_ok {fuzz_emulator_classify(k, a.seed)['torque_ok']}"),
-            ("ODrive BusIO frames", "odrive", lambda k: f"unknown {fuzz_odrive_busio(k, a.seed).unknown_id}")]
+            ("ODrive BusIO frames", "odrive", lambda k: f"unknown {fuzz_odrive_busio(k, a.seed).unknown_id}"),
+            ("firmware ticks (hostile/calm phases, re-enabled after faults)", "ticks",
+             lambda k: str(fuzz_ticks(k, a.seed)))]
     for label, key, fn in jobs:
         t0 = time.monotonic()
         try:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from firmware_py.rt import setup_realtime
 from firmware_py.runtime import STATE_NAMES, TICK_COLUMNS, Firmware, FirmwareConfig
+from tools.config import ConfigError
 from tools.proc_common import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
 from tools.telemetry import TelemetrySender
 
@@ -21,14 +22,22 @@ from tools.telemetry import TelemetrySender
 def run() -> int:
     p = process_parser("firmware_py", __doc__)
     p.add_argument("--cpu", type=int, help="pin to this CPU")
-    p.add_argument("--max-missed", type=int, default=2)
+    p.add_argument("--max-missed", type=int, default=2, help="encoder misses in a row that fault (default 2)")
+    p.add_argument("--max-age-ms", type=float, default=2.0, help="an encoder sample older than this is stale")
+    p.add_argument("--max-skipped", type=int, default=10,
+                   help="control periods lost to one host stall that fault (OVERRUN_LIMIT; default 10)")
     p.add_argument("--dry-run", action="store_true", help="listen, decode, run the law, log the torque; never send")
     args = p.parse_args()
+    for name, v in (("--max-missed", args.max_missed), ("--max-skipped", args.max_skipped),
+                    ("--max-age-ms", args.max_age_ms)):
+        if not v > 0:
+            raise ConfigError(f"{name}: must be > 0 (got {v})")
     sc = load(args)
     bus = open_process_bus(args.bus)
     capacity = int((sc.run.duration_s + 10.0) * sc.controller.rate_hz)  # the run, plus the stop margin
     fw = Firmware(sc.controller, sc.sensors.encoder_cpr, bus,
-                  FirmwareConfig(max_missed=args.max_missed, max_ticks=capacity),
+                  FirmwareConfig(max_missed=args.max_missed, max_age_s=args.max_age_ms * 1e-3,
+                                 max_skipped=args.max_skipped, max_ticks=capacity),
                   telemetry=TelemetrySender(args.telemetry), profile=sc.bus, dry_run=args.dry_run)
     on_stop_signals(fw)
     rt = setup_realtime(cpu=args.cpu) if args.timing == "realtime" else ["lockstep: no real-time setup needed"]
@@ -56,7 +65,11 @@ def run() -> int:
             "final_state": STATE_NAMES[fw.state], "fault_bits": fw.fault_bits, "events": fw.events,
             "rt_setup": rt, "started": t0,
             "telemetry": {"sent": fw.telemetry.sent, "dropped": fw.telemetry.dropped},
-            "barrier_hits": fw.ctrl.barrier_hits, "period_s": fw.period, "profile": fw.profile, **extra})
+            "barrier_hits": fw.ctrl.barrier_hits, "period_s": fw.period, "profile": fw.profile,
+            "plausibility": None if fw.monitor is None else {
+                "residual_max": fw.monitor.st.residual_max, "residual_limit": list(fw.monitor.lim),
+                "implausible_samples": fw.monitor.st.implausible, "max_accel": list(fw.monitor.amax),
+                "max_speed": list(fw.monitor.vmax)}, **extra})
     return 0
 
 

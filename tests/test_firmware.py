@@ -181,3 +181,15 @@ def test_resync_while_enabled_faults(rig):
     step()
     assert fw.counters.encoder_resync == 1 and fw.state == FAULT
     assert fw.fault_bits & codec.FAULT_ENCODER_COUNTER
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--max-skipped", "0"), ("--max-missed", "-1"), ("--max-age-ms", "0")])
+def test_firmware_limit_flags_are_validated_in_one_line(flag, value):
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    p = subprocess.run([sys.executable, "-m", "firmware_py", "--config", "config/digital-1k.yaml", "--bus", "virtual",
+                        "--out", "/nonexistent", flag, value], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and flag in p.stderr

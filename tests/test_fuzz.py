@@ -275,3 +275,73 @@ def test_damaged_zstd_chunk_is_a_partial_read_inside_the_reader(tmp_path):
     log = ml.read_run(tmp_path / "bad.mcap")
     assert log.truncated and 0 < log.records < whole.records
     assert not log.finished
+
+
+def fuzz_ticks(n: int, seed: int = 0) -> dict[str, int]:
+    """Random and hostile frames into the whole firmware tick (state machine, monitor, law), re-enabling after
+    every fault: nothing escapes the tick, and every torque frame it sends is finite and within the limits."""
+    import time
+
+    from firmware_py.runtime import ENABLED, FAULT, Firmware, FirmwareConfig
+    from tools.config import load_scenario
+
+    sc = load_scenario(CONFIG / "digital-1k.yaml")
+    lim = sc.controller.torque_limit
+    rng = random.Random(seed)
+    ch = f"tickfuzz-{seed}"
+    fw_bus, peer = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    fw = Firmware(sc.controller, sc.sensors.encoder_cpr, fw_bus, FirmwareConfig(max_ticks=n + 10))
+    stats = {"ticks": 0, "torque_frames": 0, "enabled_torques": 0, "faults": 0, "enabled_ticks": 0}
+    counter, c1, c2 = 0, 0, 0
+
+    def send(fid: int, data: bytes) -> None:
+        peer.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+    send(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
+    hostile = False
+    try:
+        for i in range(n):
+            if i % 200 == 0:  # phases of 200 ticks: calm (a healthy encoder) or hostile
+                hostile = rng.random() < 0.5
+                if not hostile:
+                    c1, c2 = rng.randint(-2000, 2000), rng.randint(-2000, 2000)  # a healthy encoder, in range
+            r = rng.random() if hostile else 0.0
+            if not hostile:
+                counter = (counter + 1) & 0xFF
+                c1 = max(-(1 << 23) + 1, min((1 << 23) - 2, c1 + rng.choice((0, 1, -1))))
+                send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, counter))
+            elif r < 0.6:  # a valid frame: mostly in sequence and near the last value, sometimes wild
+                counter = (counter + (1 if rng.random() < 0.9 else rng.randint(0, 255))) & 0xFF
+                step = rng.choice((0, 1, -1, 3, 50, 10_000, -(1 << 22)))
+                c1 = max(-(1 << 23), min((1 << 23) - 1, c1 + step))
+                c2 = max(-(1 << 23), min((1 << 23) - 1, c2 + rng.choice((0, 1, -2, 400))))
+                send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, counter))
+            elif r < 0.9:
+                send(rng.choice([*codec.FRAME_IDS, 0x7FF]),
+                     bytes(rng.getrandbits(8) for _ in range(rng.choice((0, 3, 8)))))
+            if fw.state == FAULT and (rng.random() < 0.05 or (not hostile and i % 200 == 5)):
+                stats["faults"] += 1
+                send(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_CLEAR_FAULT_AND_ENABLE, 0))
+            fw.io.drain()
+            fw.tick(time.monotonic_ns(), 0, fw.io.rx_time if fw.io.fresh else time.time())
+            stats["ticks"] += 1
+            stats["enabled_ticks"] += fw.state == ENABLED
+            while (m := peer.recv(0.0)) is not None:
+                if m.arbitration_id != codec.TORQUE_ID:
+                    continue
+                status, v = codec.decode_torque_checked(m.data)
+                assert status == codec.FrameError.OK
+                t1, t2, _, _, flags = v
+                assert abs(t1) <= lim[0] and abs(t2) <= lim[1], (t1, t2)  # finite too (NaN fails <=)
+                stats["torque_frames"] += 1
+                stats["enabled_torques"] += bool(flags & codec.FLAG_ENABLED)
+    finally:
+        fw_bus.shutdown()
+        peer.shutdown()
+    return stats
+
+
+def test_tick_fuzz_20k_torque_always_finite_and_bounded():
+    s = fuzz_ticks(20_000, seed=6)
+    assert s["ticks"] == 20_000 and s["torque_frames"] > 10_000
+    assert s["enabled_torques"] > 3000 and s["faults"] > 10, s  # the law really ran, and faults were re-entered
