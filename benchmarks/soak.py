@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -63,6 +64,15 @@ def _rss_kb(pid: int) -> int | None:
     return None
 
 
+def _steal_s() -> float | None:
+    """CPU time the hypervisor took from this VM (all CPUs, /proc/stat steal column) [s]."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=600.0)
@@ -75,6 +85,7 @@ def main() -> int:
     cmd = [sys.executable, "-m", "tools.cli", "run", "--config", str(ROOT / "config" / "digital-1k.yaml"),
            "--duration", str(a.duration), "--bus", a.bus, "--out", str(out), "--no-plots", "--quiet"]
     t0 = time.monotonic()
+    steal0 = _steal_s()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     warm = max(10.0, 0.1 * a.duration)
     samples: dict[str, list[tuple[float, int]]] = {k: [] for k in MODULES}
@@ -89,8 +100,11 @@ def main() -> int:
             if kb is not None and t < a.duration:  # not while the processes write their logs at the end
                 samples[name].append((t, kb))
     log = proc.stdout.read()
+    steal1 = _steal_s()
     report: dict = {"duration_s": a.duration, "wall_s": round(time.monotonic() - t0, 1), "exit": proc.returncode,
-                    "warmup_s": warm, "memory_kb": {}, "pass": True, "reasons": []}
+                    "warmup_s": warm, "memory_kb": {}, "pass": True, "reasons": [],
+                    "vm_steal_s": None if steal0 is None or steal1 is None else round(steal1 - steal0, 2),
+                    "rss_series_kb": {k: [(round(t, 1), kb) for t, kb in v] for k, v in samples.items()}}
     for name, s in samples.items():
         after = [kb for t, kb in s if t >= warm]
         if len(after) < 2:
@@ -128,6 +142,8 @@ def main() -> int:
         print(f"  encoder frames sent {e['sent']} accepted {e['accepted']} lost {e['lost']}; torque sent {tq['sent']} "
               f"lost {tq['lost']}; overruns {report['overruns']}; final state {report['final_state']}; "
               f"law ran {report['duration_covered_s']} s")
+    if report["vm_steal_s"] is not None:
+        print(f"  CPU time stolen from this VM by its host during the run: {report['vm_steal_s']} s")
     for r in report["reasons"]:
         print(f"  FAIL: {r}")
     return 0 if report["pass"] else 1
