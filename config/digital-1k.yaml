@@ -47,6 +47,17 @@ digital:
   delay_compensation_s: 0.0   # measured: no gain here (docs/digital.md)
   gain_cap: 0.0
   actuator_scaling: true    # u2 of both joints scaled together to fit the torque limits
+plausibility:               # the firmware's encoder monitor (docs/safety.md); these are the defaults
+  enabled: true
+  max_speed: [10.0, 10.0]   # [rad/s] the joints' physical top speed: a faster change is a sensor fault
+  max_accel: auto           # [rad/s^2] auto: 2x what the torque limits reach on the nominal model
+  sample_jitter_s: 0.0001   # uncertainty of the sampling instant (must cover sensors.jitter_s)
+  max_implausible: 2        # implausible samples within `window` that fault (each one is rejected)
+  window: 20
+  residual_limit: [4.0, 2.0]  # [N m] torque the nominal model may leave unexplained (measured max 1.7 / 1.1)
+  residual_bandwidth: 50.0  # [rad/s] poles of the residual observer
+  residual_hold: 3          # samples in a row over the limit that fault (stuck encoder, jammed joint)
+  settle_s: 0.1             # judged from this long after enable
 run:
   duration_s: 20.0
   seed: 0
