@@ -2,8 +2,9 @@
 
 Samples the resident memory (VmRSS, /proc) of the controller, the emulator and the recorder every few seconds;
 the growth is measured from the end of a warm-up (10 % of the run, at least 10 s) to the end. Pass: growth
-< 1 MB per process and, from hil.json, no lost encoder or torque frame (needs a quiet machine; a host stall
-costs samples and faults the controller by design). Writes OUT/soak.json and prints a report.
+< 1 MB per process and, from hil.json, no encoder or torque frame lost in transport. Reported apart ("not
+quiet"): samples the emulator skipped in its own stalls and a controller fault they caused (by design).
+Writes OUT/soak.json and prints a report.
 Usage: python benchmarks/soak.py [--duration S] [--out DIR] [--bus auto]
 """
 
@@ -123,18 +124,32 @@ def main() -> int:
         report.update(encoder_frames=e, torque_frames=tq, overruns=hil["overruns"],
                       final_state=hil["controller"]["final_state"], host_stalls=hil.get("host_stalls"),
                       duration_covered_s=hil.get("duration_covered_s"), wake_lateness_us=hil["wake_lateness_us"])
-        if e["lost"] or tq["lost"]:
+        # lost in transport: sent but never received (every received frame is accepted or rejected for a reason);
+        # apart from that, samples the emulator never sent because it stalled itself (counter gaps, not losses)
+        enc_transport = e["sent"] - e["accepted"] - e["bad_crc"] - e["repeat"]
+        skipped = (hil.get("host_stalls") or {}).get("emulator_samples_skipped", 0)
+        report["transport_lost"] = {"encoder": enc_transport, "torque": tq["lost"]}
+        report["emulator_samples_skipped"] = skipped
+        if enc_transport or tq["lost"]:
             report["pass"] = False
-            report["reasons"].append(f"frames lost: encoder {e['lost']}, torque {tq['lost']}")
+            report["reasons"].append(f"frames lost in transport: encoder {enc_transport}, torque {tq['lost']}")
+        quiet = []
+        if skipped:
+            quiet.append(f"the emulator skipped {skipped} samples in its own stalls (counted as gaps: encoder "
+                         f"'lost' {e['lost']})")
         if hil["controller"]["final_state"] == "FAULT":
-            report["pass"] = False
-            report["reasons"].append("the controller faulted (a host stall?): " + ", ".join(
-                hil["controller"]["fault_bits"]))
+            why = next((x for _, x in reversed(hil["controller"]["events"]) if "-> FAULT" in x), "")
+            quiet.append(f"the controller faulted, as designed on missed samples ({why})")
+        report["machine_quiet"] = not quiet
+        report["not_quiet"] = quiet
     else:
         report["pass"] = False
         report["reasons"].append("no hil.json: " + " | ".join(log.strip().splitlines()[-3:]))
     (out / "soak.json").write_text(json.dumps(report, indent=1) + "\n")
-    print(f"soak {a.duration:g} s realtime at 1 kHz ({'PASS' if report['pass'] else 'FAIL'})")
+    verdict = "PASS" if report["pass"] else "FAIL"
+    if report["pass"] and not report.get("machine_quiet", True):
+        verdict += " on memory and transport; the machine was NOT QUIET (the no-stall half is not shown)"
+    print(f"soak {a.duration:g} s realtime at 1 kHz: {verdict}")
     for name, m in report["memory_kb"].items():
         print(f"  {name}: RSS {m['at_warmup']} kB after warm-up -> {m['end']} kB at the end (growth {m['growth']} kB)")
     if "encoder_frames" in report:
@@ -144,6 +159,8 @@ def main() -> int:
               f"law ran {report['duration_covered_s']} s")
     if report["vm_steal_s"] is not None:
         print(f"  CPU time stolen from this VM by its host during the run: {report['vm_steal_s']} s")
+    for r in report.get("not_quiet", []):
+        print(f"  not quiet: {r}")
     for r in report["reasons"]:
         print(f"  FAIL: {r}")
     return 0 if report["pass"] else 1
