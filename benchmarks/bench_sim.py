@@ -9,6 +9,7 @@ Usage: python benchmarks/bench_sim.py [--runs N]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -61,14 +62,23 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=5)
     args = ap.parse_args()
     sc = load_scenario(ROOT / "config" / "paper.yaml")
-    walls = [simulate(sc).wall_s for _ in range(args.runs)]
-    med = statistics.median(walls)
+    pl = sc.controller.plausibility
+    off = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller,
+                                                                 plausibility=dataclasses.replace(pl, enabled=False)))
+    walls, walls_off = [], []
+    for _ in range(args.runs):  # interleaved, so that both see the same machine
+        walls.append(simulate(sc).wall_s)
+        walls_off.append(simulate(off).wall_s)
+    med, med_off = statistics.median(walls), statistics.median(walls_off)
     ticks = int(sc.run.duration_s * sc.controller.rate_hz) + 1
     plain, npy = plain_rk4_step_us(sc), numpy_rk4_step_us()
     print(f"paper scenario 20 s, 10 kHz plant + 10 kHz controller, {args.runs} runs")
     print(f"  wall time median {med:.3f} s (min {min(walls):.3f}, max {max(walls):.3f}); target <= 1 s; "
           f"reference numpy simulation ~7 s")
-    print(f"  per tick {med / ticks * 1e6:.2f} us (plant step + controller tick + logging)")
+    print(f"  per tick {med / ticks * 1e6:.2f} us (plant step + controller tick + encoder monitor + logging)")
+    print(f"  without the encoder monitor (plausibility.enabled: false): median {med_off:.3f} s, "
+          f"{med_off / ticks * 1e6:.2f} us per tick; the monitor costs {(med - med_off) / ticks * 1e6:.2f} us per tick "
+          f"({med / med_off:.2f}x)")
     print(f"  RK4 step: plain floats {plain:.2f} us vs numpy {npy:.2f} us here (ratio {npy / plain:.1f}x); "
           f"notes anchor 2.8 us vs 49 us")
 
