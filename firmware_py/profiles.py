@@ -59,8 +59,9 @@ class OdriveBusIO:
     resynced = False  # no sample counter in CAN Simple: never a counter resync
 
     def __init__(self, bus: can.BusABC, counters: Any, cfg: Any, event: Callable[[str], None] | None = None,
-                 dry_run: bool = False) -> None:
+                 dry_run: bool = False, period_s: float | None = None) -> None:
         self.bus = bus
+        self.period_s = period_s  # the estimates' period: indexes a pair by its receive time (no counter here)
         self.c = counters
         self.cfg = cfg
         self.nodes = tuple(cfg.node_ids)
@@ -138,8 +139,15 @@ class OdriveBusIO:
                 self.c.encoder_superseded += 1
             self._new[0] = self._new[1] = False
             self.positions = (self._pos[0], self._pos[1])
-            self.rx_time = min(self._t[0], self._t[1])  # the older part decides the age
-            self.sample_index += 1
+            rx = min(self._t[0], self._t[1])  # the older part decides the age
+            step = 1
+            if self.period_s and self.sample_index >= 0:
+                # CAN Simple has no sample counter: a pair that never came shows only in the receive times, and
+                # the plausibility monitor must know how many periods passed
+                step = max(1, round((rx - self.rx_time) / self.period_s))
+                self.c.encoder_lost += step - 1
+            self.rx_time = rx
+            self.sample_index += step
             self.last_counter = self.sample_index & 0xFF
             self.fresh = True
 

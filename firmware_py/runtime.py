@@ -95,6 +95,7 @@ class BusIO:
     RX_IGNORED = frozenset({codec.TORQUE_ID, codec.CTRL_STATUS_ID, codec.EMU_STATUS_ID})
 
     ready = True  # no drive to bring up on the project's own bus
+    period_s = None  # samples are indexed by their counter (profiles without one index by receive time)
 
     def __init__(self, bus: can.BusABC, counters: Counters, rad_per_count: float = 1.0) -> None:
         self.bus = bus
@@ -227,7 +228,8 @@ class Firmware:
         self.bus = bus
         self.events: list[tuple[float, str]] = []   # state changes (rare; not on the normal tick path)
         if self.profile == "odrive-cansimple":
-            self.io = OdriveBusIO(bus, self.counters, profile, self._event, dry_run=dry_run)
+            self.io = OdriveBusIO(bus, self.counters, profile, self._event, dry_run=dry_run,
+                                  period_s=1.0 / params.rate_hz)
         else:
             self.io = BusIO(bus, self.counters, self.enc_rad_per_count)
             self.io.enable_wanted = dry_run
@@ -448,6 +450,7 @@ class Firmware:
     def run_lockstep(self, idle_timeout_s: float = 0.05) -> None:
         """Tick on each accepted encoder frame; an idle bus is waited on, never ticked on."""
         io = self.io
+        io.period_s = None  # lockstep has no time: samples are never indexed by their receive times
         while not self.stop:
             msg = io.bus.recv(idle_timeout_s)
             if msg is None:

@@ -439,3 +439,23 @@ def test_project_profile_is_the_unchanged_busio(paper):
             assert type(fw.io) is BusIO and fw.io.ready and fw.io.service(fw.state) is None
     finally:
         bus.shutdown()
+
+
+def test_estimate_pairs_are_indexed_by_receive_time_and_gaps_counted(osc):
+    """CAN Simple has no counter: a missing pair shows only in the receive times, which index the samples (the
+    plausibility monitor needs the periods between them) and count the gap as lost."""
+    from firmware_py.runtime import Counters
+
+    c = Counters()
+    bus = can.Bus(interface="virtual", channel=f"od-index-{next(_chan)}")
+    try:
+        io = OdriveBusIO(bus, c, osc.bus, period_s=0.001)
+        seen = []
+        for t in (10.0, 10.00105, 10.0030, 10.0041):  # the pair at ~10.002 never came; jitter < T/2
+            for n in osc.bus.node_ids:
+                io.handle(can.Message(arbitration_id=od.arb_id(n, od.GET_ENCODER_ESTIMATES),
+                                      data=od.encode_encoder_estimates(0.1, 0.0), is_extended_id=False, timestamp=t))
+            seen.append(io.sample_index)
+        assert seen == [0, 1, 3, 4] and c.encoder_lost == 1
+    finally:
+        bus.shutdown()
