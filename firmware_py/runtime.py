@@ -71,7 +71,7 @@ class Counters:
     __slots__ = ("encoder_ok", "encoder_bad_crc", "encoder_bad_length", "encoder_repeat", "encoder_out_of_window",
                  "encoder_lost", "encoder_superseded", "encoder_stale", "encoder_implausible", "encoder_resync",
                  "unknown_id", "own_or_ignored", "enable", "estop", "misses", "torque_sent", "status_sent",
-                 "send_errors", "heartbeat")
+                 "send_errors", "heartbeat", "drive_status")
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -92,7 +92,7 @@ class BusIO:
     window, so RESYNC_RUN (3) consecutive in-sequence frames restart the count (`encoder_resync`; the gap is
     unknown). A resync while ENABLED faults (ENCODER_COUNTER): the samples in between are lost."""
 
-    RX_IGNORED = frozenset({codec.TORQUE_ID, codec.CTRL_STATUS_ID, codec.EMU_STATUS_ID})
+    RX_IGNORED = frozenset({codec.TORQUE_ID, codec.CTRL_STATUS_ID})
 
     ready = True  # no drive to bring up on the project's own bus
     period_s = None  # samples are indexed by their counter (profiles without one index by receive time)
@@ -110,6 +110,8 @@ class BusIO:
         self.enable_wanted = False        # an Enable request is pending or in force
         self.estop = False
         self.resynced = False             # the counter restarted since the last tick (see the class docstring)
+        self.drive_tripped = False        # EmuStatus showed the drive's watchdog trip since the last tick
+        self._drive_watchdog = -1
         self._resync_counter = -1
         self._resync_run = 0
         self._torque_counter = 0
@@ -123,6 +125,8 @@ class BusIO:
             return
         if fid == codec.ENCODER_ID:
             self._encoder(msg)
+        elif fid == codec.EMU_STATUS_ID:
+            self._drive_status(msg)
         elif handle_operator_frame(self, msg):
             pass
         elif fid in self.RX_IGNORED:
@@ -171,13 +175,28 @@ class BusIO:
         self.rx_time = msg.timestamp
         self.fresh = True
 
+    def _drive_status(self, msg: can.Message) -> None:
+        """The drive's status: a watchdog that has just tripped means our torque is not arriving (lost on the
+        way, or we were too slow) while we may believe we are controlling: an edge, reported by service()."""
+        v = codec.decode_emu_status(msg.data)
+        if v is None:
+            self.c.own_or_ignored += 1  # a damaged status frame: nothing to act on (counted with the ignored)
+            return
+        self.c.drive_status += 1
+        if v[0] == codec.WATCHDOG_TRIPPED and self._drive_watchdog != codec.WATCHDOG_TRIPPED:
+            self.drive_tripped = True
+        self._drive_watchdog = v[0]
+
     def q(self) -> tuple[float, float]:
         """Joint angles [rad] of the last accepted sample."""
         r = self.rad_per_count
         return self.counts[0] * r, self.counts[1] * r
 
-    def service(self, state: int) -> str | None:  # noqa: ARG002
-        """Drive management per tick: none on the project's own bus."""
+    def service(self, state: int) -> str | None:
+        """Drive supervision per tick: the drive's watchdog tripping while ENABLED faults (DRIVE)."""
+        tripped, self.drive_tripped = self.drive_tripped, False
+        if tripped and state == ENABLED:
+            return "the drive's watchdog tripped (EmuStatus): our torque commands are not arriving"
         return None
 
     def drain(self) -> None:

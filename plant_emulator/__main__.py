@@ -50,7 +50,7 @@ def run() -> int:
             "watchdog_final": emu.watchdog, "profile": sc.bus.profile,
             **({"axes": [{"node_id": a.node_id, "state": a.state, "error": a.error, "watchdog_trips": a.trips}
                          for a in emu.axes]} if hasattr(emu, "axes") else {}),
-            "injected": emu.injector.counts if emu.injector is not None else {},
+            "injected": emu.injected,
             "telemetry": {"sent": emu.telemetry.sent, "dropped": emu.telemetry.dropped}})
     return 0 if completed else 1
 

@@ -13,6 +13,11 @@ Emulator (encoder frames, 0x100):
   duplicate@AT:n=N       send N consecutive frames twice
   stuck@AT:ms=D          freeze the counts at their value at AT for D ms (frames stay valid)
   noise@AT:ms=D,counts=C add seeded uniform noise of +-C counts for D ms
+Emulator (received Torque frames, 0x110; realtime only: lockstep would wait forever for a dropped command):
+  torque-drop@AT:n=N     discard N consecutive received torque frames (the drive sees a counter gap)
+  torque-corrupt@AT:n=N  flip one random bit in N consecutive received torque frames (the CRC catches it)
+  torque-replay@AT       process a valid torque frame from 12 frames ago again (only the counter catches it)
+  torque-duplicate@AT:n=N process N consecutive torque frames twice (a counter repeat)
 Launcher (processes):
   kill-controller@AT, kill-emulator@AT, kill-recorder@AT   SIGKILL
   pause-controller@AT:ms=D                                 SIGSTOP for D ms, then SIGCONT (a host stall)
@@ -27,10 +32,13 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-EMULATOR_KINDS = ("drop", "drop-burst", "delay", "corrupt", "replay", "duplicate", "stuck", "noise")
+ENCODER_KINDS = ("drop", "drop-burst", "delay", "corrupt", "replay", "duplicate", "stuck", "noise")
+TORQUE_KINDS = ("torque-drop", "torque-corrupt", "torque-replay", "torque-duplicate")
+EMULATOR_KINDS = ENCODER_KINDS + TORQUE_KINDS
 PROCESS_KINDS = ("kill-controller", "kill-emulator", "kill-recorder", "pause-controller")
 KEYS = {"drop": {"rate"}, "drop-burst": {"n"}, "delay": {"ms"}, "corrupt": {"n"}, "replay": set(),
-        "duplicate": {"n"}, "stuck": {"ms"}, "noise": {"ms", "counts"}, "kill-controller": set(),
+        "duplicate": {"n"}, "stuck": {"ms"}, "noise": {"ms", "counts"}, "torque-drop": {"n"},
+        "torque-corrupt": {"n"}, "torque-replay": set(), "torque-duplicate": {"n"}, "kill-controller": set(),
         "kill-emulator": set(), "kill-recorder": set(), "pause-controller": {"ms"}}
 
 
@@ -79,6 +87,20 @@ def parse(spec: str) -> Injection:
     return Injection(kind, at_s, params, text)
 
 
+def _countdown(inj: EncoderInjector | TorqueInjector, i: int, s: Injection, what: str) -> bool:
+    """For the "n consecutive frames" kinds: announce spec i at its first frame, then True for n frames
+    (each counted in `inj.counts`)."""
+    if i not in inj.started:
+        inj.started.add(i)
+        inj.state[i] = int(s.get("n", 1))
+        inj.event(f"inject {s.kind}: {what}")
+    if inj.state[i] > 0:
+        inj.state[i] -= 1
+        inj.counts[s.kind] += 1
+        return True
+    return False
+
+
 class EncoderInjector:
     """Applies the emulator injections to each outgoing encoder frame.
 
@@ -86,7 +108,7 @@ class EncoderInjector:
     (possibly none, possibly several); `encode` is applied by the caller."""
 
     def __init__(self, specs: list[Injection], seed: int, event: Callable[[str], None]) -> None:
-        self.specs = [s for s in specs if s.emulator]
+        self.specs = [s for s in specs if s.kind in ENCODER_KINDS]
         self.rng = random.Random(0x1AFE ^ seed)
         self.event = event
         self.t0: float | None = None
@@ -94,7 +116,7 @@ class EncoderInjector:
         self.held: list[tuple[int, int, int]] = []
         self.state: dict[int, float] = {}   # per spec: frames still to affect / end time
         self.started: set[int] = set()
-        self.counts = {k: 0 for k in EMULATOR_KINDS}
+        self.counts = {k: 0 for k in ENCODER_KINDS}
         self.stuck_value: tuple[int, int] | None = None
 
     def start(self, now: float) -> None:
@@ -128,13 +150,7 @@ class EncoderInjector:
             if t < s.at:
                 continue
             if k in ("drop-burst", "corrupt", "duplicate"):
-                if i not in self.started:
-                    n = int(s.get("n", 1))
-                    self.state[i] = n
-                    self._begin(i, s, f"{n} frame(s) from counter {index & 0xFF}")
-                if self.state[i] > 0:
-                    self.state[i] -= 1
-                    self.counts[k] += 1
+                if _countdown(self, i, s, f"{int(s.get('n', 1))} frame(s) from counter {index & 0xFF}"):
                     if k == "drop-burst":
                         send = False
                     elif k == "corrupt":
@@ -172,6 +188,57 @@ class EncoderInjector:
         self.history.append((c1, c2, index))
         if send:
             out.append((c1, c2, index, bit))
+            out.extend(extra)
+        return out
+
+
+class TorqueInjector:
+    """Applies the torque-direction injections to each received Torque frame before the emulator classifies it.
+
+    `frames(data, now)` returns the payloads to classify now, in order (possibly none, possibly several): the
+    emulator's own CRC and counter checks then have to catch them, as a drive's would."""
+
+    def __init__(self, specs: list[Injection], seed: int, event: Callable[[str], None]) -> None:
+        self.specs = [s for s in specs if s.kind in TORQUE_KINDS]
+        self.rng = random.Random(0x70C ^ seed)
+        self.event = event
+        self.t0: float | None = None
+        self.history: deque[bytes] = deque(maxlen=12)
+        self.state: dict[int, int] = {}
+        self.started: set[int] = set()
+        self.counts = {k: 0 for k in TORQUE_KINDS}
+
+    def start(self, now: float) -> None:
+        if self.t0 is None:
+            self.t0 = now
+
+    def frames(self, data: bytes, now: float) -> list[bytes]:
+        if self.t0 is None or not self.specs:
+            self.history.append(data)
+            return [data]
+        t = now - self.t0
+        original, out, extra, send = data, [], [], True
+        for i, s in enumerate(self.specs):
+            if t < s.at:
+                continue
+            k = s.kind
+            if k == "torque-replay":
+                if i not in self.started and len(self.history) == self.history.maxlen:
+                    self.started.add(i)
+                    self.event(f"inject {k}: a torque frame from {self.history.maxlen} frames ago processed again")
+                    out.append(self.history[0])
+                    self.counts[k] += 1
+                continue
+            if _countdown(self, i, s, f"{int(s.get('n', 1))} received torque frame(s)"):
+                if k == "torque-drop":
+                    send = False
+                elif k == "torque-corrupt":
+                    data = flip_bit(data, self.rng.randrange(8 * len(data)))
+                else:
+                    extra.append(data)
+        self.history.append(original)
+        if send:
+            out.append(data)
             out.extend(extra)
         return out
 

@@ -25,7 +25,14 @@ import can
 from can_dbc import codec
 from can_dbc import odrive as od
 from plant_emulator.emulator import EmulatedDrive
-from plant_emulator.injection import EncoderInjector, Injection, flip_bit
+from plant_emulator.injection import (
+    ENCODER_KINDS,
+    TORQUE_KINDS,
+    EncoderInjector,
+    Injection,
+    TorqueInjector,
+    flip_bit,
+)
 from plant_emulator.odrive_axis import OdriveAxis
 from tools.config import Scenario
 from tools.telemetry import TelemetrySender
@@ -74,13 +81,37 @@ class EmulatorProcess:
         self._enc_counter = 0
         self._status_counter = 0
         self.injector: EncoderInjector | None = None
+        self.torque_injector: TorqueInjector | None = None
 
     def set_injections(self, specs: list[Injection]) -> None:
-        """Encoder-side fault injection (plant_emulator/injection.py); each injection is an event."""
+        """Emulator-side fault injection (plant_emulator/injection.py): on the encoder frames sent and on the
+        torque frames received; each injection is an event."""
         emu = [s for s in specs if s.emulator]
-        if emu:
+        if any(s.kind in ENCODER_KINDS for s in emu):
             self.injector = EncoderInjector(emu, self.sc.run.seed, self.event)
+        if any(s.kind in TORQUE_KINDS for s in emu):
+            self.torque_injector = TorqueInjector(emu, self.sc.run.seed, self.event)
+        if emu:
             self.event("injections armed: " + "; ".join(s.text for s in emu))
+
+    @property
+    def injected(self) -> dict[str, int]:
+        """Frames each injection kind touched (emulator.json `injected`)."""
+        return {**(self.injector.counts if self.injector else {}),
+                **(self.torque_injector.counts if self.torque_injector else {})}
+
+    def classify_received(self, msg: can.Message, now: float) -> tuple[float, float, int, int] | None:
+        """classify(), after the torque-direction injections (realtime): the last valid command, or None."""
+        ti = self.torque_injector
+        if ti is None or msg.arbitration_id != codec.TORQUE_ID or msg.is_extended_id or msg.is_error_frame:
+            return self.classify(msg)
+        cmd = None
+        for data in ti.frames(bytes(msg.data), now):
+            c = self.classify(can.Message(arbitration_id=codec.TORQUE_ID, data=data, is_extended_id=False,
+                                          timestamp=msg.timestamp))
+            if c is not None:
+                cmd = c
+        return cmd
 
     # --- frames ------------------------------------------------------------------------------
     def _send(self, fid: int, data: bytes) -> None:
@@ -280,7 +311,7 @@ class EmulatorProcess:
             if taken is not None:
                 sample_instant[(m - 1) & 0xFF] = taken
             if msg is not None:
-                cmd = self.classify(msg)
+                cmd = self.classify_received(msg, now)
                 if cmd is not None and not self.estopped and (plant_origin is not None or cmd[3] >= 0):
                     tau1, tau2, counter, echo = cmd  # (the plant waits for the first enabled command)
                     if plant_origin is None:
@@ -291,6 +322,8 @@ class EmulatorProcess:
                         self.event("plant started on the first enabled torque frame")
                         if self.injector is not None:
                             self.injector.start(now)
+                        if self.torque_injector is not None:
+                            self.torque_injector.start(now)
                     t_plant = now - plant_origin
                     plant.advance_to(t_plant)
                     enabled_cmd = echo >= 0

@@ -82,12 +82,12 @@ def test_bad_inject_spec_is_one_line_exit_2():
 
 @needs_netns
 def test_bsm_hil_faults_every_row_meets_its_bounds(tmp_path):
-    """The whole safety table against the real processes on the default bus (CI-sized: ~50 s)."""
+    """The whole safety table against the real processes on the default bus (CI-sized: ~30-90 s)."""
     p = subprocess.run([sys.executable, "-m", "tools.cli", "faults", "--out", str(tmp_path)], capture_output=True,
                        text=True, timeout=240, cwd=ROOT)
     assert p.returncode == 0, p.stdout + p.stderr
     rows = json.loads((tmp_path / "faults.json").read_text())
-    assert len(rows) >= 12 and all(not r["misses"] for r in rows)
+    assert len(rows) >= 17 and all(not r["misses"] for r in rows)
     assert "rows met their bounds" in p.stdout
     by = {r["inject"].split("@")[0].split(":")[0]: r for r in rows}
     assert by["pause-controller"]["detect_ms"] <= 21.0 and by["kill-controller"]["detect_ms"] <= 21.0
@@ -97,6 +97,14 @@ def test_bsm_hil_faults_every_row_meets_its_bounds(tmp_path):
     # valid frames with wrong values: caught by the firmware's plausibility monitor, as the fault they are
     assert by["stuck"]["detect_ms"] <= 31.0 and "model residual" in by["stuck"]["fault_reason"]
     assert by["noise"]["detect_ms"] <= 6.0 and "speed/acceleration" in by["noise"]["fault_reason"]
+    # the torque direction: the drive's own checks count every frame; a long loss trips its watchdog, and the
+    # controller learns it from EmuStatus and faults
+    for k in ("torque-corrupt", "torque-replay", "torque-duplicate"):
+        assert by[k]["detected"] >= by[k]["injected"] > 0
+    inj = {r["inject"]: r for r in rows}
+    assert inj["torque-drop@0.15:n=3"]["detected"] >= 3
+    long_loss = inj["torque-drop@0.15:n=40"]
+    assert long_loss["detect_ms"] <= 21.0 and "watchdog tripped" in long_loss["fault_reason"]
 
 
 def test_injections_selectable_from_config():
@@ -141,3 +149,30 @@ def test_a_tick_stalled_after_its_age_check_sends_no_torque_from_old_data(paper,
         assert enabled == [] and fw.counters.encoder_stale == 1 and fw.missed_in_row == 1
     else:
         assert len(enabled) == 1  # lockstep / the old behaviour: sent (lockstep is immune to host stalls)
+
+
+def test_torque_injector_kinds_counted_by_the_emulator_checks():
+    """Torque-direction injections into the emulator's own classifier: every frame counted as what it is."""
+    from plant_emulator.injection import TorqueInjector
+    from plant_emulator.process import EmulatorProcess
+    from tools.config import load_scenario
+
+    sc = load_scenario(ROOT / "config" / "digital-1k.yaml")
+    bus = can.Bus(interface="virtual", channel="torque-inj-unit")
+    try:
+        emu = EmulatorProcess(sc, bus)
+        events: list[str] = []
+        specs = [parse(x) for x in ("torque-drop@0.003:n=2", "torque-corrupt@0.01:n=1", "torque-replay@0.02",
+                                    "torque-duplicate@0.03:n=1")]
+        emu.torque_injector = TorqueInjector(specs, 0, events.append)
+        emu.torque_injector.start(0.0)
+        for k in range(40):
+            data = codec.encode_torque(0.5, -0.25, k & 0xFF, k & 0xFF, codec.FLAG_ENABLED)
+            emu.classify_received(can.Message(arbitration_id=codec.TORQUE_ID, data=data, is_extended_id=False),
+                                  k * 1e-3)
+        c = emu.c
+        assert (c.torque_lost, c.torque_bad_crc, c.torque_out_of_window, c.torque_repeat) == (2 + 1, 1, 1, 1)
+        assert emu.injected == {"torque-drop": 2, "torque-corrupt": 1, "torque-replay": 1, "torque-duplicate": 1}
+        assert sum(e.startswith("inject torque-") for e in events) == 4
+    finally:
+        bus.shutdown()

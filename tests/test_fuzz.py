@@ -101,7 +101,7 @@ def test_frame_fuzz_100k_nothing_escapes_and_counts_are_exact():
     c = fuzz_frames(n, seed=2)
     d = c.as_dict()
     per_frame = ("encoder_ok", "encoder_bad_crc", "encoder_bad_length", "encoder_repeat", "encoder_out_of_window",
-                 "unknown_id", "own_or_ignored", "enable", "estop")
+                 "unknown_id", "own_or_ignored", "enable", "estop", "drive_status")
     assert sum(d[k] for k in per_frame) == n, d
     assert d["encoder_ok"] > 0 and d["encoder_bad_crc"] > 0 and d["unknown_id"] > 0
 

@@ -53,6 +53,8 @@ class Row:
     counter: str | None = None  # controller counter that must count every injected frame
     record: bool = False
     reason: str | None = None   # the FAULT event must say this (the fault was detected as this fault)
+    counter_side: str = "controller"  # whose counters must count every injected frame: controller or emulator
+    detect_by: str = "controller"     # controller: its FAULT event; watchdog: the emulator's watchdog trip
     duration: float = 0.6
 
 
@@ -80,10 +82,11 @@ ROWS = [
         "zero torque; never a torque from data older than 2 ms", 2 * T * 1e3, 4 * T * 1e3, True),
     Row("controller paused (50 ms host stall)", "pause-controller@0.15:ms=50", "SIGSTOP to the controller for 50 ms",
         "emulator watchdog: no valid command for 20 ms -> TRIPPED; the controller on resume: stale -> FAULT",
-        "emulator zero torque at the trip; the controller stays in FAULT", WATCHDOG_MS, WATCHDOG_MS + 1, True),
+        "emulator zero torque at the trip; the controller stays in FAULT", WATCHDOG_MS, WATCHDOG_MS + 1, True,
+        detect_by="watchdog"),
     Row("controller killed", "kill-controller@0.15", "SIGKILL to the controller",
         "emulator watchdog: no valid command for 20 ms -> TRIPPED",
-        "emulator zero torque at the trip", WATCHDOG_MS, WATCHDOG_MS + 1, False),
+        "emulator zero torque at the trip", WATCHDOG_MS, WATCHDOG_MS + 1, False, detect_by="watchdog"),
     Row("stuck encoder value (100 ms, joint moving)", "stuck@0.15:ms=100",
         "counts frozen for 100 ms while the arm moves, frames stay valid",
         "controller: model residual (torque the nominal model cannot explain) over its limit for 3 samples "
@@ -94,6 +97,23 @@ ROWS = [
         "controller: sample beyond the speed/acceleration limits -> rejected (a miss); 2 within 20 samples "
         "-> FAULT ENCODER_IMPLAUSIBLE", "zero torque; no noisy sample beyond the limits reaches the law",
         NOISE_DET_MS, NOISE_DET_MS + 1, True, reason="speed/acceleration limits"),
+    Row("torque frames lost (burst of 3)", "torque-drop@0.15:n=3", "3 consecutive torque frames never reach the drive",
+        "emulator (the drive): counter gap counted as lost (torque_lost)",
+        "the drive holds the last torque for 3 periods (< its 20 ms watchdog)", None, None, False, "torque_lost",
+        counter_side="emulator"),
+    Row("torque frames lost (40 in a row)", "torque-drop@0.15:n=40", "40 ms of torque frames never reach the drive",
+        "emulator watchdog: no valid command for 20 ms -> TRIPPED; the controller sees EmuStatus TRIPPED -> FAULT "
+        "DRIVE", "emulator zero torque at the trip (latched); the controller stays in FAULT", WATCHDOG_MS,
+        WATCHDOG_MS + 1, True, reason="watchdog tripped", detect_by="watchdog"),
+    Row("torque payload corrupted (bit flip)", "torque-corrupt@0.15:n=1", "one random bit flipped in one torque frame",
+        "emulator: CRC-8 mismatch -> rejected (torque_bad_crc)", "frame ignored; the last torque held one period",
+        None, None, False, "torque_bad_crc", counter_side="emulator"),
+    Row("replayed torque frame", "torque-replay@0.15", "a valid torque frame from 12 frames ago processed again",
+        "emulator: counter jump > 8 -> rejected (torque_out_of_window)", "frame ignored", None, None, False,
+        "torque_out_of_window", counter_side="emulator"),
+    Row("duplicated torque frame", "torque-duplicate@0.15:n=1", "one torque frame processed twice",
+        "emulator: counter repeat -> rejected (torque_repeat)", "frame ignored", None, None, False, "torque_repeat",
+        counter_side="emulator"),
     Row("recorder killed", "kill-recorder@0.15", "SIGKILL to the recorder",
         "launcher: none needed (the recorder is not in the loop)", "the loop runs on; the recording is partial",
         None, None, False, record=True),
@@ -157,10 +177,7 @@ def measure(row: Row, out: Path, rc: int) -> dict[str, Any]:
         miss.append(f"faulted for another reason: {res['fault_reason']}")
     t_wd = _first(eev, "watchdog tripped", after=t_inj)
     kind = row.inject.split("@")[0].split(":")[0]
-    if kind in ("pause-controller", "kill-controller"):
-        t_det = t_wd
-    else:
-        t_det = t_fault
+    t_det = t_wd if row.detect_by == "watchdog" else t_fault
     if row.det_bound_ms is not None:
         if t_det is None:
             miss.append("not detected")
@@ -195,13 +212,14 @@ def measure(row: Row, out: Path, rc: int) -> dict[str, Any]:
     if cinfo is not None:
         cc = cinfo["counters"]
         if row.counter is not None:
+            counts = (einfo or {}).get("counters", {}) if row.counter_side == "emulator" else cc
             n_inj = (einfo or {}).get("injected", {}).get(kind, 0)
             res["injected"] = n_inj
-            res["detected"] = cc[row.counter]
+            res["detected"] = counts.get(row.counter, 0)
             if n_inj == 0:
                 miss.append("nothing injected")
-            elif cc[row.counter] < n_inj:
-                miss.append(f"{row.counter} {cc[row.counter]} < {n_inj} injected")
+            elif res["detected"] < n_inj:
+                miss.append(f"{row.counter_side} {row.counter} {res['detected']} < {n_inj} injected")
         if row.expect_fault:
             if cinfo["final_state"] != "FAULT":
                 miss.append(f"controller final state {cinfo['final_state']}, not FAULT")
