@@ -122,3 +122,62 @@ def test_digital_law_lockstep_over_the_bus_matches_the_sim_with_delays_and_jitte
     over_bus = join_logs(sc, np.load(tmp_path / "controller" / "controller.npy"),
                          np.load(tmp_path / "emulator" / "emulator.npy"))
     assert np.array_equal(over_bus, simulate(sc).series)
+
+
+EXTERNAL_DRIVE_SCRIPT = """
+import signal, subprocess, sys, time
+cfg, out = sys.argv[1], sys.argv[2]
+# the "real drive": the emulator, started by someone else, already on the bus
+drive = subprocess.Popen([sys.executable, "-m", "plant_emulator", "--config", cfg, "--bus", "udp-netns",
+                          "--timing", "realtime", "--out", out + "/drive"], stdout=subprocess.PIPE, text=True)
+for line in drive.stdout:
+    if line.strip() == "READY":
+        break
+r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--config", cfg, "--bus", "udp-netns",
+                    "--drive", "external", "--duration", "1.0", "--out", out + "/run", "--no-plots"],
+                   capture_output=True, text=True, timeout=120)
+drive.send_signal(signal.SIGTERM)
+drive.wait(timeout=30)
+print(r.stdout)
+print(r.stderr, file=sys.stderr)
+sys.exit(r.returncode)
+"""
+
+
+@needs_netns
+def test_external_drive_mode_runs_only_the_controller_and_reports_without_truth(tmp_path):
+    """`bsm-hil run --drive external` (a real drive on the bus): no emulator started, the controller enabled,
+    supervised and stopped, a report on measured positions and the observer's velocity. The 'real drive' here
+    is an emulator someone else started in the same private namespace."""
+    from tools.netns import HOST_NETNS_ENV, current_netns, unshare_command
+
+    script = tmp_path / "drive.py"
+    script.write_text(EXTERNAL_DRIVE_SCRIPT)
+    env = dict(os.environ, **{HOST_NETNS_ENV: current_netns()})
+    cmd = [*unshare_command(), sys.executable, "-m", "tools.netns", sys.executable, str(script),
+           str(ROOT / "config" / "digital-1k.yaml"), str(tmp_path)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=ROOT, env=env)
+    assert p.returncode == 0, p.stdout + p.stderr
+    run = tmp_path / "run"
+    assert not (run / "emulator").exists()  # the launcher started no emulator
+    assert "EXTERNAL drive" in p.stdout and "no ground truth" in p.stdout
+    hil = json.loads((run / "hil.json").read_text())
+    m = json.loads((run / "metrics.json").read_text())
+    assert hil["drive"] == "external" and hil["torque_frames"]["accepted_enabled"] is None
+    # mechanics, not timing: a host stall may fault the controller early (then it sends zero torque to the end)
+    assert hil["ticks_with_law"] > 20 and hil["torque_frames"]["sent"] > 300, (hil["controller"],
+                                                                              hil.get("host_stalls"))
+    assert m["ground_truth"] is False and m["all_true_constraints_held"] is None
+    assert "margin_delta1" in m["joints"][0] and "margin_delta2_true" not in m["joints"][0]
+    drive = json.loads((tmp_path / "drive" / "emulator.json").read_text())
+    assert drive["counters"]["torque_ok"] > 20  # the drive really got enabled torque from this controller
+
+
+@pytest.mark.parametrize(("extra", "what"), [
+    (["--timing", "lockstep"], "lockstep needs the emulator"),
+    (["--bus", "udp-netns"], "private network namespace of its own"),
+    (["--bus", "virtual"], "in-process only"),
+])
+def test_external_drive_mode_refuses_what_cannot_work(extra, what):
+    r = bsm("run", "--drive", "external", *extra, "--duration", "0.5", "--out", "/tmp/bsm-hil-ext-refused")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and what in r.stderr, r.stderr

@@ -157,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
     r.add_argument("--out", default="out/run", help="output directory (default: out/run)")
     r.add_argument("--cpu", type=int, help="pin the controller to this CPU (realtime)")
+    r.add_argument("--drive", choices=("emulated", "external"), default="emulated",
+                   help="emulated: start the plant emulator; external: a real drive is on the bus (docs/deploy.md)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     r.add_argument("--check", action="store_true", help="exit 1 unless all constraints held")
     r.add_argument("--quiet", action="store_true", help="no progress, no summary")

@@ -219,6 +219,19 @@ def join_logs(sc: Scenario, ctrl: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.array(rows, dtype=float).reshape(-1, len(COLUMNS))
 
 
+def measured_series(ctrl: np.ndarray) -> np.ndarray:
+    """A real drive has no ground truth: one row per tick that ran the law with the measured positions, the
+    true-velocity columns NaN and the torque the controller sent (sim's COLUMNS)."""
+    ci = {n: i for i, n in enumerate(TICK_COLUMNS)}
+    used = ctrl[ctrl[:, ci["sample_index"]] >= 0]
+    nan = np.full(len(used), np.nan)
+    cols = {"t": used[:, ci["t"]], "q1": used[:, ci["q1"]], "q2": used[:, ci["q2"]], "dq1": nan, "dq2": nan}
+    for name in COLUMNS:
+        if name not in cols:
+            cols[name] = used[:, ci[name]]
+    return np.column_stack([cols[n] for n in COLUMNS]).reshape(-1, len(COLUMNS))
+
+
 def _percentiles(x: np.ndarray) -> dict[str, float]:
     if len(x) == 0:
         return {}
@@ -233,6 +246,19 @@ def run_hil(args: Any, sc: Scenario) -> int:
     except BusSpecError as e:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 2
+    external = getattr(args, "drive", "emulated") == "external"
+    if external:
+        why = None
+        if args.timing != "realtime":
+            why = "--timing lockstep needs the emulator (a real drive keeps its own time)"
+        elif spec.kind == "virtual":
+            why = "--bus virtual is in-process only: no drive can be on it"
+        elif spec.kind == "udp-netns" and not in_private_netns():
+            why = ("--bus udp-netns would run in a private network namespace of its own, where no external drive "
+                   "can be; use socketcan:can0, or run inside the namespace that holds the drive")
+        if why is not None:
+            print(f"bsm-hil: --drive external: {why}", file=sys.stderr)
+            return 2
     if spec.kind == "udp-netns" and not in_private_netns():
         from tools.netns import NetnsError, reexec_in_private_netns
 
@@ -250,14 +276,19 @@ def run_hil(args: Any, sc: Scenario) -> int:
     except InjectionError as e:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 2
+    if external and any(i.emulator or i.kind == "kill-emulator" for i in injections):
+        print("bsm-hil: --drive external: emulator-side injections need --drive emulated", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "injections.json").unlink(missing_ok=True)
+    for stale in ("emulator/emulator.json", "emulator/emulator.npy"):
+        (out / stale).unlink(missing_ok=True)
     quiet = args.quiet
     duration = sc.run.duration_s
     say = (lambda *a: None) if quiet else print
     say(f"bsm-hil run: {sc.name}, law {sc.controller.law}, {sc.controller.rate_hz:g} Hz, {args.timing}, "
-        f"bus {spec}, {duration:g} s")
+        f"bus {spec}, {duration:g} s" + (", EXTERNAL drive (no emulator started)" if external else ""))
     try:
         bus = open_bus(spec)
     except BusSpecError as e:
@@ -286,7 +317,7 @@ def run_hil(args: Any, sc: Scenario) -> int:
             children.append(_start("controller", "firmware_py", ctrl_args, quiet))
             if not children[0].wait_ready(20):
                 died = "controller"
-        if died is None:
+        if died is None and not external:
             emu_inject = [a for i in injections if i.emulator for a in ("--inject", i.text)]
             children.append(_start("emulator", "plant_emulator",
                                    _child_args(args, spec, out / "emulator") + tele + emu_inject, quiet))
@@ -300,14 +331,14 @@ def run_hil(args: Any, sc: Scenario) -> int:
                                        tele[1] if tele else None)
             injector.arm()
             t_end = time.monotonic() + (duration + 0.5 if args.timing == "realtime" else max(60.0, 20 * duration + 30))
-            emu = children[1]
+            emu = children[1] if not external else None
             while time.monotonic() < t_end:
                 if args.timing == "lockstep" and emu.proc.poll() is not None:
                     break
                 if children[0].proc.poll() is not None and "controller" not in injector.killed:
                     died = "controller"
                     break
-                if emu.proc.poll() is not None and "emulator" not in injector.killed:
+                if emu is not None and emu.proc.poll() is not None and "emulator" not in injector.killed:
                     died = "emulator"
                     break
                 time.sleep(0.02)
@@ -338,15 +369,19 @@ def run_hil(args: Any, sc: Scenario) -> int:
             if c.name == died:
                 print("\n".join(f"  {died}: {x}" for x in c.lines[-10:]), file=sys.stderr)
         return 1
-    return report(out, sc, args, spec, interrupted)
+    return report(out, sc, args, spec, interrupted, external)
 
 
-def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool) -> int:
+def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool, external: bool = False) -> int:
     from tools.report import write_sim_outputs
 
     ctrl, cinfo = _load(out / "controller", "controller")
-    truth, einfo = _load(out / "emulator", "emulator")
-    series = join_logs(sc, ctrl, truth)
+    if external:  # a real drive: its counters and truth are not ours to read
+        einfo = {"counters": {}, "events": [], "completed": None}
+        series = measured_series(ctrl)
+    else:
+        truth, einfo = _load(out / "emulator", "emulator")
+        series = join_logs(sc, ctrl, truth)
     if len(series) == 0:
         print("bsm-hil: the controller never ran the law (no enabled ticks); see controller.json", file=sys.stderr)
         return 1
@@ -354,7 +389,7 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool)
     lat_us = ctrl[:, ci["lateness_ns"]] / 1e3
     work_us = ctrl[:, ci["work_ns"]] / 1e3
     cc, ec = cinfo["counters"], einfo["counters"]
-    res = SimResult(sc, series, tuple(cinfo.get("barrier_hits", (0, 0))), 0, 0.0)
+    res = SimResult(sc, series, tuple(cinfo.get("barrier_hits", (0, 0))), 0, 0.0, ground_truth=not external)
     summary = write_sim_outputs(out, {sc.controller.law: res}, plots=not args.no_plots)
     metrics = json.loads((out / "metrics.json").read_text())
     hil = {
@@ -363,16 +398,17 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool)
         "wake_lateness_us": _percentiles(lat_us) if args.timing == "realtime" else {},
         "work_us": _percentiles(work_us),
         "overruns": cinfo["overruns"],
-        "encoder_frames": {"sent": ec["encoder_sent"], "accepted": cc["encoder_ok"], "lost": cc["encoder_lost"],
+        "drive": "external" if external else "emulated",
+        "encoder_frames": {"sent": ec.get("encoder_sent"), "accepted": cc["encoder_ok"], "lost": cc["encoder_lost"],
                            "bad_crc": cc["encoder_bad_crc"], "repeat": cc["encoder_repeat"],
                            "stale": cc["encoder_stale"], "superseded": cc["encoder_superseded"],
                            "controller_misses": cc["misses"]},
-        "torque_frames": {"sent": cc["torque_sent"], "accepted_enabled": ec["torque_ok"], "lost": ec["torque_lost"],
-                          "bad_crc": ec["torque_bad_crc"], "repeat": ec["torque_repeat"],
-                          "wrong_echo": ec["torque_wrong_echo"]},
-        "status_frames": {"ctrl_sent": cc["status_sent"], "emu_sent": ec["status_sent"]},
+        "torque_frames": {"sent": cc["torque_sent"], "accepted_enabled": ec.get("torque_ok"),
+                          "lost": ec.get("torque_lost"), "bad_crc": ec.get("torque_bad_crc"),
+                          "repeat": ec.get("torque_repeat"), "wrong_echo": ec.get("torque_wrong_echo")},
+        "status_frames": {"ctrl_sent": cc["status_sent"], "emu_sent": ec.get("status_sent")},
         "launcher_frames": dict(LAUNCHER_SENT),
-        "watchdog_trips": ec["watchdog_trips"],
+        "watchdog_trips": ec.get("watchdog_trips"),
         "controller": {"final_state": cinfo["final_state"], "fault_bits": codec.fault_names(cinfo["fault_bits"]),
                        "events": cinfo["events"], "rt_setup": cinfo["rt_setup"]},
         "emulator": {"events": einfo["events"], "completed": einfo["completed"]},
@@ -399,9 +435,14 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool)
         w = hil["work_us"]
         print(f"tick work [us]: p50 {w['p50']:.1f}  p99 {w['p99']:.1f}  max {w['max']:.1f}")
         e, t = hil["encoder_frames"], hil["torque_frames"]
-        print(f"encoder frames: sent {e['sent']}, accepted {e['accepted']}, lost {e['lost']}, stale {e['stale']}, "
-              f"misses {e['controller_misses']};  torque frames: sent {t['sent']}, applied {t['accepted_enabled']}, "
-              f"lost {t['lost']};  watchdog trips {hil['watchdog_trips']}")
+        if external:
+            print(f"encoder frames: accepted {e['accepted']}, lost {e['lost']}, stale {e['stale']}, misses "
+                  f"{e['controller_misses']};  torque frames sent {t['sent']} (the drive's side is not visible "
+                  "from here: read its own counters)")
+        else:
+            print(f"encoder frames: sent {e['sent']}, accepted {e['accepted']}, lost {e['lost']}, stale {e['stale']}, "
+                  f"misses {e['controller_misses']};  torque frames: sent {t['sent']}, applied "
+                  f"{t['accepted_enabled']}, lost {t['lost']};  watchdog trips {hil['watchdog_trips']}")
         print(f"controller final state {cinfo['final_state']} {hil['controller']['fault_bits'] or ''}")
         if "host_stalls" in hil:
             print(stall_line(hil["host_stalls"]))

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from firmware_py.reference import Reference
-from tools.sim import SimResult
+from tools.sim import COLUMNS, SimResult
 
 
 def _r(x: float) -> float:
@@ -62,14 +62,22 @@ def compute_metrics(res: SimResult) -> dict[str, Any]:
         }
         m["holds"] = {"delta1": a_d1 <= c.kb1[j], "delta2": a_d2 <= c.kb2[j], "s": a_s <= ks[j]}
         m["holds_true"] = {"delta1": a_d1 <= c.kb1[j], "delta2": a_d2t <= c.kb2[j], "s": a_st <= ks[j]}
-        finite = bool(np.all(np.isfinite(res.series[:, 1:])))
+        if not res.ground_truth:  # a real drive: Δ1 on the measured position, no true velocity to judge
+            for key in ("max_abs_delta2_true", "max_abs_s_true", "margin_delta2_true", "margin_s_true",
+                        "observer_rms_error", "holds_true"):
+                del m[key]
+        cols = [COLUMNS.index(x) for x in COLUMNS[1:] if res.ground_truth or not x.startswith("dq") or "hat" in x]
+        finite = bool(np.all(np.isfinite(res.series[:, cols])))
         for key in ("holds", "holds_true"):
-            m[key] = {k: bool(v and finite) for k, v in m[key].items()}
+            if key in m:
+                m[key] = {k: bool(v and finite) for k, v in m[key].items()}
         held = held and all(m["holds"].values())
-        held_true = held_true and all(m["holds_true"].values())
+        held_true = held_true and all(m.get("holds_true", {"-": False}).values())
         joints.append(m)
     out = {"law": c.law, "joints": joints, "all_constraints_held": held,
-           "all_true_constraints_held": held_true, "controller_faults": res.faults}
+           "all_true_constraints_held": held_true if res.ground_truth else None, "controller_faults": res.faults}
+    if not res.ground_truth:
+        out["ground_truth"] = False
     if res.plausibility is not None:  # report mode: what the firmware's encoder monitor would have done
         p = res.plausibility
         out["plausibility"] = {

@@ -71,7 +71,8 @@ def write_plots(out: Path, results: dict[str, SimResult]) -> list[Path]:
     def velocity(j: int, ax) -> None:  # noqa: ANN001
         n = str(j + 1)
         t = primary.column("t")
-        ax.plot(*envelope(t, primary.column("dq" + n)), color="k", lw=1.0, label=f"q'{n} (true)")
+        if primary.ground_truth:
+            ax.plot(*envelope(t, primary.column("dq" + n)), color="k", lw=1.0, label=f"q'{n} (true)")
         ax.plot(*envelope(t, primary.column(f"dq{n}_hat")), color="tab:orange", lw=0.8, ls="--",
                 label=f"q'{n} estimate")
         ax.set_ylabel(f"joint {n} velocity [rad/s]")

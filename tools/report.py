@@ -18,12 +18,13 @@ def write_timeseries(path: Path, res: SimResult) -> None:
 
 def verdict_table(metrics: dict[str, Any]) -> str:
     """Per-joint max |x| / bound, paper's definition and true velocity."""
-    lines = [f"{'':8}{'|D1|/Kb1':>10}{'|D2|/Kb2':>10}{'|s|/Ks':>9}{'true D2':>9}{'true s':>8}"
-             f"{'peak tau':>10}{'TV tau':>11}{'hits':>6}"]
+    truth = metrics.get("ground_truth", True)
+    lines = [f"{'':8}{'|D1|/Kb1':>10}{'|D2|/Kb2':>10}{'|s|/Ks':>9}" + (f"{'true D2':>9}{'true s':>8}" if truth else "")
+             + f"{'peak tau':>10}{'TV tau':>11}{'hits':>6}"]
     for j, m in enumerate(metrics["joints"]):
-        lines.append(f"joint {j + 1:<2}{m['margin_delta1']:>10.3f}{m['margin_delta2']:>10.3f}"
-                     f"{m['margin_s']:>9.3f}{m['margin_delta2_true']:>9.3f}{m['margin_s_true']:>8.3f}"
-                     f"{m['peak_torque']:>10.3f}{m['torque_total_variation']:>11.4g}{m['barrier_hits']:>6}")
+        lines.append(f"joint {j + 1:<2}{m['margin_delta1']:>10.3f}{m['margin_delta2']:>10.3f}{m['margin_s']:>9.3f}"
+                     + (f"{m['margin_delta2_true']:>9.3f}{m['margin_s_true']:>8.3f}" if truth else "")
+                     + f"{m['peak_torque']:>10.3f}{m['torque_total_variation']:>11.4g}{m['barrier_hits']:>6}")
     return "\n".join(lines)
 
 
@@ -46,9 +47,12 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
     for law, r in results.items():
         m = doc if law == primary_law else comparisons[law]
         ok = "HELD" if m["all_constraints_held"] else "VIOLATED"
-        ok_true = "held" if m["all_true_constraints_held"] else "violated"
+        if r.ground_truth:
+            ok_true = "on true velocity: " + ("held" if m["all_true_constraints_held"] else "violated")
+        else:
+            ok_true = "measured positions and the observer's velocity: no ground truth from a real drive"
         parts.append(f"{r.scenario.name} {law.upper()} at {r.scenario.controller.rate_hz:g} Hz, seed "
-                     f"{r.scenario.run.seed}: constraints {ok} (on true velocity: {ok_true}); "
+                     f"{r.scenario.run.seed}: constraints {ok} ({ok_true}); "
                      f"sim {r.wall_s:.2f} s wall\n{verdict_table(m)}")
     parts.append(f"wrote {', '.join(files)} to {out}")
     return "\n".join(parts)

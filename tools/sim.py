@@ -31,6 +31,7 @@ class SimResult:
     faults: int
     wall_s: float
     plausibility: dict | None = None  # report mode: what the firmware's encoder monitor would have done
+    ground_truth: bool = True   # False (a real drive): q columns are measured, dq columns NaN, tau as sent
 
 
     def column(self, name: str) -> np.ndarray:
