@@ -3,4 +3,4 @@
 # (../shared/tools/run-in-vcan-guest.sh) or skip with a printed reason.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python -m pytest -q -rs "$@"
+python -m pytest -q -rsx "$@"   # skips and xfails print their reasons

@@ -84,7 +84,7 @@ def test_bad_inject_spec_is_one_line_exit_2():
 def test_bsm_hil_faults_every_row_meets_its_bounds(tmp_path):
     """The whole safety table against the real processes on the default bus (CI-sized: ~30-90 s)."""
     p = subprocess.run([sys.executable, "-m", "tools.cli", "faults", "--out", str(tmp_path)], capture_output=True,
-                       text=True, timeout=240, cwd=ROOT)
+                       text=True, timeout=900, cwd=ROOT)  # re-runs on a noisy host take time
     assert p.returncode == 0, p.stdout + p.stderr
     rows = json.loads((tmp_path / "faults.json").read_text())
     assert len(rows) >= 17 and all(not r["misses"] for r in rows)

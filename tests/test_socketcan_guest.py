@@ -88,10 +88,11 @@ def _need_guest(vcan_guest: Probe) -> None:
         pytest.skip(f"no SocketCAN guest: {vcan_guest.reason}")
 
 
-def _cli_run(tmp_path: Path, out: Path, timing: str, duration: float, *extra: str) -> subprocess.CompletedProcess:
+def _cli_run(tmp_path: Path, out: Path, timing: str, duration: float, *extra: str,
+             config: Path = CONFIG) -> subprocess.CompletedProcess:
     cwd = tmp_path / "guest-cwd"
     cwd.mkdir(exist_ok=True)
-    cmd = [sys.executable, "-m", "tools.cli", "run", "--config", str(CONFIG), "--bus", "socketcan:vcan0",
+    cmd = [sys.executable, "-m", "tools.cli", "run", "--config", str(config), "--bus", "socketcan:vcan0",
            "--timing", timing, "--duration", str(duration), "--out", str(out), "--no-plots", "--quiet", *extra]
     return guest(cmd, cwd=cwd, rw=[tmp_path], env=RUN_ENV)
 
@@ -177,14 +178,14 @@ def test_realtime_over_vcan0_mechanics(tmp_path):
     """1 kHz realtime over vcan0: frames flow both ways. Timing is printed, never asserted.
 
     With one (slow, UML) CPU shared by controller, plant, launcher and recorder, the controller can
-    miss two encoder periods in a row and latch ENCODER_TIMEOUT (firmware max_missed=2), or the paper's law, made
-    for 10 kHz, run at 1 kHz with missed periods can drive the arm past the monitor's max_speed
-    (ENCODER_IMPLAUSIBLE); after that it sends only disabled torque, so `accepted_enabled` stays small. That outcome
-    is reported as XFAIL
+    miss two encoder periods in a row and latch ENCODER_TIMEOUT (firmware max_missed=2), or (seen with the paper's
+    10 kHz law run at 1 kHz, before this test used digital-1k) missed periods can drive the arm past the monitor's
+    max_speed (ENCODER_IMPLAUSIBLE); after that it sends only disabled torque, so `accepted_enabled` stays small.
+    That outcome is reported as XFAIL
     with the numbers (never a silent pass); BSM_HIL_VCAN_STRICT=1 makes it a failure.
     """
     out = tmp_path / "rt"
-    r = _cli_run(tmp_path, out, "realtime", 1.0, "--ctrl-hz", "1000")
+    r = _cli_run(tmp_path, out, "realtime", 1.0, config=ROOT / "config" / "digital-1k.yaml")  # the 1 kHz product loop
     assert r.returncode == 0, _explain(r)
     assert (out / "hil.json").is_file(), _explain(r)
     info = json.loads((out / "hil.json").read_text())
