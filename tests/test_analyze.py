@@ -189,3 +189,14 @@ def test_columnar_reader_equals_the_mcap_library(runs):
                 assert list(col) == ref
             else:
                 assert np.array_equal(np.asarray(col, dtype=float), np.array(ref, dtype=float)), (topic, key)
+
+
+def test_lockstep_bus_load_is_per_control_period_not_per_wall_second(tmp_path):
+    """A lockstep run is not real time: its bus load is the bits per tick at the control rate."""
+    s = syn.write_synthetic_run(tmp_path / "ls.mcap", syn.Synthetic(500, timing="lockstep"))
+    rep = an.analyze(an.load(tmp_path / "ls.mcap")).report
+    bl = rep["bus_load"]
+    frames, ticks = rep["frames"]["total"], rep["loop"]["ticks"]
+    assert bl["lockstep"] and "load_mean" not in bl and ticks == s.cycles
+    assert bl["bits_per_period"] == pytest.approx(135 * frames / ticks, abs=0.05)
+    assert bl["load_at_control_rate"] == pytest.approx(135 * frames / ticks * s.rate_hz / 1e6, abs=1e-5)

@@ -284,6 +284,17 @@ def bus_load_section(rd: RunData, bitrate: float) -> dict[str, Any]:
     out: dict[str, Any] = {"bitrate": bitrate, "formula": "worst-case stuffing, docs/bus.md (135 bits for DLC 8)",
                            "bits_total": int(bits.sum()), "duration_s": round(dur, 6),
                            "bits_per_s": round(bits.sum() / dur, 1) if dur > 0 else None}
+    if rd.run.get("timing") == "lockstep":
+        # lockstep runs as fast as the processes allow, not in real time: bits per wall second say nothing about
+        # the bus at the control rate; the bits per control period do
+        out["lockstep"] = True
+        out["note"] = "lockstep: not real time, so no load over wall time; see bits_per_period"
+        period = 1.0 / float(rd.run["rate_hz"]) if rd.run.get("rate_hz") else None
+        ticks = len(rd.state) if rd.state is not None else 0
+        if period and ticks:
+            out["bits_per_period"] = round(bits.sum() / ticks, 1)
+            out["load_at_control_rate"] = round(bits.sum() / ticks / period / bitrate, 5)
+        return out
     if dur > 0:
         out["load_mean"] = round(bits.sum() / dur / bitrate, 5)
         for w in (0.01, 0.1):
@@ -901,6 +912,9 @@ def summary_text(doc: dict[str, Any]) -> str:
         bl = r["bus_load"].get("load_mean")
         if bl is not None:
             line += f", bus load {100 * bl:.1f} % @ {r['bus_load']['bitrate'] / 1e6:g} Mbit/s"
+        elif r["bus_load"].get("load_at_control_rate") is not None:
+            line += (f", bus load at the control rate {100 * r['bus_load']['load_at_control_rate']:.1f} % @ "
+                     f"{r['bus_load']['bitrate'] / 1e6:g} Mbit/s (lockstep: bits per period)")
         held = r["constraints"].get("all_constraints_held")
         if held is not None:
             line += f", constraints {'HELD' if held else 'VIOLATED'}"

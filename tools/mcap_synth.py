@@ -38,6 +38,7 @@ class Synthetic:
     dup_torque: set[int] = field(default_factory=set)       # cycles whose Torque frame appears twice
     bad_crc_torque: set[int] = field(default_factory=set)   # cycles whose Torque frame has a corrupt CRC
     late: dict[int, int] = field(default_factory=dict)      # cycle -> wake-up lateness [ns]
+    timing: str = "realtime"                                # the run metadata's timing (lockstep: bits per period)
     messages: int = 0
 
     def lateness(self, m: int) -> int:
@@ -54,7 +55,7 @@ def write_synthetic_run(path: str | Path, syn: Synthetic, chunk_size: int = ml.C
     sink = ml.McapSink(path, library="bsm-hil synthetic run", chunk_size=chunk_size)
     dbc = codec.DBC_PATH.read_bytes()
     ks = [r * a + b for r, a, b in zip(RHO, KB1, KB2, strict=True)]
-    sink.metadata("run", {"scenario": "synthetic", "timing": "realtime", "rate_hz": repr(syn.rate_hz),
+    sink.metadata("run", {"scenario": "synthetic", "timing": syn.timing, "rate_hz": repr(syn.rate_hz),
                           "kb1": json.dumps(KB1), "kb2": json.dumps(KB2), "ks": json.dumps(ks),
                           "rho": json.dumps(RHO), "bus": "synthetic", "encoder_cpr": "4194304"})
     sink.metadata("dbc", {"sha256": hashlib.sha256(dbc).hexdigest()})
