@@ -156,3 +156,42 @@ def test_plausibility_config_errors_name_the_key(d1k):
         assert str(e.value).startswith(key) and "\n" not in str(e.value)
     off = parse_scenario({**raw, "plausibility": {"enabled": False, "max_accel": "auto"}}, "x.yaml")
     assert not off.controller.plausibility.enabled and off.controller.plausibility.max_accel is None
+
+
+def _smooth_run(amp: float, omega: float, phase: float, jitter_s: float, seed: int, n: int = 600) -> int:
+    """Implausible verdicts on a smooth motion q = amp sin(omega t + phase) on both joints, sampled at 1 kHz
+    with the sampling instant late by U[0, jitter_s] and rounded to 17-bit counts (the firmware's order:
+    check, then step)."""
+    from firmware_py.params import PlausibilityParams
+    from plant_emulator.dynamics import ArmModel
+
+    rng = random.Random(seed)
+    p = PlausibilityParams()
+    dq = 2 * 3.141592653589793 / 131072
+    m = EncoderMonitor(p, ArmModel(), 1000.0, dq, (12.0, 5.0))
+    import math
+
+    def q(t: float) -> float:
+        return round(amp * math.sin(omega * t + phase) / dq) * dq
+
+    m.reset(q(0.0), q(0.0), (amp * omega * math.cos(phase),) * 2, 0)
+    bad = 0
+    for k in range(1, n):
+        t = k * 1e-3 + rng.uniform(0.0, jitter_s)
+        v = q(t)
+        if m.check(k, v, v) != OK:
+            bad += 1
+        else:
+            m.step(v, v, 0.0, 0.0)
+    return bad
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_no_implausible_verdict_on_any_smooth_motion_within_the_limits(seed):
+    """Speeds up to 9 rad/s (< max_speed 10), accelerations far below the derived a_max, the jitter the
+    config allows (100 us): a healthy encoder is never rejected."""
+    rng = random.Random(100 + seed)
+    for _ in range(25):
+        omega = rng.uniform(0.2, 20.0)
+        amp = rng.uniform(0.01, min(2.0, 9.0 / omega))
+        assert _smooth_run(amp, omega, rng.uniform(0, 6.3), 1e-4, seed) == 0, (amp, omega)
