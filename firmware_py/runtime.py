@@ -352,7 +352,8 @@ class Firmware:
                 if self.ctrl.rec.fault:
                     self._fault(codec.FAULT_NONFINITE, "non-finite or implausible measurement/result")
                     tau1 = tau2 = 0.0
-                elif mon is not None and mon.step(q1, q2, tau1, tau2) == RESIDUAL:
+                elif mon is not None and mon.step(q1, q2, tau1, tau2) == RESIDUAL and not self.dry_run:
+                    # (a dry run sends nothing, so the arm cannot follow its torque: the residual is only logged)
                     r1, r2 = mon.st.residual
                     self._fault(codec.FAULT_MODEL_RESIDUAL, f"model residual [{r1:.2f}, {r2:.2f}] N m over the "
                                 f"limit {list(mon.lim)} for {mon.p.residual_hold} samples: measured motion does "

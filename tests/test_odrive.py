@@ -246,16 +246,18 @@ def test_dry_run_never_transmits(osc):
     try:
         fw = Firmware(osc.controller, osc.sensors.encoder_cpr, fw_bus, FirmwareConfig(), profile=osc.bus,
                       dry_run=True)
-        for k in range(50):
+        for k in range(300):  # past the plausibility monitor's settle time (0.1 s)
             _estimates(feeder, pos=(0.0048 + 1e-4 * k, 0.0024 + 1e-4 * k))
             fw.io.drain()
             fw.tick(time.monotonic_ns(), 0, fw.io.rx_time)
-        assert fw.state == ENABLED and fw.logged == 50
+        # nothing is sent, so the arm cannot follow the torque: the model residual is logged, never a fault
+        assert fw.state == ENABLED and fw.logged == 300, fw.events
+        assert max(fw.monitor.st.residual_max) > min(fw.monitor.lim)
         heard = []
         while (m := spy.recv(0.0)) is not None:
             heard.append(m.arbitration_id)
         assert set(heard) == {0x049, 0x069}  # only the feeder's frames: nothing from the firmware
-        assert fw.bus.would_send == 100 and set(fw.bus.last) == {0x04E, 0x06E}
+        assert fw.bus.would_send == 600 and set(fw.bus.last) == {0x04E, 0x06E}
         tau = fw.tick_rows()[:, 15:17]
         assert np.all(np.isfinite(tau)) and np.any(tau != 0.0)  # the law ran; its torque is logged
     finally:
