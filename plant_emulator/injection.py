@@ -5,7 +5,7 @@ kinds: after the launcher's Enable frame). Every injection is an event (the emul
 events and the /events MCAP topic; the launcher's: injections.json and /events).
 
 Emulator (encoder frames, 0x100):
-  drop:rate=R            drop each frame with probability R (seeded)
+  drop:rate=R[,ms=D]     drop each frame with probability R (seeded), for D ms (default: to the end)
   drop-burst@AT:n=N      drop N consecutive frames
   delay@AT:ms=D          hold every frame for D ms, then send them late (a delay spike)
   corrupt@AT:n=N         flip one random bit in N consecutive frames (the CRC catches it)
@@ -36,7 +36,7 @@ ENCODER_KINDS = ("drop", "drop-burst", "delay", "corrupt", "replay", "duplicate"
 TORQUE_KINDS = ("torque-drop", "torque-corrupt", "torque-replay", "torque-duplicate")
 EMULATOR_KINDS = ENCODER_KINDS + TORQUE_KINDS
 PROCESS_KINDS = ("kill-controller", "kill-emulator", "kill-recorder", "pause-controller")
-KEYS = {"drop": {"rate"}, "drop-burst": {"n"}, "delay": {"ms"}, "corrupt": {"n"}, "replay": set(),
+KEYS = {"drop": {"rate", "ms"}, "drop-burst": {"n"}, "delay": {"ms"}, "corrupt": {"n"}, "replay": set(),
         "duplicate": {"n"}, "stuck": {"ms"}, "noise": {"ms", "counts"}, "torque-drop": {"n"},
         "torque-corrupt": {"n"}, "torque-replay": set(), "torque-duplicate": {"n"}, "kill-controller": set(),
         "kill-emulator": set(), "kill-recorder": set(), "pause-controller": {"ms"}}
@@ -141,7 +141,8 @@ class EncoderInjector:
             if k == "drop":
                 if i not in self.started and t >= s.at:
                     self._begin(i, s, f"random drop, rate {s.get('rate', 0.0):g} (seeded)")
-                if t >= s.at and self.rng.random() < s.get("rate", 0.0):
+                active = t >= s.at and ("ms" not in s.params or t < s.at + s.params["ms"] / 1e3)
+                if active and self.rng.random() < s.get("rate", 0.0):
                     send = False
                     self.counts[k] += 1
                     if self.counts[k] <= 20:

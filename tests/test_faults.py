@@ -176,3 +176,11 @@ def test_torque_injector_kinds_counted_by_the_emulator_checks():
         assert sum(e.startswith("inject torque-") for e in events) == 4
     finally:
         bus.shutdown()
+
+
+def test_random_drop_window_ends():
+    """`drop:rate=R,ms=D` stops after D ms, so every drop is followed by frames that reveal the gap."""
+    frames, _ = _frames(["drop@0.002:rate=1,ms=5"], n=20)
+    idx = [codec.decode_encoder_checked(f)[1][2] for f in frames]
+    assert idx == [0, 1, *range(7, 20)]  # t = 2..6 ms dropped (rate 1), then none
+    assert _controller_counts(frames)["encoder_lost"] == 5
