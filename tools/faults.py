@@ -175,6 +175,12 @@ def measure(row: Row, out: Path, rc: int) -> dict[str, Any]:
     if res["faulted_early"]:
         t_fault = None
     if row.reason is not None and t_fault is not None and row.reason not in (res["fault_reason"] or ""):
+        if any(x in (res["fault_reason"] or "") for x in ("encoder periods missed", "host stall")):
+            # a host stall faulted the controller first, before the fault under test could be detected
+            res["faulted_before_injection"] = True
+            miss.append(f"a host stall faulted the controller before the detection ({res['fault_reason']}); "
+                        "row not exercised")
+            return res
         miss.append(f"faulted for another reason: {res['fault_reason']}")
     t_wd = _first(eev, "watchdog tripped", after=t_inj)
     kind = row.inject.split("@")[0].split(":")[0]
