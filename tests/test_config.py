@@ -90,3 +90,15 @@ def test_cli_missing_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(tmp_path / "nope.yaml")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "cannot read" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("argv", [["run", "--drive", "foo"], ["sim", "--ctrl-hz", "fast"], ["sweep"],
+                                  ["run", "--unknown-flag"], ["frobnicate"]])
+def test_bad_command_line_arguments_are_one_line_exit_2(argv):
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    p = subprocess.run([sys.executable, "-m", "tools.cli", *argv], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "usage:" not in p.stderr, p.stderr

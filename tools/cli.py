@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from tools.args import OneLineParser
 from tools.config import ConfigError, Scenario, load_scenario
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "paper.yaml"
@@ -138,7 +139,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="bsm-hil", description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="bsm-hil", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("sim", help="deterministic in-process closed-loop simulation")

@@ -12,11 +12,12 @@ from typing import Any
 import numpy as np
 
 from can_dbc.transport import BusSpecError, open_bus
+from tools.args import OneLineParser
 from tools.config import ConfigError, Scenario, load_scenario
 
 
 def process_parser(prog: str, doc: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=doc)
+    p = OneLineParser(prog=prog, description=doc)
     p.add_argument("--config", required=True)
     p.add_argument("--bus", default="auto")
     p.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")

@@ -47,6 +47,7 @@ from typing import Any
 
 from can_dbc import codec
 from tools import mcap_log as ml
+from tools.args import OneLineParser
 from tools.proc_common import die_with_parent
 from tools.telemetry import CTRL_FIELDS, CTRL_STRUCT, TRUTH_STRUCT
 
@@ -673,7 +674,7 @@ def run_metadata(bus_spec: str, config: str | None, overrides: dict[str, Any], e
 def build_parser(prog: str = "bsm-hil record") -> argparse.ArgumentParser:
     from tools.recording_args import add_record_arguments
 
-    p = argparse.ArgumentParser(prog=prog, description="record a CAN bus (and the telemetry side channel) to MCAP")
+    p = OneLineParser(prog=prog, description="record a CAN bus (and the telemetry side channel) to MCAP")
     add_record_arguments(p)
     return p
 
