@@ -461,3 +461,27 @@ def test_estimate_pairs_are_indexed_by_receive_time_and_gaps_counted(osc):
         assert seen == [0, 1, 3, 4] and c.encoder_lost == 1
     finally:
         bus.shutdown()
+
+
+def test_launcher_estop_reaches_odrive_axes_itself():
+    """When the launcher stops with an E-stop (a process died, Ctrl-C), ODrive axes get their own CAN Simple Estop
+    from it: they do not know the project's E-stop frame, and the controller that forwards it may be dead."""
+    from tools.hil import _stop
+
+    ch = f"od-estop-{next(_chan)}"
+    tx, rx = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    try:
+        _stop([], tx, estop=True, odrive_nodes=(2, 3))
+        ids = []
+        while (m := rx.recv(0.0)) is not None:
+            ids.append(m.arbitration_id)
+        assert ids[:3] == [codec.ESTOP_ID, od.arb_id(2, od.ESTOP), od.arb_id(3, od.ESTOP)]
+        assert ids[-1] == codec.ENABLE_ID  # then Disable, as always
+        _stop([], tx, estop=False, odrive_nodes=(2, 3))
+        ids = []
+        while (m := rx.recv(0.0)) is not None:
+            ids.append(m.arbitration_id)
+        assert ids == [codec.ENABLE_ID]  # a clean stop sends no Estop
+    finally:
+        tx.shutdown()
+        rx.shutdown()

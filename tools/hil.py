@@ -91,15 +91,21 @@ LAUNCHER_SENT: dict[str, int] = {"enable": 0, "estop": 0}  # frames this launche
 def _send(bus: can.BusABC, fid: int, data: bytes) -> None:
     try:
         bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.01)
-        LAUNCHER_SENT["estop" if fid == codec.ESTOP_ID else "enable"] += 1
+        LAUNCHER_SENT["enable" if fid == codec.ENABLE_ID else "estop"] += 1
     except can.CanError:
         pass
 
 
-def _stop(children: list[Child], bus: can.BusABC | None, estop: bool) -> None:
+def _stop(children: list[Child], bus: can.BusABC | None, estop: bool, odrive_nodes: tuple[int, ...] = ()) -> None:
     if bus is not None:
         if estop:
             _send(bus, codec.ESTOP_ID, codec.encode_estop(codec.SOURCE_LAUNCHER, 1, 0))
+            # an ODrive does not know our E-stop frame, and the controller that would forward it may be the one
+            # that died: send each axis its own Estop (CAN Simple cmd 0x002) from here too
+            from can_dbc import odrive as od
+
+            for n in odrive_nodes:
+                _send(bus, od.arb_id(n, od.ESTOP), od.encode_estop())
         _send(bus, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_DISABLE, 1))
         time.sleep(0.05)  # a few ticks of zero torque before the processes go
     _terminate(children)
@@ -351,7 +357,8 @@ def run_hil(args: Any, sc: Scenario) -> int:
             injector.disarm()
             (out / "injections.json").write_text(json.dumps({"injections": [i.text for i in injections],
                                                               "events": injector.events}, indent=1) + "\n")
-        _stop(children, bus, estop=died is not None or interrupted)
+        _stop(children, bus, estop=died is not None or interrupted,
+              odrive_nodes=tuple(sc.bus.node_ids) if sc.bus.profile == "odrive-cansimple" else ())
         bus.shutdown()
         if recorder is not None:  # last: it must hear everything, then finish() the MCAP on SIGTERM
             _terminate([recorder], timeout=600)  # it may still be writing a backlog
