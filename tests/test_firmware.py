@@ -2,39 +2,21 @@
 
 from __future__ import annotations
 
-import itertools
 import time
 
 import can
 import pytest
 
 from can_dbc import codec
-from firmware_py.runtime import ENABLED, ESTOPPED, FAULT, WAITING_ENCODER, Firmware, FirmwareConfig
-
-_chan = itertools.count()
+from firmware_py.runtime import ENABLED, ESTOPPED, FAULT, WAITING_ENCODER
+from tests.conftest import firmware_on_virtual_bus
 
 
 @pytest.fixture
 def rig(paper):
     """(firmware, peer bus, step) with the firmware on its own virtual channel."""
-    ch = f"fw-test-{next(_chan)}"
-    fw_bus = can.Bus(interface="virtual", channel=ch)
-    peer = can.Bus(interface="virtual", channel=ch)
-    c = paper.controller
-    fw = Firmware(c, paper.sensors.encoder_cpr, fw_bus, FirmwareConfig(max_missed=2))
-
-    def step() -> list[can.Message]:
-        """One tick: read() -> update() -> write(); returns what the firmware sent."""
-        fw.io.drain()
-        fw.tick(time.monotonic_ns(), 0, time.time())
-        out = []
-        while (m := peer.recv(0.0)) is not None:
-            out.append(m)
-        return out
-
-    yield fw, peer, step
-    fw_bus.shutdown()
-    peer.shutdown()
+    with firmware_on_virtual_bus(paper.controller, paper.sensors.encoder_cpr) as r:
+        yield r
 
 
 def send(bus: can.BusABC, fid: int, data: bytes) -> None:

@@ -280,26 +280,23 @@ def test_damaged_zstd_chunk_is_a_partial_read_inside_the_reader(tmp_path):
 def fuzz_ticks(n: int, seed: int = 0) -> dict[str, int]:
     """Random and hostile frames into the whole firmware tick (state machine, monitor, law), re-enabling after
     every fault: nothing escapes the tick, and every torque frame it sends is finite and within the limits."""
-    import time
-
-    from firmware_py.runtime import ENABLED, FAULT, Firmware, FirmwareConfig
+    from firmware_py.runtime import ENABLED, FAULT, FirmwareConfig
+    from tests.conftest import firmware_on_virtual_bus
     from tools.config import load_scenario
 
     sc = load_scenario(CONFIG / "digital-1k.yaml")
     lim = sc.controller.torque_limit
     rng = random.Random(seed)
-    ch = f"tickfuzz-{seed}"
-    fw_bus, peer = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
-    fw = Firmware(sc.controller, sc.sensors.encoder_cpr, fw_bus, FirmwareConfig(max_ticks=n + 10))
     stats = {"ticks": 0, "torque_frames": 0, "enabled_torques": 0, "faults": 0, "enabled_ticks": 0}
     counter, c1, c2 = 0, 0, 0
-
-    def send(fid: int, data: bytes) -> None:
-        peer.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
-
-    send(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
     hostile = False
-    try:
+    with firmware_on_virtual_bus(sc.controller, sc.sensors.encoder_cpr, FirmwareConfig(max_ticks=n + 10)) as (
+            fw, peer, step):
+
+        def send(fid: int, data: bytes) -> None:
+            peer.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+        send(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
         for i in range(n):
             if i % 200 == 0:  # phases of 200 ticks: calm (a healthy encoder) or hostile
                 hostile = rng.random() < 0.5
@@ -312,8 +309,8 @@ def fuzz_ticks(n: int, seed: int = 0) -> dict[str, int]:
                 send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, counter))
             elif r < 0.6:  # a valid frame: mostly in sequence and near the last value, sometimes wild
                 counter = (counter + (1 if rng.random() < 0.9 else rng.randint(0, 255))) & 0xFF
-                step = rng.choice((0, 1, -1, 3, 50, 10_000, -(1 << 22)))
-                c1 = max(-(1 << 23), min((1 << 23) - 1, c1 + step))
+                jump = rng.choice((0, 1, -1, 3, 50, 10_000, -(1 << 22)))
+                c1 = max(-(1 << 23), min((1 << 23) - 1, c1 + jump))
                 c2 = max(-(1 << 23), min((1 << 23) - 1, c2 + rng.choice((0, 1, -2, 400))))
                 send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, counter))
             elif r < 0.9:
@@ -322,11 +319,10 @@ def fuzz_ticks(n: int, seed: int = 0) -> dict[str, int]:
             if fw.state == FAULT and (rng.random() < 0.05 or (not hostile and i % 200 == 5)):
                 stats["faults"] += 1
                 send(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_CLEAR_FAULT_AND_ENABLE, 0))
-            fw.io.drain()
-            fw.tick(time.monotonic_ns(), 0, fw.io.rx_time if fw.io.fresh else time.time())
+            sent = step(frame_age=True)
             stats["ticks"] += 1
             stats["enabled_ticks"] += fw.state == ENABLED
-            while (m := peer.recv(0.0)) is not None:
+            for m in sent:
                 if m.arbitration_id != codec.TORQUE_ID:
                     continue
                 status, v = codec.decode_torque_checked(m.data)
@@ -335,9 +331,6 @@ def fuzz_ticks(n: int, seed: int = 0) -> dict[str, int]:
                 assert abs(t1) <= lim[0] and abs(t2) <= lim[1], (t1, t2)  # finite too (NaN fails <=)
                 stats["torque_frames"] += 1
                 stats["enabled_torques"] += bool(flags & codec.FLAG_ENABLED)
-    finally:
-        fw_bus.shutdown()
-        peer.shutdown()
     return stats
 
 

@@ -21,7 +21,7 @@ from firmware_py.profiles import FAULT_DRIVE, OdriveBusIO
 from firmware_py.runtime import ENABLED, FAULT, WAITING_ENCODER, Firmware, FirmwareConfig
 from plant_emulator.odrive_axis import OdriveAxis
 from plant_emulator.process import OdriveEmulatorProcess
-from tests.conftest import CONFIG, ROOT
+from tests.conftest import CONFIG, ROOT, firmware_on_virtual_bus
 from tools.config import ConfigError, load_scenario, parse_scenario
 from tools.netns import probe
 
@@ -126,21 +126,8 @@ def test_config_profile_keys(osc):
 # --- the firmware's ODrive profile ---------------------------------------------------------------
 @pytest.fixture
 def orig(osc):
-    ch = f"od-test-{next(_chan)}"
-    fw_bus, peer = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
-    fw = Firmware(osc.controller, osc.sensors.encoder_cpr, fw_bus, FirmwareConfig(max_missed=2), profile=osc.bus)
-
-    def step() -> list[can.Message]:
-        fw.io.drain()
-        fw.tick(time.monotonic_ns(), 0, time.time())
-        out = []
-        while (m := peer.recv(0.0)) is not None:
-            out.append(m)
-        return out
-
-    yield fw, peer, step
-    fw_bus.shutdown()
-    peer.shutdown()
+    with firmware_on_virtual_bus(osc.controller, osc.sensors.encoder_cpr, profile=osc.bus) as r:
+        yield r
 
 
 def _tx(bus: can.BusABC, fid: int, data: bytes) -> None:
@@ -155,6 +142,16 @@ def _estimates(bus, pos=(0.01, 0.02), axes=(0, 1), nodes=(2, 3)):
 def _heartbeats(bus, state=od.AXIS_STATE_CLOSED_LOOP_CONTROL, err=(0, 0), nodes=(2, 3)):
     for j in range(2):
         _tx(bus, od.arb_id(nodes[j], od.HEARTBEAT), od.encode_heartbeat(err[j], state))
+
+
+def _enable(fw, peer, step) -> None:
+    """The operator's Enable, the drives' heartbeats in closed loop, a complete pair of estimates: ENABLED."""
+    _tx(peer, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
+    step()
+    _heartbeats(peer)
+    _estimates(peer)
+    step()
+    assert fw.state == ENABLED
 
 
 def test_enable_frame_0x020_is_the_operators_and_startup_order(orig):
@@ -191,12 +188,7 @@ def test_enable_frame_0x020_is_the_operators_and_startup_order(orig):
 
 def test_fresh_sample_needs_both_axes(orig):
     fw, peer, step = orig
-    _tx(peer, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
-    step()
-    _heartbeats(peer)
-    _estimates(peer)
-    step()
-    assert fw.state == ENABLED
+    _enable(fw, peer, step)
     _estimates(peer, axes=(0,))     # only axis 0 this tick: a miss, no torque
     assert step() == [] and fw.counters.misses == 1
     _estimates(peer, axes=(1,))     # the pair completes: fresh again
@@ -209,12 +201,7 @@ def test_fresh_sample_needs_both_axes(orig):
 
 def test_axis_error_in_a_heartbeat_faults_and_idles(orig):
     fw, peer, step = orig
-    _tx(peer, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
-    step()
-    _heartbeats(peer)
-    _estimates(peer)
-    step()
-    assert fw.state == ENABLED
+    _enable(fw, peer, step)
     _heartbeats(peer, state=od.AXIS_STATE_IDLE, err=(od.ERROR_WATCHDOG_TIMER_EXPIRED, 0))
     _estimates(peer)
     out = step()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import random
-import time
 from pathlib import Path
 
 import can
@@ -14,8 +13,9 @@ import pytest
 
 from can_dbc import codec
 from firmware_py.plausibility import IMPLAUSIBLE, OK, EncoderMonitor, auto_max_accel
-from firmware_py.runtime import ENABLED, FAULT, TICK_COLUMNS, Firmware, FirmwareConfig
+from firmware_py.runtime import ENABLED, FAULT, TICK_COLUMNS, FirmwareConfig
 from plant_emulator.emulator import EmulatedDrive
+from tests.conftest import firmware_on_virtual_bus
 from tools.config import ConfigError, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,33 +34,25 @@ def closed_loop(sc, seconds: float, tamper=None, perturb=None):
     if perturb:
         sc = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, perturb=perturb))
     c = sc.controller
-    period = 1.0 / c.rate_hz
-    ch = f"plaus-{next(_chan)}"
-    fw_bus, peer = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
-    fw = Firmware(c, sc.sensors.encoder_cpr, fw_bus, FirmwareConfig(max_ticks=int(seconds * c.rate_hz) + 10))
-    drive = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, period, sc.run.seed)
-    peer.send(can.Message(arbitration_id=codec.ENABLE_ID, data=codec.encode_enable(codec.REQUEST_ENABLE, 0),
-                          is_extended_id=False))
+    drive = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, 1.0 / c.rate_hz, sc.run.seed)
+    cfg = FirmwareConfig(max_ticks=int(seconds * c.rate_hz) + 10)
     fault_tick = None
-    try:
+    with firmware_on_virtual_bus(c, sc.sensors.encoder_cpr, cfg) as (fw, peer, step):
+        peer.send(can.Message(arbitration_id=codec.ENABLE_ID, data=codec.encode_enable(codec.REQUEST_ENABLE, 0),
+                              is_extended_id=False))
         for k in range(int(seconds * c.rate_hz)):
             c1, c2, _ = drive.encoder_for_tick(k)
             if tamper is not None:
                 c1, c2 = tamper(k, c1, c2)
             peer.send(can.Message(arbitration_id=codec.ENCODER_ID, data=codec.encode_encoder(c1, c2, k & 0xFF),
                                   is_extended_id=False))
-            fw.io.drain()
-            # lockstep: age against the frame's own time, so a loaded host cannot make a sample stale
-            fw.tick(time.monotonic_ns(), 0, fw.io.rx_time if fw.io.fresh else time.time())
+            sent = step(frame_age=True)
             if fw.state == FAULT and fault_tick is None:
                 fault_tick = k
-            while (m := peer.recv(0.0)) is not None:
+            for m in sent:
                 if m.arbitration_id == codec.TORQUE_ID:
                     t1, t2, *_ = codec.decode_torque(m.data)
                     drive.command(k, t1, t2)
-    finally:
-        fw_bus.shutdown()
-        peer.shutdown()
     return fw, fault_tick, drive
 
 
