@@ -29,7 +29,7 @@ a slowly drifting offset (consistent with a small disturbance). Both are stated 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from firmware_py.observer import ExtendedStateObserver
 from firmware_py.params import ObserverParams, PlausibilityParams
@@ -67,7 +67,7 @@ class MonitorState:
     """What the monitor last computed (overwritten in place; logged by the caller)."""
 
     residual: tuple[float, float] = (0.0, 0.0)   # unexplained torque [N m]
-    residual_max: list[float] | None = None      # largest |residual| per joint since armed
+    residual_max: list[float] = field(default_factory=lambda: [0.0, 0.0])  # largest |residual| since armed
     implausible: int = 0                         # samples rejected as implausible since reset
     over_in_row: int = 0                         # samples in a row with the residual over its limit
 
@@ -76,7 +76,7 @@ class EncoderMonitor:
     """Plausibility of the measured joint positions (see the module docstring)."""
 
     __slots__ = ("p", "dt", "dq", "vmax", "amax", "lim", "dyn", "eso", "st", "_qa", "_qb", "_ia", "_ib",
-                 "_recent", "_last_bad", "_tau", "why", "_armed_at", "_n", "_tol_speed0", "_tol_acc0")
+                 "_recent", "_tau", "why", "_armed_at", "_n", "_tol_speed0", "_tol_acc0")
 
     def __init__(self, p: PlausibilityParams, model: ArmModel, rate_hz: float, rad_per_count: float,
                  torque_limit: tuple[float, float]) -> None:
@@ -107,9 +107,9 @@ class EncoderMonitor:
         self._armed_at = int(math.ceil(self.p.settle_s / self.dt))
         for i in range(len(self._recent)):
             self._recent[i] = -(1 << 40)
-        self._last_bad = -(1 << 40)
         st = self.st
-        st.residual, st.residual_max, st.implausible, st.over_in_row = (0.0, 0.0), [0.0, 0.0], 0, 0
+        st.residual, st.implausible, st.over_in_row = (0.0, 0.0), 0, 0
+        st.residual_max[0] = st.residual_max[1] = 0.0
 
     # --- 1. kinematic limits ----------------------------------------------------------------
     def check(self, index: int, q1: float, q2: float) -> int:
@@ -120,7 +120,6 @@ class EncoderMonitor:
             st = self.st
             self._recent[st.implausible % len(self._recent)] = index
             st.implausible += 1
-            self._last_bad = index
             return IMPLAUSIBLE
         self._qb[0], self._qb[1], self._ib = self._qa[0], self._qa[1], self._ia
         self._qa[0], self._qa[1], self._ia = q1, q2, index
@@ -154,29 +153,31 @@ class EncoderMonitor:
     @property
     def implausible_fault(self) -> bool:
         """`max_implausible` implausible samples within the last `window` sample indices."""
-        return self._last_bad - min(self._recent) < self.p.window
+        recent = self._recent
+        newest = recent[(self.st.implausible - 1) % len(recent)]
+        return newest - min(recent) < self.p.window
 
     # --- 2. model residual ------------------------------------------------------------------
     def step(self, q1: float, q2: float, tau1: float, tau2: float) -> int:
         """Advance the residual observer with a plausible sample and the torque sent now (it acts
         over the coming period); RESIDUAL once the limit was exceeded `residual_hold` times in a row."""
-        eso = self.eso
-        x1, x2 = eso.x1, eso.x2
-        f1, f2 = self.dyn.accel(x1[0], x1[1], x2[0], x2[1], tau1, tau2)
-        eso.update(0, q1, f1)
-        eso.update(1, q2, f2)
+        self._advance(q1, q2, tau1, tau2)
         self._tau = (tau1, tau2)
         return self._judge(q2)
 
     def coast(self) -> None:
         """A tick without a usable sample (the drive holds the last torque): propagate on the model
-        alone (zero innovation)."""
+        alone (the estimate as the measurement: zero innovation)."""
+        x1 = self.eso.x1
+        self._advance(x1[0], x1[1], self._tau[0], self._tau[1])
+        self._n += 1
+
+    def _advance(self, y1: float, y2: float, tau1: float, tau2: float) -> None:
         eso = self.eso
         x1, x2 = eso.x1, eso.x2
-        f1, f2 = self.dyn.accel(x1[0], x1[1], x2[0], x2[1], self._tau[0], self._tau[1])
-        eso.update(0, x1[0], f1)
-        eso.update(1, x1[1], f2)
-        self._n += 1
+        f1, f2 = self.dyn.accel(x1[0], x1[1], x2[0], x2[1], tau1, tau2)
+        eso.update(0, y1, f1)
+        eso.update(1, y2, f2)
 
     def _judge(self, q2: float) -> int:
         st = self.st

@@ -66,13 +66,14 @@ def compute_metrics(res: SimResult) -> dict[str, Any]:
             for key in ("max_abs_delta2_true", "max_abs_s_true", "margin_delta2_true", "margin_s_true",
                         "observer_rms_error", "holds_true"):
                 del m[key]
-        cols = [COLUMNS.index(x) for x in COLUMNS[1:] if res.ground_truth or not x.startswith("dq") or "hat" in x]
+        # every value finite (a real drive has no true velocity: its NaN columns do not count)
+        cols = [i for i, x in enumerate(COLUMNS) if i > 0 and (res.ground_truth or x not in ("dq1", "dq2"))]
         finite = bool(np.all(np.isfinite(res.series[:, cols])))
-        for key in ("holds", "holds_true"):
-            if key in m:
-                m[key] = {k: bool(v and finite) for k, v in m[key].items()}
+        m["holds"] = {k: bool(v and finite) for k, v in m["holds"].items()}
         held = held and all(m["holds"].values())
-        held_true = held_true and all(m.get("holds_true", {"-": False}).values())
+        if "holds_true" in m:
+            m["holds_true"] = {k: bool(v and finite) for k, v in m["holds_true"].items()}
+            held_true = held_true and all(m["holds_true"].values())
         joints.append(m)
     out = {"law": c.law, "joints": joints, "all_constraints_held": held,
            "all_true_constraints_held": held_true if res.ground_truth else None, "controller_faults": res.faults}
