@@ -216,6 +216,13 @@ class EmulatorProcess:
         return np.frombuffer(self.truth, dtype=float, count=self.rows * n).reshape(self.rows, n).copy()
 
     # --- lockstep ----------------------------------------------------------------------------
+    def _lockstep_stalled(self, k: int, last_progress: float, stall_timeout_s: float) -> bool:
+        """An idle poll in lockstep: True (and an event) once nothing has moved for stall_timeout_s."""
+        if time.monotonic() - last_progress > stall_timeout_s:
+            self.event(f"lockstep stalled at tick {k}")
+            return True
+        return False
+
     def run_lockstep(self, n_ticks: int, stall_timeout_s: float = 5.0) -> bool:
         """Advance one period per matching torque frame; False if the loop stalled or was stopped."""
         drive = self.drive
@@ -230,8 +237,7 @@ class EmulatorProcess:
         while not self.stop and k < n_ticks and not self.estopped:
             msg = self.bus.recv(0.05)
             if msg is None:
-                if time.monotonic() - last_progress > stall_timeout_s:
-                    self.event(f"lockstep stalled at tick {k}")
+                if self._lockstep_stalled(k, last_progress, stall_timeout_s):
                     return False
                 continue
             cmd = self.classify(msg)
@@ -484,8 +490,7 @@ class OdriveEmulatorProcess(EmulatorProcess):
         while not self.stop and k < n_ticks:
             msg = self.bus.recv(0.05)
             if msg is None:
-                if time.monotonic() - last_progress > stall_timeout_s:
-                    self.event(f"lockstep stalled at tick {k}")
+                if self._lockstep_stalled(k, last_progress, stall_timeout_s):
                     return False
                 continue
             j = self.handle(msg, time.monotonic())
