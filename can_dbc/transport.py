@@ -4,8 +4,9 @@ Spec strings (command line `--bus`, config, or python-can's CAN_INTERFACE/CAN_CH
     auto                    env if CAN_INTERFACE is set, else socketcan:vcan0 when SocketCAN
                             works here, else udp-netns
     socketcan:CHANNEL       real SocketCAN (vcan0, can0)
-    udp-netns[:GROUP]       python-can udp_multicast, ONLY inside a private network
-                            namespace made by the launcher (tools.hil.netns); refused elsewhere
+    udp-netns[:GROUP]       python-can udp_multicast without the echo of one's own frames
+                            (can_dbc.udp_bus, python-can interface `udp_netns`), ONLY inside a
+                            private network namespace made by the launcher (tools.hil.netns)
     virtual[:CHANNEL]       python-can's in-process virtual bus (unit tests)
     env                     python-can's own configuration (CAN_INTERFACE, CAN_CHANNEL, ~/can.ini)
 """
@@ -97,7 +98,9 @@ def open_bus(spec: BusSpec | str, receive_own_messages: bool = False) -> can.Bus
             if not in_private_netns():
                 raise BusSpecError("udp-netns: refusing to send multicast from this network namespace; "
                                    "run through `bsm-hil run`, which makes a private one")
-            return can.Bus(interface="udp_multicast", channel=spec.channel, receive_own_messages=False)
+            from can_dbc.udp_bus import NoEchoUdpBus
+
+            return NoEchoUdpBus(channel=spec.channel, receive_own_messages=receive_own_messages)
         if spec.kind == "virtual":
             return can.Bus(interface="virtual", channel=spec.channel,
                            receive_own_messages=receive_own_messages)
@@ -174,13 +177,24 @@ class Frame:
         self.dlc = d.get("dlc", len(self.data))
 
 
+def bus_report(bus: can.BusABC) -> dict:
+    """What the bus itself rejected or dropped, for the process' JSON (`bus_rx`)."""
+    out: dict = {"malformed": getattr(bus, "malformed", None)}  # None: a bus that cannot count them
+    if getattr(bus, "echo_port", None) is not None:
+        out["own_frames_dropped_in_kernel"] = bool(getattr(bus, "echo_filtered", False))
+    return out
+
+
 def fast_receiver(bus: can.BusABC):  # noqa: ANN201 - recv(timeout) -> Frame | can.Message | None
     """`bus.recv`, or for python-can's udp_multicast the same datagrams read straight from its socket: a
     non-blocking recvmsg first (a queued frame costs no select), select only to wait, the kernel receive time
-    from SO_TIMESTAMPNS as python-can reads it, and msgpack's map into a `Frame` without can.Message's checks
-    (the profiles check every field they use). Anything unexpected falls back to python-can's own recv."""
+    from SO_TIMESTAMPNS as python-can reads it, and msgpack's map into a `Frame` with only the checks the
+    profiles rely on (the types and ranges of id and data; each profile checks the fields it uses). A datagram
+    that is not a python-can frame (a foreign sender: random bytes, msgpack of another shape) is counted in
+    `bus.malformed` and skipped; the wait goes on for the rest of `timeout`."""
     import select
     import struct
+    import time
 
     mc = getattr(bus, "_multicast", None)
     sock = getattr(mc, "_socket", None)
@@ -190,28 +204,49 @@ def fast_receiver(bus: can.BusABC):  # noqa: ANN201 - recv(timeout) -> Frame | c
         import msgpack
     except ImportError:
         return bus.recv
+    if not hasattr(bus, "malformed"):
+        bus.malformed = 0  # type: ignore[attr-defined]
     rsock = socket.socket(fileno=os.dup(sock.fileno()))
     rsock.settimeout(0.0)
     anc = mc.received_ancillary_buffer_size
     ts = struct.Struct(mc.received_timestamp_struct)
     unpackb = msgpack.unpackb
     recvmsg, sel = rsock.recvmsg, select.select
-    fallback = bus.recv
+    echo = getattr(bus, "echo_port", None) if not getattr(bus, "echo_filtered", True) else None
+    monotonic = time.monotonic
+    bad = (IndexError, KeyError, TypeError, ValueError, AttributeError, struct.error, msgpack.UnpackException)
 
     def recv(timeout: float | None = None) -> Frame | can.Message | None:
-        try:
-            data, ancdata, _, _ = recvmsg(4096, anc)
-        except BlockingIOError:
-            if timeout == 0.0 or not sel((rsock,), (), (), timeout)[0]:
-                return None
+        end = None
+        while True:
             try:
-                data, ancdata, _, _ = recvmsg(4096, anc)
+                data, ancdata, _, addr = recvmsg(4096, anc)
             except BlockingIOError:
-                return None
-        try:
-            sec, nsec = ts.unpack(ancdata[0][2])
-            return Frame(unpackb(data, raw=False), sec + nsec * 1e-9)
-        except (IndexError, KeyError, TypeError, ValueError, struct.error, msgpack.UnpackException):
-            return fallback(0.0)  # (a foreign datagram: python-can reports it its own way)
+                if timeout == 0.0:
+                    return None
+                if end is None and timeout is not None:
+                    end = monotonic() + timeout
+                wait = None if end is None else max(0.0, end - monotonic())
+                if not sel((rsock,), (), (), wait)[0]:
+                    return None
+                continue
+            try:
+                d = unpackb(data, raw=False)
+                fid, payload = d["arbitration_id"], d["data"]
+                ext = d["is_extended_id"] is True
+                if (type(fid) is not int or type(payload) is not bytes or len(payload) > 64
+                        or not 0 <= fid <= (0x1FFFFFFF if ext else 0x7FF)):
+                    raise ValueError("not a CAN frame")
+                sec, nsec = ts.unpack(ancdata[0][2])
+                f = Frame(d, sec + nsec * 1e-9)
+                f.is_extended_id = ext
+                f.is_error_frame = d["is_error_frame"] is True
+                f.is_remote_frame = d["is_remote_frame"] is True
+                f.is_fd = d.get("is_fd") is True
+            except bad:
+                bus.malformed += 1  # a foreign datagram: counted, skipped
+            else:
+                if echo is None or addr[1] != echo:
+                    return f
 
     return recv

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from can_dbc.transport import fast_receiver, filter_bus
+from can_dbc.transport import bus_report, fast_receiver, filter_bus
 from firmware_py.loops import ClockMode
 from firmware_py.runtime import STATE_NAMES, TICK_COLUMNS, Firmware, FirmwareConfig
 from hil_contracts.process import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
@@ -88,7 +88,7 @@ def run() -> int:
             "final_state": STATE_NAMES[fw.state], "fault_bits": fw.fault_bits, "events": fw.events,
             "rt_setup": rt, "started": t0, "clock": clock.value if args.timing == "realtime" else "lockstep",
             "own_stalls": getattr(fw.ticks, "stalls", [])[:5000],
-            "own_stalls_total": len(getattr(fw.ticks, "stalls", [])), "cpu_s": cpu_seconds(),
+            "own_stalls_total": len(getattr(fw.ticks, "stalls", [])), "cpu_s": cpu_seconds(), "bus_rx": bus_report(bus),
             "telemetry": {"sent": fw.telemetry.sent, "dropped": fw.telemetry.dropped},
             "barrier_hits": fw.ctrl.barrier_hits, "period_s": fw.period, "profile": fw.profile,
             "plausibility": None if fw.monitor is None else {

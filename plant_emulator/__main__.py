@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from can_dbc.transport import fast_receiver, filter_bus
+from can_dbc.transport import bus_report, fast_receiver, filter_bus
 from hil_contracts.injection_spec import InjectionError
 from hil_contracts.injection_spec import parse as parse_injection
 from hil_contracts.process import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
@@ -58,7 +58,7 @@ def run() -> int:
         write_outputs(Path(args.out), "emulator", emu.truth_rows(), TRUTH_COLUMNS, {
             "counters": emu.c.as_dict(), "events": emu.events, "completed": completed,
             "profile": sc.bus.profile, **emu.report(), "injected": emu.injected, "cpu_s": cpu_seconds(),
-            "telemetry": {"sent": emu.telemetry.sent, "dropped": emu.telemetry.dropped}})
+            "bus_rx": bus_report(bus), "telemetry": {"sent": emu.telemetry.sent, "dropped": emu.telemetry.dropped}})
     return 0 if completed else 1
 
 
