@@ -52,7 +52,7 @@ def run() -> int:
             n_ticks = int(round(sc.run.duration_s * sc.controller.rate_hz)) + 1
             completed = emu.run_lockstep(n_ticks)
         else:
-            emu.run_realtime()
+            emu.run_realtime(args.duration)  # (a duration given: it ends by itself, unless a launcher runs it)
     finally:
         bus.shutdown()
         write_outputs(Path(args.out), "emulator", emu.truth_rows(), TRUTH_COLUMNS, {

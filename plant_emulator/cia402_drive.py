@@ -60,9 +60,14 @@ class Cia402Drive:
         for node in self.nodes:
             node.boot(0.0)
 
-    def enabled(self) -> bool:
-        return all(n.state == co.OPERATION_ENABLED and n.nmt == co.NMT_OPERATIONAL and n.get(0x6061) == co.MODE_CST
-                   for n in self.nodes)
+    @staticmethod
+    def node_enabled(n: Cia402Node) -> bool:
+        """The node's power stage applies its target torque (OPERATION ENABLED, NMT OPERATIONAL, CST)."""
+        return n.state == co.OPERATION_ENABLED and n.nmt == co.NMT_OPERATIONAL and n.get(0x6061) == co.MODE_CST
+
+    def enabled(self) -> tuple[bool, ...]:
+        """Which nodes apply torque; each is a drive of its own (one enabled alone moves its joint)."""
+        return tuple(self.node_enabled(n) for n in self.nodes)
 
     def joint_torques(self) -> tuple[float, float]:
         k = self.joint_per_permille
@@ -101,22 +106,31 @@ class Cia402Drive:
         return -1
 
     def frame(self, msg: can.Message, w: float, now: float) -> int:  # noqa: ARG002
+        """Each node is an independent drive: its RPDO1 sets its own joint's torque as soon as that node is enabled,
+        whatever the other node does (a disabled node contributes zero); a node leaving OPERATION ENABLED takes its
+        torque off at once (OFF), the other keeps its own (`torque_kept`)."""
         was = self.enabled()
         j = self.handle(msg, w)
         if j == -2:
             return SYNC
-        if j >= 0 and self.enabled():
+        now_on = self.enabled()
+        if any(a and not b for a, b in zip(was, now_on, strict=True)):
+            self.tau = self.joint_torques()
+            return OFF
+        if j >= 0 and now_on[j]:
             self.tau = self.joint_torques()
             self.start_ok = self.tau != (0.0, 0.0)
             self.ref_instant = self.emu.last_sent_world
-            if j == 1:
+            if j == 1 or not now_on[1]:
                 self.c.torque_ok += 1
             self.watchdog = codec.WATCHDOG_OK
             return TORQUE
-        if was and not self.enabled():
-            self.tau = self.joint_torques()
-            return OFF
         return NONE
+
+    def torque_kept(self) -> tuple[float, float]:
+        """After OFF or a node's fault: the torques of the nodes still enabled (applied again at once)."""
+        self.tau = self.joint_torques()
+        return self.tau
 
     def synced_at(self, w: float) -> None:
         """World clock: the SYNC just handled is at world `w` (re-anchored on the grid): the SYNC watch from it."""
@@ -162,7 +176,7 @@ class Cia402Drive:
     def lockstep_armed(self, msg: can.Message | None) -> bool:
         if msg is not None and self.handle(msg, 0.0) == -2:
             self.answer_sync()
-        armed = self.enabled()
+        armed = all(self.enabled())  # lockstep pairs the two nodes' RPDO1s: both must be enabled
         if armed:
             self.emu.event("every node OPERATION ENABLED in CST: lockstep starts")
         return armed

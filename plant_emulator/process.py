@@ -206,7 +206,10 @@ class EmulatorProcess:
 
     # --- realtime ----------------------------------------------------------------------------
     def run_realtime(self, duration_s: float | None = None) -> None:
-        """Event loop on the world clock: samples, delayed sends, delayed torque, watchdog, status."""
+        """Event loop on the world clock: samples, delayed sends, delayed torque, watchdog, status. With
+        `duration_s` it ends by itself that long (world time) after its start, unless a run's launcher enabled
+        the run (its Enable frame): the launcher then ends it once the world has covered the plant's duration
+        (WORLD_DONE), as without."""
         from plant_emulator.realtime import run_realtime
 
         t0 = time.monotonic()      # emulator clock origin (the bus is live from here)

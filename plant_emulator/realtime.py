@@ -32,6 +32,7 @@ import time
 from typing import TYPE_CHECKING
 
 from can_dbc.cia402 import SYNC_ID
+from can_dbc.codec import ENABLE_ID
 from plant_emulator.drive_profiles import OFF, SYNC, TORQUE
 from plant_emulator.world_clock import WorldClock
 
@@ -74,6 +75,7 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
     held: can.Message | None = None                  # a SYNC held until the pending sample is out (sync_world)
     force = False                                    # send the pending sample now
     t_worked = time.monotonic()                      # when the last receive returned (the work since is quick)
+    supervised = False                               # a run's launcher enabled the run: it ends it (WORLD_DONE)
 
     def start_plant(at: float, now: float, why: str) -> float:
         emu.started = True
@@ -82,6 +84,15 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
             if inj is not None:
                 inj.start(now)
         return at
+
+    kept = getattr(prof, "torque_kept", None)  # independent drives: the ones still enabled keep their torque
+
+    def torque_off(w: float, origin: float) -> None:
+        plant.advance_to(max(w - origin, plant.t))
+        plant.torque_off()
+        if kept is not None and (tau := kept()) != (0.0, 0.0):
+            plant.schedule_torque(plant.t, *tau)
+
     while not emu.stop:
         now = monotonic()
         # the sample is taken when it is sent, delay_up after its instant (one wake-up per period): the plant is
@@ -98,7 +109,8 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
         if clock.check(now, due_top):             # an event was due long ago: a stall while working
             paused_at = world(now)
         w = world(now)
-        if end is not None and w >= end:
+        if end is not None and w >= end and not supervised:
+            emu.event(f"--duration {end:g} s reached: stopping")
             break
         send_next = wake == next_sample + d_up
         if held is not None:
@@ -163,6 +175,8 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
             # (its SYNC waited with this one, the emulator was descheduled) goes out first, late, then this SYNC
             held, force, msg = msg, True, None
         if msg is not None:
+            if msg.arbitration_id == ENABLE_ID and not supervised:
+                supervised = not msg.is_extended_id
             arrival = max(w - (now - clock.arrival_mono(msg.timestamp, now)), paused_at)
             code = prof.frame(msg, w, now)
             if code == TORQUE:
@@ -178,11 +192,10 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
                     plant.schedule_torque(t_apply, *prof.tau)
                     emu.applied = (float(prof.applied_index), mono(origin + t_apply) * 1e9)
             elif code == OFF and emu.started:
-                plant.advance_to(max(w - origin, plant.t))
-                plant.torque_off()
+                torque_off(w, origin)
             elif code == SYNC:
                 if sync_world:
-                    if last_sync_w > -math.inf and prof.enabled():  # (a master that stopped its cycle: no grid)
+                    if last_sync_w > -math.inf and any(prof.enabled()):  # (a master that stopped its cycle: no grid)
                         # the world advances one period per SYNC: the SYNC is on the grid. Later than a period plus
                         # the threshold (the master was stalled, or the host) the excess is a world pause; earlier
                         # or a little late (the master's wake-up jitter, a SYNC queued in our own stall), the world
@@ -208,8 +221,7 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
             plant.advance_to(max(next_sample - origin, plant.t))
             pc1, pc2, prepared = enc.to_counts(plant.a), enc.to_counts(plant.b), m
         if prof.check_watchdog(w, emu.started) and emu.started:
-            plant.advance_to(max(w - origin, plant.t))
-            plant.torque_off()
+            torque_off(w, origin)
         if w >= next_status:
             prof.send_status()
             next_status += prof.status_every_s
