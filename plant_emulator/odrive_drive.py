@@ -41,7 +41,8 @@ class OdriveDrive:
     direction * gear_ratio * motor torque. Lockstep: the axes are brought up by the controller's start-up
     sequence; then each time a Set_Input_Torque has arrived for BOTH axes the plant advances one period. No
     watchdog in lockstep (it has no time). The plant is held at its initial state until the first non-zero
-    torque while both axes are in closed loop; its t = 0 is the instant the newest sample sent by then describes.
+    torque of an axis in closed loop (each axis is a drive of its own: one alone moves its joint); its t = 0 is
+    the instant the newest sample sent by then describes.
     """
 
     def __init__(self, emu: EmulatorProcess) -> None:
@@ -203,21 +204,29 @@ class OdriveDrive:
         self.c.axis_commands += 1
 
     def frame(self, msg: can.Message, w: float, now: float) -> int:  # noqa: ARG002
-        was_armed = self.both_closed_loop()
+        """Each axis is an independent drive: its Set_Input_Torque acts on its own joint as soon as that axis is
+        in closed loop, whatever the other does; an axis leaving closed loop takes its own torque off at once
+        (OFF), the other keeps its own (`torque_kept`)."""
+        was = (self.axes[0].closed_loop, self.axes[1].closed_loop)
         j = self.handle(msg, w)
+        if (was[0] and not self.axes[0].closed_loop) or (was[1] and not self.axes[1].closed_loop):
+            self.tau = self.joint_torques()
+            return OFF  # disarmed (IDLE / Estop): its torque off now
         if j >= 0 and self.axes[j].closed_loop:
             self.tau = self.joint_torques()
-            self.start_ok = self.both_closed_loop() and self.tau != (0.0, 0.0)
+            self.start_ok = self.tau != (0.0, 0.0)
             self.ref_instant = self.emu.last_sent_world
-            if j == 1:
+            if j == 1 or not self.axes[1].closed_loop:
                 self.c.torque_ok += 1
             if self.watchdog != codec.WATCHDOG_OK and self.both_closed_loop():
                 self.watchdog = codec.WATCHDOG_OK
             return TORQUE
-        if was_armed and not self.both_closed_loop():
-            self.tau = self.joint_torques()
-            return OFF  # disarmed (IDLE / Estop): torque off now
         return NONE
+
+    def torque_kept(self) -> tuple[float, float]:
+        """After OFF or an axis' watchdog: the torques of the axes still in closed loop (applied again at once)."""
+        self.tau = self.joint_torques()
+        return self.tau
 
     def watchdog_due(self) -> float:
         due = math.inf

@@ -1,0 +1,41 @@
+"""Every emulated drive is a device of its own (issue 22 item 2): an ODrive axis in closed loop, or a CiA 402 node
+in OPERATION ENABLED, applies its own joint's torque whatever the other drive does, and one that disarms takes
+only its own torque off. The frame-level surface the realtime loop calls (plant_emulator.drive_profiles); the
+real-process proof against canopen's BaseNode402 is tests/test_cia402_master.py."""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from can_dbc import odrive as od
+from hil_contracts.scenario import parse_scenario
+from plant_emulator.drive_profiles import OFF, TORQUE
+from plant_emulator.process import EmulatorProcess
+from tests.helpers import virtual_bus_pair
+
+
+def _msg(fid: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+
+@pytest.mark.unit
+def test_one_odrive_axis_in_closed_loop_alone_drives_its_joint():
+    sc = parse_scenario({"name": "odrive-alone", "bus": {"profile": "odrive-cansimple"}})
+    with virtual_bus_pair("odrive-alone") as (bus, _):
+        prof = EmulatorProcess(sc, bus).profile
+        n0, n1 = sc.bus.node_ids
+        closed = od.encode_set_axis_state(od.AXIS_STATE_CLOSED_LOOP_CONTROL)
+        torque_mode = od.encode_set_controller_mode(od.CONTROL_MODE_TORQUE, od.INPUT_MODE_PASSTHROUGH)
+        prof.frame(_msg(od.arb_id(n0, od.SET_AXIS_STATE), closed), 0.0, 0.0)
+        prof.frame(_msg(od.arb_id(n0, od.SET_CONTROLLER_MODE), torque_mode), 0.0, 0.0)
+        assert prof.frame(_msg(od.arb_id(n0, od.SET_INPUT_TORQUE), od.encode_set_input_torque(0.5)), 0.0, 0.0) == TORQUE
+        g = sc.bus.direction[0] * sc.bus.gear_ratio[0]
+        assert prof.tau == pytest.approx((0.5 * g, 0.0)) and prof.start_ok  # axis 1 still IDLE: the plant starts
+        prof.frame(_msg(od.arb_id(n1, od.SET_AXIS_STATE), closed), 0.0, 0.0)
+        prof.frame(_msg(od.arb_id(n1, od.SET_CONTROLLER_MODE), torque_mode), 0.0, 0.0)
+        prof.frame(_msg(od.arb_id(n1, od.SET_INPUT_TORQUE), od.encode_set_input_torque(0.25)), 0.0, 0.0)
+        assert prof.frame(_msg(od.arb_id(n0, od.SET_AXIS_STATE), od.encode_set_axis_state(od.AXIS_STATE_IDLE)),
+                          0.0, 0.0) == OFF
+        g1 = sc.bus.direction[1] * sc.bus.gear_ratio[1]
+        assert prof.torque_kept() == pytest.approx((0.0, 0.25 * g1))  # axis 0 off, axis 1 keeps its torque
