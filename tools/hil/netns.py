@@ -76,6 +76,14 @@ def ensure_private_netns(module: str, argv: list[str], prog: str) -> int | None:
 def main() -> int:
     host = os.environ.get(HOST_NETNS_ENV, "")
     mine = current_netns()
+    if not host and sys.argv[1:]:
+        # run by hand (`python -m tools.hil.netns CMD...`, e.g. the emulator and one's own python-can client):
+        # into a fresh private namespace first, then as above
+        try:
+            reexec_in_private_netns(sys.argv[1:])
+        except NetnsError as e:
+            print(f"tools.hil.netns: {e}", file=sys.stderr)
+            return 3
     if not host or not mine or mine == host:
         print("tools.hil.netns: not in a new network namespace; refusing to continue", file=sys.stderr)
         return 3
