@@ -220,3 +220,22 @@ def test_foreign_datagrams_on_the_bus_are_counted_by_the_real_processes_which_ke
     assert emu["completed"] and ctl["final_state"] != "FAULT" or ctl["fault_bits"], ctl["fault_bits"]
     assert ctl["bus_rx"]["malformed"] == r["sent"] == emu["bus_rx"]["malformed"], (ctl["bus_rx"], emu["bus_rx"])
     assert ctl["bus_rx"]["own_frames_dropped_in_kernel"] and emu["bus_rx"]["own_frames_dropped_in_kernel"]
+
+
+@pytest.mark.integration
+def test_netns_run_by_hand_makes_a_private_namespace_for_ones_own_client():
+    """`python -m tools.hil.netns CMD` from the host namespace (docs/deploy.md: the emulator and one's own
+    python-can client side by side): CMD runs in a fresh namespace the bus accepts, never in the host's."""
+    from tools.hil.netns import current_netns, probe
+
+    ok, why = probe()
+    if not ok:
+        pytest.skip(f"no private network namespace here: {why}")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BSM_HIL_")}
+    r = subprocess.run([sys.executable, "-m", "tools.hil.netns", sys.executable, "-c",
+                        "import os; from can_dbc.transport import in_private_netns; "
+                        "print(in_private_netns(), os.readlink('/proc/self/ns/net'))"],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr
+    private, ns = r.stdout.split()
+    assert private == "True" and ns != current_netns()
