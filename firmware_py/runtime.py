@@ -109,6 +109,7 @@ class Firmware:
         self.clock: FixedRateClock | None = None
         self.world = False        # world clock (emulation): misses are counted from the samples' counters
         self.last_law_index = -1  # sample index the law last ran on
+        self._idle_sample: tuple[int, float, float] | None = None  # the last sample seen while not ENABLED
         self.recheck = self.recheck_none  # realtime sources bind their own re-check before the send
         self.ticks = None         # the tick source of the running loop (firmware_py.loops)
 
@@ -201,10 +202,16 @@ class Firmware:
             q1, q2 = io.q()
             self.ctrl.reset(0.0, q1, q2)
             if self.monitor is not None:
-                self.monitor.reset(q1, q2, tuple(self.ctrl.obs.x2), io.sample_index)
+                self.monitor.reset(q1, q2, self._start_velocity(io.sample_index, q1, q2), io.sample_index)
             self.k = 0
             self.missed_in_row = 0
+            # the law starts afresh on this sample: the samples that came while it was not ENABLED (disabled, in
+            # FAULT) were never the law's to miss, so the world clock's gap count starts here (issue 23: a re-enable
+            # after 0.2 s disabled faulted on "200 encoder samples missed", each forged Enable added its gap)
+            self.last_law_index = -1
             self._enter(ENABLED, "enabled on a fresh encoder sample")
+        elif fresh and self.state != ENABLED:
+            self._idle_sample = (io.sample_index, *io.q())  # the arm's motion while the law is off (re-enable)
         mon = self.monitor
         if self.state == ENABLED and fresh and mon is not None:
             q1, q2 = io.q()
@@ -300,6 +307,18 @@ class Firmware:
             self._log(deadline_ns, lateness_ns, t_start, -1, math.inf)
             self.k += 1
         return True
+
+    def _start_velocity(self, index: int, q1: float, q2: float) -> tuple[float, float]:
+        """The residual monitor's start velocity: the control observer's (the reference's, x2_init) unless the
+        arm was seen moving while the law was off: a re-enable after a disable or a fault, the arm coasting or
+        falling under zero torque. Then the difference of the last two consecutive samples: started from the
+        reference's velocity, the residual observer's transient outlasted settle_s and faulted MODEL_RESIDUAL
+        140 ms after a re-enable (measured -17 N m at 40 ms). Before the first start the emulated plant is held
+        still, so its samples do not differ and the first start is as before (bit-identical to sim)."""
+        p = self._idle_sample
+        if p is not None and index - p[0] == 1 and (p[1] != q1 or p[2] != q2):
+            return (q1 - p[1]) / self.period, (q2 - p[2]) / self.period
+        return self.ctrl.obs.x2[0], self.ctrl.obs.x2[1]
 
     def _implausible_text(self) -> str:
         p = self.monitor.p

@@ -189,3 +189,55 @@ def test_the_firmware_leaves_a_disabled_zero_torque_on_exit(paper):
     assert frames, "no torque frame on exit"
     tau1, tau2, _, _, flags = codec.decode_torque(bytes(frames[-1].data))
     assert tau1 == 0.0 and tau2 == 0.0 and not flags & codec.FLAG_ENABLED
+
+
+def test_world_clock_samples_while_disabled_or_in_fault_are_no_misses_of_the_law():
+    """Issue 23: on the world clock misses are counted from the samples' counters; the ~200 samples of a 0.2 s
+    disable (or the time in FAULT before a clear, or a flood of forged Enables) are not the law's misses: the
+    re-enable holds and counts none. The residual monitor starts on the arm's motion seen while disabled."""
+    from hil_contracts.scenario import load_scenario
+    from tests.helpers import CONFIG, firmware_on_virtual_bus
+
+    sc = load_scenario(CONFIG / "digital-1k.yaml")
+    with firmware_on_virtual_bus(sc.controller, sc.sensors.encoder_cpr) as (fw, peer, step):
+        fw.world = True
+        enable(peer)
+        n = 0
+        for _ in range(5):
+            encoder(peer, n & 0xFF)
+            step()
+            n += 1
+        assert fw.state == ENABLED
+        send(peer, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_DISABLE, 1))
+        for _ in range(200):  # disabled, the arm moving 3 counts a sample on joint 1, -2 on joint 2
+            encoder(peer, n & 0xFF, 1000 + 3 * n, 500 - 2 * n)
+            step()
+            n += 1
+        assert fw.state == WAITING_ENCODER
+        r = fw.enc_rad_per_count
+        v = r / fw.period  # one count a period [rad/s]
+        # the monitor starts on the arm's motion seen while disabled, not on the reference's velocity
+        assert fw._start_velocity(fw.io.sample_index + 1, (1000 + 3 * n) * r, (500 - 2 * n) * r) == pytest.approx(
+            (3 * v, -2 * v))
+        for _ in range(50):  # a flood of forged Enables while ENABLED changes nothing
+            enable(peer)
+            encoder(peer, n & 0xFF, 1000 + 3 * n, 500 - 2 * n)
+            step()
+            n += 1
+            assert fw.state == ENABLED, fw.events[-1]
+        assert fw.counters.misses == 0, fw.counters.as_dict()
+        # into FAULT: a gap of 5 samples (world clock: counted from the counters)
+        n += 5
+        encoder(peer, n & 0xFF)
+        step()
+        assert fw.state == FAULT and fw.counters.misses == 5
+        for _ in range(300):
+            encoder(peer, n & 0xFF)
+            step()
+            n += 1
+        enable(peer, codec.REQUEST_CLEAR_FAULT_AND_ENABLE)
+        encoder(peer, n & 0xFF)
+        step()
+        encoder(peer, (n + 1) & 0xFF)
+        step()
+        assert fw.state == ENABLED and fw.counters.misses == 5, (fw.events[-1], fw.counters.as_dict())
