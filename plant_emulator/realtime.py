@@ -53,8 +53,16 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
     monotonic = time.monotonic
     m = 0
     on_sync = getattr(prof, "samples_on_sync", False)
+    # the seeded jitter stream is the run's from the plant's start: every sample before it (the plant held still,
+    # as many as the Enable's timing makes) takes draw 0, the start sample too, and sample m0 + i takes draw i.
+    # Drawn per sample sent from the process' start, the realization after the start depended on how many samples
+    # went before it (issue 22: seed 7 VIOLATED in 4 of 21 runs, 45 pre-start samples instead of 50)
+    j0 = sched.next_jitter()
+
+    def jitter() -> float:
+        return sched.next_jitter() if emu.started else j0
     # sample m at world (m + 1) T + j_m; on_sync: at the m-th SYNC's arrival + j_m (none pending: inf)
-    next_sample = math.inf if on_sync else period + sched.next_jitter()
+    next_sample = math.inf if on_sync else period + jitter()
     next_status = prof.status_every_s
     origin = 0.0                                     # world instant of the plant's t = 0
     end = None if duration_s is None else duration_s
@@ -75,8 +83,16 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
     force = False                                    # send the pending sample now
     t_worked = time.monotonic()                      # when the last receive returned (the work since is quick)
 
-    def start_plant(at: float, now: float, why: str) -> float:
+    def start_plant(at: float, now: float, why: str, m0: int, pending: bool = True) -> float:
+        """The plant runs from world instant `at` (sample m0's + delay_up); the jitter stream from draw 1 on for
+        sample m0 + 1 (the samples after m0 already sent, still at rest, use up their draws; `pending`: the
+        sample m scheduled, with j0, is still to be sent)."""
+        nonlocal next_sample
         emu.started = True
+        for _ in range(m0 + 1, m):
+            sched.next_jitter()
+        if pending and next_sample != math.inf:
+            next_sample += jitter() - j0
         emu.event(f"plant started on {why}")
         for inj in (emu.injector, emu.torque_injector, emu.drive_injector):
             if inj is not None:
@@ -148,12 +164,13 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
             if control is not None and control(period):
                 # the drive closes its own loop on this sample (from its instant: no bus in between)
                 if not emu.started:
-                    origin = start_plant(next_sample, now, "the drive's own velocity/position control")
+                    origin = start_plant(next_sample, now, "the drive's own velocity/position control", m,
+                                         pending=False)
                     t_plant = 0.0
                 last_apply = max(t_plant, plant.t, last_apply)
                 plant.schedule_torque(last_apply, *prof.tau)
             m += 1
-            next_sample = math.inf if on_sync else (m + 1) * period + sched.next_jitter()
+            next_sample = math.inf if on_sync else (m + 1) * period + jitter()
         if emu.started and not announced and w - origin >= world_end:
             announced = True
             print("WORLD_DONE", flush=True)  # the launcher ends the run: the world has covered its duration
@@ -169,7 +186,8 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
                 if not emu.started and prof.start_ok:
                     # t = 0 of the plant is the instant the controller's first sample describes (sampled + delay_up),
                     # as in the in-process sim: the first torque then acts after the real latency of the loop
-                    origin = start_plant(min(w, prof.ref_instant + d_up), now, "the first enabled torque frame")
+                    origin = start_plant(min(w, prof.ref_instant + d_up), now, "the first enabled torque frame",
+                                         prof.applied_index if prof.applied_index >= 0 else emu.m_last)
                 if emu.started:
                     if arrival + d_down > cycle_end:
                         arrival = cycle_end - d_down  # world clock: past the next SYNC's instant is not world time
@@ -200,7 +218,7 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
                     cycle_end = arrival + period
                 if next_sample != math.inf:
                     emu.c.samples_skipped += 1  # a SYNC before the last one's sample went out: the newest wins
-                next_sample = arrival + sched.next_jitter()
+                next_sample = arrival + jitter()
         if emu.started and prepared != m and prof.applied_index >= emu.m_last >= 0:
             # the answer to the newest sample is in, and the next cannot be answered before it is sent: every torque
             # acting before the next sampling instant is known, so the plant is integrated to it now, in idle time,
