@@ -93,6 +93,8 @@ def parse(spec: str) -> Injection:
             k, eq, v = kv.partition("=")
             if not eq or k not in KEYS[kind]:
                 raise InjectionError(f"--inject {spec!r}: {kind} takes {sorted(KEYS[kind]) or 'no keys'}, not {k!r}")
+            if k in params:  # never "the last one wins": the spec says two things
+                raise InjectionError(f"--inject {spec!r}: {k!r} given twice")
             params[k] = float(int(v, 16)) if v.strip().lower().startswith("0x") else float(v)  # codes, indices
     except ValueError as e:
         if isinstance(e, InjectionError):

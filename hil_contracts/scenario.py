@@ -124,16 +124,23 @@ class BusProfile(StrEnum):
 
 
 ODRIVE_RESERVED_NODES = (0, 1)  # ids 0x000-0x03F: the launcher's E-stop 0x010 and Enable 0x020 live there
+# physical ranges of a joint drive: gearboxes run from a 1:100 overdrive to 1:10000 (multi-stage harmonic); a motor's
+# rated torque from 1 mN m; the cross-checks (_bus_checks) add what the bus's integer fields can carry
+GEAR_MIN, GEAR_MAX = 0.01, 10_000.0
+RATED_MIN_NM = 1e-3
+TORQUE_STEPS_MIN = 100  # cia402: the controller's torque limit spans at least this many per-mille steps
 
 
 def _node_id(n: int) -> int:
-    if n in ODRIVE_RESERVED_NODES:
-        raise ValueError(f"node ids 0 and 1 are reserved: their ids 0x000-0x03F hold the launcher's "
-                         f"Enable 0x020 and E-stop 0x010 (got {n})")
+    if n == 0:
+        raise ValueError("node id 0 addresses every node (CANopen NMT broadcast; ODrive: reserved): not a drive's id")
     return n
 
 
-_NODE_ID = Custom(_node_id, {"not": {"enum": list(ODRIVE_RESERVED_NODES)}}, Int(0, 62))  # 63 = 0x3F: broadcast
+# the field takes a CANopen node id (1..127; 0 addresses every node); each profile narrows it in _bus_checks:
+# ODrive CANSimple 2..62 (6 bits, 63 = 0x3F broadcast, 0 and 1 reserved), CiA 402 1..126 (127 is this controller's)
+_NODE_ID = Custom(_node_id, {"not": {"enum": [0]}}, Int(0, 127))
+ODRIVE_NODE_MAX = 62
 
 
 def _node_ids(ids: tuple[int, int]) -> tuple[int, int]:
@@ -155,7 +162,8 @@ class BusProfileConfig:
     profile: BusProfile = param(BusProfile.BSM_HIL, OneOf(BusProfile), "the protocol on the bus")
     node_ids: tuple[int, int] = param((2, 3), Custom(_node_ids, {}, Pair(_NODE_ID)),
                                       "odrive-cansimple: one axis per joint")
-    gear_ratio: tuple[float, float] = param((1.0, 1.0), PAIR_POS, "motor rev per joint rev")
+    gear_ratio: tuple[float, float] = param((1.0, 1.0), Pair(Real(ge=GEAR_MIN, le=GEAR_MAX)), "motor rev per joint "
+                                            "rev (a gearbox's physical range)")
     direction: tuple[float, float] = param((1.0, 1.0), Pair(Custom(_direction, {"enum": [1, -1]}, Real())),
                                            "+1 or -1: motor sense relative to the joint")
     heartbeat_hz: float = param(10.0, Real(gt=0.0, le=1000.0), "the drive's heartbeat rate (emulator)", "Hz")
@@ -166,7 +174,7 @@ class BusProfileConfig:
         "start-up, before closed loop (null: not sent; docs/deploy.md)", "rad")
     encoder_increments: int = param(1 << 17, Int(16, 1 << 24), "cia402: position actual increments per motor rev "
                                     "(0x608F)")
-    rated_torque_nm: float = param(1.0, Real(gt=0.0, le=1000.0), "cia402: motor rated torque 0x6076 "
+    rated_torque_nm: float = param(1.0, Real(ge=RATED_MIN_NM, le=1000.0), "cia402: motor rated torque 0x6076 "
                                    "(target torque is per mille of it)", "N m")
     sync_loss_cycles: int = param(3, Int(1, 100), "cia402: the drive faults after this many cycle periods "
                                   "without SYNC")
@@ -257,6 +265,9 @@ def _cross_checks(sc: Scenario) -> None:
             raise ConfigError(f"controller.torque_limit[{j}]: must be <= {codec.TORQUE_MAX:g} N m, the bus range "
                               f"(got {c.torque_limit[j]:g})")
     period = 1.0 / c.rate_hz
+    if sc.run.duration_s < period:  # no tick would run: a verdict on it would judge nothing
+        raise ConfigError(f"run.duration_s (--duration): {sc.run.duration_s:g} s is shorter than one control period "
+                          f"{period:g} s at {c.rate_hz:g} Hz: no tick would run")
     if s.jitter_s >= period:
         raise ConfigError(f"sensors.jitter_s: must be shorter than the control period {period:g} s "
                           f"(got {s.jitter_s:g})")
@@ -270,9 +281,44 @@ def _cross_checks(sc: Scenario) -> None:
     if c.rate_hz > sc.plant.rate_hz:
         raise ConfigError(f"controller.rate_hz: must not exceed plant.rate_hz {sc.plant.rate_hz:g} "
                           f"(got {c.rate_hz:g})")
+    _bus_checks(sc)
     if c.law is Law.BSM and c.rate_hz * sc.run.duration_s > 3.6e7:
         raise ConfigError(f"run.duration_s: {sc.run.duration_s:g} s at {c.rate_hz:g} Hz is more than 3.6e7 ticks, "
                           "the most one run logs")
+
+
+def _bus_checks(sc: Scenario) -> None:
+    """What the chosen profile's frames can address and carry: node ids per protocol, and (CiA 402) that the
+    controller's torque limit fits the int16 per-mille target torque 0x6071 with a usable resolution."""
+    b, lim = sc.bus, sc.controller.torque_limit
+    if b.profile == BusProfile.ODRIVE_CANSIMPLE:
+        for j, n in enumerate(b.node_ids):
+            if n in ODRIVE_RESERVED_NODES or n > ODRIVE_NODE_MAX:
+                raise ConfigError(f"bus.node_ids[{j}]: must be in [2, {ODRIVE_NODE_MAX}] for odrive-cansimple (6 bits, "
+                                  f"63 = broadcast; 0 and 1: ids 0x000-0x03F hold the launcher's Enable 0x020 and "
+                                  f"E-stop 0x010) (got {n})")
+    if b.profile != BusProfile.CIA402:
+        return
+    from can_dbc.cia402 import MASTER_ID
+
+    for j, n in enumerate(b.node_ids):
+        if n == MASTER_ID:
+            raise ConfigError(f"bus.node_ids[{j}]: {n} is this controller's own CANopen node id (the master's "
+                              f"heartbeat 0x{0x700 + MASTER_ID:03X}); a drive takes 1..{MASTER_ID - 1}")
+    for j in range(2):
+        per_permille = b.rated_torque_nm * b.gear_ratio[j] / 1000.0  # joint N m per 0x6071 step
+        if lim[j] / per_permille > 32767:
+            raise ConfigError(f"bus.rated_torque_nm: {b.rated_torque_nm:g} N m x gear {b.gear_ratio[j]:g} puts joint "
+                              f"{j + 1}'s torque limit {lim[j]:g} N m at {lim[j] / per_permille:.3g} per mille, beyond "
+                              "the int16 target torque 0x6071 (32767)")
+        if lim[j] / per_permille < TORQUE_STEPS_MIN:
+            raise ConfigError(f"bus.gear_ratio[{j}]: {b.gear_ratio[j]:g} x rated torque {b.rated_torque_nm:g} N m "
+                              f"makes one per-mille step of 0x6071 {per_permille:.3g} N m at the joint: joint "
+                              f"{j + 1}'s torque limit {lim[j]:g} N m would be {lim[j] / per_permille:.3g} steps "
+                              f"(needs >= {TORQUE_STEPS_MIN})")
+        if b.gear_ratio[j] * b.encoder_increments > 2**31 - 1:
+            raise ConfigError(f"bus.gear_ratio[{j}]: {b.gear_ratio[j]:g} x {b.encoder_increments} increments per motor "
+                              "rev overflows the int32 position actual 0x6064 within one joint rev")
 
 
 def scenario_json_schema() -> dict:

@@ -4,6 +4,7 @@ tools reading and writing MCAP through the entry-point plugins."""
 from __future__ import annotations
 
 import datetime
+import shutil
 import signal
 import subprocess
 import sys
@@ -14,7 +15,7 @@ import can
 import pytest
 
 from can_dbc import codec
-from tests.helpers import ROOT
+from tests.helpers import ROOT, run_cli
 from tools import recording as ml
 from tools.recording.can_io import MCAPReader, MCAPWriter
 from tools.recording.export import export, mcap_messages
@@ -108,7 +109,8 @@ def test_export_then_import_keeps_every_frame(recorded, tmp_path, fmt):
 
 
 def test_exports_keep_the_recorded_channel_name_and_the_asc_start(tmp_path):
-    """candump .log names the recorded bus (never python-can's default vcan0); .asc is dated at the recording."""
+    """candump .log names the recorded bus when it is an interface name (never python-can's default vcan0), else
+    can0; .asc is dated at the recording."""
     t0 = T0 + 0.0123456
     path = tmp_path / "c.mcap"
     with can.Logger(str(path), channel="socketcan:can1") as w:
@@ -125,8 +127,8 @@ def test_exports_keep_the_recorded_channel_name_and_the_asc_start(tmp_path):
     assert abs(back[0].timestamp - t0) < 1e-6 and abs(back[4].timestamp - (t0 + 4e-3)) < 1e-6
     with can.Logger(str(tmp_path / "u.mcap"), channel="udp-netns:239.74.163.2") as w:
         w(can.Message(timestamp=t0, arbitration_id=0x049, is_extended_id=False, data=bytes(8)))
-    export(tmp_path / "u.mcap", "log", tmp_path / "u.log")
-    assert (tmp_path / "u.log").read_text().split()[1] == "udp-netns:239.74.163.2"
+    export(tmp_path / "u.mcap", "log", tmp_path / "u.log")  # no interface name (22 characters, a ':'): can0
+    assert (tmp_path / "u.log").read_text().split()[1] == "can0"
 
 
 def test_export_cli_default_name(recorded, tmp_path):
@@ -166,3 +168,47 @@ def test_can_logger_records_mcap_and_finishes_on_ctrl_c(tmp_path):
     log = ml.read_run(out)
     assert log.finished, err  # stop() ran finish(): the summary is there
     assert log.library.startswith("bsm-hil python-can plugin")
+
+
+# --- issue 23, item 9: can-utils replays a .log export ----------------------------------------------------------
+def _udp_netns_run(tmp_path, n=20):
+    path = tmp_path / "u.mcap"
+    with can.Logger(str(path), channel="udp-netns:239.74.163.2") as w:
+        for k in range(n):
+            w(can.Message(timestamp=T0 + k * 1e-3, arbitration_id=0x100 + (k % 2) * 0x10, is_extended_id=False,
+                          data=bytes([k]) * 8))
+    return path
+
+
+@pytest.mark.parametrize("argv,name", [([], "can0"), (["--interface", "vcan3"], "vcan3"),
+                                       (["--interface", "x" * 15], "x" * 15)])
+def test_a_log_export_of_a_udp_netns_run_names_an_interface_can_utils_log2asc_replays(tmp_path, argv, name):
+    """canplayer refused the export ("log interface name 'udp-netns:239.74.163.2' too long!"): the .log now names
+    `can0` or --interface NAME, and can-utils' own .log parser (log2asc, which needs no CAN socket, unlike canplayer
+    here) converts every frame of it for that interface."""
+    log2asc = shutil.which("log2asc")
+    if log2asc is None:
+        pytest.skip("can-utils is not installed (apt-get install can-utils): log2asc parses the .log like canplayer")
+    src = _udp_netns_run(tmp_path)
+    rc, out, err = run_cli("export", str(src), "--format", "log", "-o", str(tmp_path / "u.log"), *argv)
+    assert rc == 0, err
+    fields = [line.split() for line in (tmp_path / "u.log").read_text().splitlines()]
+    assert len(fields) == 20 and {f[1] for f in fields} == {name}
+    r = subprocess.run([log2asc, "-I", str(tmp_path / "u.log"), "-O", str(tmp_path / "u.asc"), name],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    rows = [line.split() for line in (tmp_path / "u.asc").read_text().splitlines() if " Rx " in line]
+    assert len(rows) == 20 and {r[2] for r in rows} == {"100", "110"} and rows[3][6:] == ["03"] * 8, rows[:4]
+
+
+@pytest.mark.parametrize("argv,word", [(["--interface", "x" * 16], "1 to 15 characters"),
+                                       (["--interface", "udp:1"], "no '/', ':'"),
+                                       (["--interface", ""], "1 to 15 characters"),
+                                       (["--interface", "a b"], "blank"),
+                                       (["--interface", "can0", "--format", "asc"], "--interface: names")])
+def test_a_bad_export_interface_is_one_line_exit_2(tmp_path, argv, word):
+    src = _udp_netns_run(tmp_path, 2)
+    fmt = [] if "--format" in argv else ["--format", "log"]
+    rc, _, err = run_cli("export", str(src), *fmt, "-o", str(tmp_path / "u.out"), *argv)
+    assert rc == 2 and err and "\n" not in err and word in err, err
+    assert not (tmp_path / "u.out").exists()

@@ -172,13 +172,13 @@ def test_config_profile_keys(osc):
     assert osc.bus.profile == "odrive-cansimple" and osc.bus.node_ids == (2, 3)
     assert load_scenario(CONFIG / "digital-1k.yaml").bus.profile == "bsm-hil"  # the default: unchanged
     raw = {"bus": {"profile": "odrive-cansimple", "node_ids": [1, 3]}}
-    with pytest.raises(ConfigError, match=r"^bus\.node_ids\[0\]: node ids 0 and 1 are reserved.*0x020"):
+    with pytest.raises(ConfigError, match=r"^bus\.node_ids\[0\]: must be in \[2, 62\] for odrive-cansimple.*0x020"):
         parse_scenario(raw)
     for bus, msg in (({"profile": "canopen"}, r"^bus\.profile: must be one of bsm-hil, odrive-cansimple"),
                      ({"node_ids": [4, 4]}, r"^bus\.node_ids: the two axes need different node ids"),
-                     ({"node_ids": [4, 63]}, r"^bus\.node_ids\[1\]: must be in \[0, 62\] \(got 63\)$"),
+                     ({"profile": "odrive-cansimple", "node_ids": [4, 63]}, r"^bus\.node_ids\[1\]: must be in \[2, 62"),
                      ({"direction": [1, 2]}, r"^bus\.direction\[1\]: must be 1 or -1"),
-                     ({"gear_ratio": [0, 1]}, r"^bus\.gear_ratio\[0\]: must be > 0"),
+                     ({"gear_ratio": [0, 1]}, r"^bus\.gear_ratio\[0\]: must be >= 0\.01"),
                      ({"watchdog": 1}, r"^bus\.watchdog: unknown key")):
         with pytest.raises(ConfigError, match=msg):
             parse_scenario({"bus": bus})

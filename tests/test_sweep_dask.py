@@ -130,3 +130,64 @@ def test_an_unreachable_scheduler_is_one_line(tmp_path, monkeypatch):
     rc, _, err = run_cli("sweep", "--config", CONFIGS[0], "--seeds", "1", "--duration", "0.3", "--quiet",
                          "--executor", "dask", "--address", f"tcp://127.0.0.1:{port}", "--out", str(tmp_path / "s"))
     assert rc == 2 and "\n" not in err and "cannot reach the scheduler" in err, err
+
+
+@pytest.fixture
+def hostile_server():
+    """A loopback TCP server that accepts and then either stays silent or sends garbage (not a scheduler)."""
+    import socket
+    import threading
+
+    servers = []
+
+    def start(garbage: bool) -> int:
+        srv = socket.socket()
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(8)
+        servers.append(srv)
+
+        def serve() -> None:
+            conns = []
+            while True:
+                try:
+                    c, _ = srv.accept()
+                except OSError:
+                    return
+                conns.append(c)
+                if garbage:
+                    try:
+                        c.sendall(b"\xff\x00not a dask frame" * 64)
+                    except OSError:
+                        pass
+
+        threading.Thread(target=serve, daemon=True).start()
+        return srv.getsockname()[1]
+
+    yield start
+    for s in servers:
+        s.close()
+
+
+@pytest.mark.parametrize("garbage", [False, True], ids=["silent", "garbage"])
+def test_a_scheduler_address_that_is_silent_or_sends_garbage_is_one_line_and_bounded(tmp_path, monkeypatch,
+                                                                                   hostile_server, garbage):
+    """A server that accepts and never answers (the Client alone waits for its handshake without end) or answers
+    garbage (a 56-line traceback after 40 s): one line, exit 2, within the probe's timeout (2 s here; 10 s by
+    default, which the test only reads, never times)."""
+    from tools.sim import sweep_dask
+
+    assert sweep_dask.PROBE_TIMEOUT_S <= 15
+    monkeypatch.setattr(sweep_dask, "PROBE_TIMEOUT_S", 2)
+    port = hostile_server(garbage)
+    rc, _, err = run_cli("sweep", "--config", CONFIGS[0], "--seeds", "1", "--duration", "0.3", "--quiet",
+                         "--executor", "dask", "--address", f"tcp://127.0.0.1:{port}", "--out", str(tmp_path / "s"))
+    assert rc == 2 and err.count("\n") <= 1, err
+    assert ("not a Dask scheduler" if garbage else "no Dask scheduler answered within 2 s") in err, err
+    assert not (tmp_path / "s" / "rows.jsonl").exists()  # refused before any run
+
+
+@pytest.mark.parametrize("address", ["tcp://[::1", "tcp://[::1]:99999", "tcp://host:port"])
+def test_a_malformed_scheduler_address_is_one_line_at_parse_time(tmp_path, address):
+    rc, _, err = run_cli("sweep", "--config", CONFIGS[0], "--seeds", "1", "--quiet", "--executor", "dask",
+                         "--address", address, "--out", str(tmp_path / "s"))
+    assert rc == 2 and err.count("\n") <= 1 and "--address" in err and "expected tcp://HOST:PORT" in err, err

@@ -155,6 +155,44 @@ def read_candump(path: Path) -> tuple[list[Any], int, str]:
     return msgs, bad, first
 
 
+def read_asc(path: Path) -> tuple[list[Any], int, str]:
+    """The frames of a Vector .asc (python-can's ASCReader), a bad frame line skipped and counted like read_candump's:
+    (messages, bad lines, "file:line: what" of the first bad one). A header or trigger date that does not parse
+    dates every frame, so it is an error naming the file and line (ValueError)."""
+    from can.io.asc import ASCReader
+
+    lines = _Lines(open(path, encoding="ascii", errors="replace"))  # noqa: SIM115 - closed below
+    bad, first = [0], [""]
+
+    class Reader(ASCReader):
+        def _bad(self, e: Exception) -> None:
+            bad[0] += 1
+            if not first[0]:
+                first[0] = f"{path}:{lines.n}: not an .asc frame line ({type(e).__name__}: {e})"
+
+        def _process_classic_can_frame(self, line: str, msg_kwargs: dict[str, Any]) -> Any:
+            try:
+                return super()._process_classic_can_frame(line, msg_kwargs)
+            except Exception as e:  # noqa: BLE001 - whatever python-can raises on a malformed line
+                self._bad(e)
+                return None
+
+        def _process_fd_can_frame(self, line: str, msg_kwargs: dict[str, Any]) -> Any:
+            try:
+                return super()._process_fd_can_frame(line, msg_kwargs)
+            except Exception as e:  # noqa: BLE001
+                self._bad(e)
+                return None
+
+    try:
+        msgs = list(Reader(lines))
+    except ValueError as e:
+        raise ValueError(f"{path}:{lines.n}: {' '.join(str(e).split())[:160]}") from None
+    finally:
+        lines.f.close()
+    return msgs, bad[0], first[0]
+
+
 def load(path: str | Path) -> RunData:
     """An MCAP run (fast columnar reader) or a frame log python-can reads (.log, .asc, .blf)."""
     t0 = time.perf_counter()
@@ -166,6 +204,8 @@ def load(path: str | Path) -> RunData:
         bad, first_bad = 0, ""
         if suffix == ".log":
             msgs, bad, first_bad = read_candump(p)
+        elif suffix == ".asc":
+            msgs, bad, first_bad = read_asc(p)
         else:
             with can.LogReader(str(p)) as reader:
                 msgs = list(reader)

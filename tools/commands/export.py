@@ -12,6 +12,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", help="run.mcap")
     p.add_argument("--format", choices=("asc", "blf", "log"), required=True)
     p.add_argument("-o", "--out", help="output file (default: FILE with the format's suffix)")
+    p.add_argument("--interface", metavar="NAME", help="--format log: the interface name on every line (default: the "
+                   "recorded bus's when it is a valid Linux interface name, else can0; canplayer replays it)")
     p.set_defaults(func=run)
 
 

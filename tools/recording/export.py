@@ -8,8 +8,9 @@ with 1 ms resolution, so the start written is the first frame's time rounded dow
 relative times carry the rest (the absolute times read back to 1 us; python-can's writer alone would date the
 file at the export's wall clock, lose the sub-millisecond part of the start, and write 12 ms as ".12", which
 its own reader takes for 120 ms); .blf 1 ns relative to a start
-kept exactly. The channel: candump .log names the recorded bus (`socketcan:can0` -> `can0`, else the recorded
-spec), never python-can's default `vcan0`; .asc and .blf number it 1.
+kept exactly. The channel: candump .log names an interface canplayer can take (at most 15 characters, no ':'):
+`--interface NAME`, else the recorded bus (`socketcan:can0` -> `can0`; another spec when it is a valid interface
+name, else `can0`), never python-can's default `vcan0`; .asc and .blf number it 1.
 """
 
 from __future__ import annotations
@@ -49,12 +50,25 @@ FORMATS: dict[str, type[can.io.generic.MessageWriter]] = {
     "log": can.CanutilsLogWriter, "asc": AscWriter, "blf": can.BLFWriter}
 
 
+IFNAMSIZ = 16  # the kernel's interface name buffer, NUL included: canplayer refuses a longer name in a .log
+
+
+def interface_problem(name: str) -> str | None:
+    """Why `name` is not a Linux interface name (what canplayer needs in a .log line and can bind to), or None:
+    1..15 characters, not . or .., no '/', ':' or blank (the kernel's dev_valid_name)."""
+    if not name or len(name.encode()) >= IFNAMSIZ:
+        return f"{name[:40]!r}: an interface name has 1 to {IFNAMSIZ - 1} characters (the kernel's limit)"
+    if name in (".", "..") or any(c in "/:" or c.isspace() or not c.isprintable() for c in name):
+        return f"{name!r}: an interface name has no '/', ':', blank or control character"
+    return None
+
+
 def log_channel(recorded: str) -> str:
-    """The recorded bus as a candump interface name: `socketcan:can0` -> `can0`; any other spec as recorded
-    (no blanks: candump's line format splits on them)."""
+    """The recorded bus as a candump interface name: `socketcan:can0` -> `can0`; another spec when it is a valid
+    interface name, else `can0` (`udp-netns:239.74.163.2` is no interface: canplayer refuses it)."""
     kind, _, ch = recorded.partition(":")
     name = ch if kind == "socketcan" and ch else recorded
-    return "".join("_" if c.isspace() else c for c in name) or "can0"
+    return name if interface_problem(name) is None else "can0"
 
 
 def messages_from_table(t: ml.Table, channel: str | int | None = None) -> Iterator[can.Message]:
@@ -65,7 +79,15 @@ def messages_from_table(t: ml.Table, channel: str | int | None = None) -> Iterat
         return
     names: dict[str, str] = {}
     recorded = cols["channel"].tolist() if channel is None and "channel" in cols else [channel] * len(t)
-    chans = [names.setdefault(c, log_channel(c)) if isinstance(c, str) else c for c in recorded]
+    if channel is None and "channel" not in cols:
+        recorded = ["can0"] * len(t)
+    for c in dict.fromkeys(r for r in recorded if isinstance(r, str)):  # distinct buses keep distinct names
+        name, k = log_channel(c), 0
+        while name in names.values():
+            k += 1
+            name = f"can{k}"
+        names[c] = name
+    chans = [names[c] if isinstance(c, str) else c for c in recorded]
     data = cols["bytes"]
     n = cols["len"].tolist()
     fields = [cols[k].tolist() for k in ("t_rx_ns", "id", "is_extended", "is_rtr", "is_error", "is_fd", "brs", "esi",
@@ -83,7 +105,7 @@ def mcap_messages(path: str | Path, channel: str | int | None = None) -> Iterato
     yield from messages_from_table(ml.read_run(path, {ml.TOPIC_RAW}).table(ml.TOPIC_RAW), channel)
 
 
-def export_run(src: str | Path, fmt: str, dst: str | Path) -> tuple[int, ml.RunLog]:
+def export_run(src: str | Path, fmt: str, dst: str | Path, interface: str | None = None) -> tuple[int, ml.RunLog]:
     """Write the raw frames of `src` to `dst` in `fmt`: (frames, the RunLog read). The whole input is read
     before `dst` is touched, and `dst` is written through a temporary file in its directory (os.replace at
     the end): an output that is the input (same path or inode) is refused, and a failure leaves `dst` as it was."""
@@ -106,7 +128,7 @@ def export_run(src: str | Path, fmt: str, dst: str | Path) -> tuple[int, ml.RunL
             else:
                 writer = writer_cls(str(tmp_named))
             try:
-                for msg in messages_from_table(table, None if fmt == "log" else 0):
+                for msg in messages_from_table(table, (interface if fmt == "log" else 0)):
                     writer.on_message_received(msg)
                     n += 1
             finally:
@@ -117,9 +139,9 @@ def export_run(src: str | Path, fmt: str, dst: str | Path) -> tuple[int, ml.RunL
     return n, log
 
 
-def export(src: str | Path, fmt: str, dst: str | Path) -> int:
+def export(src: str | Path, fmt: str, dst: str | Path, interface: str | None = None) -> int:
     """Write the raw frames of `src` to `dst` in `fmt`; returns the number of frames."""
-    return export_run(src, fmt, dst)[0]
+    return export_run(src, fmt, dst, interface)[0]
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -128,12 +150,19 @@ def cmd_export(args: argparse.Namespace) -> int:
     src = Path(args.file)
     if (rc := refuse("export", input_problem(src))) is not None:
         return rc
+    interface = getattr(args, "interface", None)
+    if interface is not None:
+        if args.format != "log":
+            return refuse("export", f"--interface: names the interface of a candump .log (not --format {args.format}, "
+                                    "which numbers its channel)")
+        if (rc := refuse("export", (p := interface_problem(interface)) and f"--interface {p}")) is not None:
+            return rc
     out = args.out if args.out is not None else str(src.with_suffix("." + args.format))
     if (rc := refuse("export", out_problem(out, "file", (src,)))) is not None:
         return rc
     dst = Path(out)
     try:
-        n, log = export_run(src, args.format, dst)
+        n, log = export_run(src, args.format, dst, interface)
     except ValueError as e:
         print(f"bsm-hil export: {e}", file=sys.stderr)
         return 2

@@ -35,6 +35,8 @@ from hil_contracts.schema import read_yaml_text
 from tools.sim.sweep_exec import MAX_ATTEMPTS
 
 PERTURBABLE = ("m1", "m2", "l1", "l2", "g", "dist")  # model factors, and the disturbance amplitude factor
+POSITIVE_FACTORS = ("m1", "m2", "l1", "l2")  # g = 0 (no gravity) and dist = 0 (no disturbance) are plants too
+FACTOR_MIN = 1e-3  # a mass or length factor at least this (a thousandth of the nominal link)
 MAX_RUNS = 100_000           # --seeds x configs: the rows stream to disk; the tables are written from the file
 JOBS_PER_CPU = 4             # --jobs at most os.cpu_count() x this (each worker is a whole Python process)
 
@@ -73,6 +75,8 @@ def parse_perturb(text: str | None) -> dict[str, Any]:
         return out
     for part in text.split(","):
         name, sep, val = part.strip().partition("=")
+        if sep and name in out:  # never "the last one wins": the spread says two things
+            raise ConfigError(f"--perturb: {name!r} given twice ({text.strip()!r})")
         if sep and name == "payload":
             out[name] = _payload(part.strip(), val.strip())
             continue
@@ -83,6 +87,9 @@ def parse_perturb(text: str | None) -> dict[str, Any]:
                 raise ConfigError(f"--perturb: {part.strip()!r}: expected NAME=xFACTOR") from None
             if not 0.0 <= fac <= 100.0:
                 raise ConfigError(f"--perturb: {part.strip()!r}: factor must be in [0, 100]")
+            if fac < FACTOR_MIN and name in POSITIVE_FACTORS:
+                raise ConfigError(f"--perturb: {part.strip()!r}: a {'mass' if name[0] == 'm' else 'length'} factor "
+                                  f"must be >= {FACTOR_MIN:g} (> 0: the plant's dynamics divide by it)")
             out[name] = (fac, fac)
             continue
         if not sep or name not in PERTURBABLE:
@@ -310,11 +317,12 @@ def _check_executor(args: Any, runs: int) -> None:
         if not have("distributed"):
             raise ConfigError("--executor dask: Dask distributed is not installed (pip install 'bsm-hil[sweep]')")
         if address is not None:
-            from tools.sim.sweep_dask import check_address
+            from tools.sim.sweep_dask import check_address, probe_scheduler
 
             check_address(address)
             if args.jobs is not None:
                 raise ConfigError("--jobs: not with --address (the cluster's workers set the parallelism)")
+            probe_scheduler(address)  # bounded: a silent or garbage server is one line before anything starts
 
 
 def cmd_sweep(args: Any) -> int:

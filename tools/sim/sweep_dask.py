@@ -37,14 +37,54 @@ CONNECT_TIMEOUT_S = 20
 
 def check_address(address: str) -> None:
     """--address tcp://HOST:PORT (or tls://), refused in one line before anything starts."""
-    parts = urlsplit(address if "://" in address else f"tcp://{address}")
     try:
+        parts = urlsplit(address if "://" in address else f"tcp://{address}")
         port = parts.port
-    except ValueError:
-        port = None
+    except ValueError:  # 'tcp://[::1': urlsplit's "Invalid IPv6 URL"; a port out of range
+        raise ConfigError(f"--address: {address!r}: expected tcp://HOST:PORT (a dask-scheduler's address, "
+                          "e.g. tcp://10.0.0.5:8786 or tcp://[::1]:8786)") from None
     if parts.scheme not in SCHEMES or not parts.hostname or port is None or parts.path not in ("", "/"):
         raise ConfigError(f"--address: {address!r}: expected tcp://HOST:PORT (a dask-scheduler's address, "
                           "e.g. tcp://10.0.0.5:8786)")
+
+
+PROBE_TIMEOUT_S = 10.0
+
+
+def probe_scheduler(address: str, timeout_s: float | None = None) -> None:
+    """Ask the scheduler at `address` who it is, the whole exchange bounded by `timeout_s`: a Client alone waits
+    without end for the handshake of a server that accepts and stays silent (distributed.comm.connect bounds
+    only the TCP connect), and a server that answers garbage gives a traceback from deep in its close. One-line
+    ConfigError for either, before a Client exists."""
+    import asyncio
+    import socket
+
+    from distributed.comm import connect
+
+    timeout_s = PROBE_TIMEOUT_S if timeout_s is None else timeout_s
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    try:  # a closed port is refused at once, not retried for timeout_s
+        socket.create_connection((parts.hostname, parts.port), timeout=timeout_s).close()
+    except OSError as e:
+        raise ConfigError(f"--address {address}: cannot reach the scheduler ({e.strerror or e})") from None
+
+    async def ask() -> Any:
+        comm = await connect(address, timeout=timeout_s)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    try:
+        who = asyncio.run(asyncio.wait_for(ask(), timeout_s))
+    except TimeoutError:
+        raise ConfigError(f"--address {address}: no Dask scheduler answered within {timeout_s:g} s") from None
+    except Exception as e:  # noqa: BLE001 - whatever a non-scheduler's bytes make the comm layer raise
+        raise ConfigError(f"--address {address}: not a Dask scheduler ({type(e).__name__}: "
+                          f"{' '.join(str(e).split())[:120]})") from None
+    if not isinstance(who, dict) or who.get("type") != "Scheduler":
+        raise ConfigError(f"--address {address}: not a Dask scheduler (it answered {str(who)[:80]!r})")
 
 
 def _suspicious_reader():  # noqa: ANN202 - a function the scheduler runs
