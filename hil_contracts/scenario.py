@@ -221,6 +221,10 @@ def parse_scenario(raw: Any, source: str = "") -> Scenario:
     """Validate a parsed YAML document and build the scenario."""
     if raw is None:
         raise ConfigError(f"{source or 'config'}: empty scenario (write at least `name:`; defaults are not a run)")
+    if isinstance(raw, dict) and "joints" in raw:  # an arm of N joints from a URDF (docs/arm.md)
+        from hil_contracts.arm_scenario import parse_arm_scenario
+
+        return parse_arm_scenario(raw, source)  # type: ignore[return-value]
     raw = mapping("", raw, set(_TOP) | set(_SECTIONS))
     top = {k: check_value(t, k, raw[k]) for k, t in _TOP.items() if k in raw}
     name = top.get("name", Path(source).stem or "scenario")
@@ -280,6 +284,10 @@ def scenario_json_schema() -> dict:
     props: dict[str, Any] = {k: {"type": "string", "maxLength": t.max_len} for k, t in _TOP.items()}
     for k, cls in _SECTIONS.items():
         props[k] = section_schema(cls, skip=tuple(_CONTROLLER_SECTIONS) if k == "controller" else ())
+    from hil_contracts.arm_scenario import arm_schema  # the N-joint scenario's sections (docs/arm.md)
+
+    for k, s in arm_schema().items():
+        props[k] = {"anyOf": [props[k], s]} if k in props else s
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "bsm-hil scenario",
             "type": "object", "additionalProperties": False, "properties": props}
 

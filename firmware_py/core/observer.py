@@ -30,7 +30,7 @@ class Observer:
     lam1: list[float]
     lam2: list[float]
 
-    def reset(self, q: tuple[float, float], dq: tuple[float, float]) -> None:
+    def reset(self, q: tuple[float, ...], dq: tuple[float, ...]) -> None:
         raise NotImplementedError
 
     def update(self, j: int, q: float, f: float) -> None:
@@ -39,27 +39,29 @@ class Observer:
 
 
 class SuperTwistingObserver(Observer):
-    """Two decentralized joints; state is plain floats so a tick allocates nothing big."""
+    """`n` decentralized joints (two for the paper's arm); state is plain floats so a tick allocates nothing big."""
 
-    __slots__ = ("seq", "_filt", "_ratio", "_lo", "_hi", "_gamma", "_big", "_alpha")
+    __slots__ = ("seq", "n", "_filt", "_ratio", "_lo", "_hi", "_gamma", "_big", "_alpha")
 
-    def __init__(self, p: ObserverParams, dt: float) -> None:
+    def __init__(self, p: ObserverParams, dt: float, n: int = 2) -> None:
         self.p = p
         self.dt = dt
+        self.n = n
         self._filt = dt / (p.filter_tau + dt)
         self._ratio = p.levant_ratio
         self._lo, self._hi = p.lambda2_min, p.lambda2_max
         self._gamma, self._big, self._alpha = p.gamma, p.big_lambda, p.alpha_eq
-        self.reset((0.0, 0.0), (0.0, 0.0))
+        self.reset((0.0,) * n, (0.0,) * n)
 
-    def reset(self, q: tuple[float, float], dq: tuple[float, float]) -> None:
-        self.x1 = [float(q[0]), float(q[1])]
-        self.x2 = [float(dq[0]), float(dq[1])]
+    def reset(self, q: tuple[float, ...], dq: tuple[float, ...]) -> None:
+        n = self.n
+        self.x1 = [float(x) for x in q]
+        self.x2 = [float(x) for x in dq]
         lam2 = self.p.lambda2_init
-        self.lam2 = [lam2, lam2]
-        self.lam1 = [self._ratio * math.sqrt(lam2)] * 2
-        self.seq = [0.0, 0.0]
-        self.d = [0.0, 0.0]  # lumped disturbance estimate: low-pass of the injection -lambda2 sign(e)
+        self.lam2 = [lam2] * n
+        self.lam1 = [self._ratio * math.sqrt(lam2)] * n
+        self.seq = [0.0] * n
+        self.d = [0.0] * n  # lumped disturbance estimate: low-pass of the injection -lambda2 sign(e)
 
     def update(self, j: int, q: float, f: float) -> None:
         """Advance joint j by one period with measurement q and known acceleration term f."""
@@ -97,25 +99,26 @@ class ExtendedStateObserver(Observer):
     instead of being switched into the estimate.
     """
 
-    __slots__ = ("dd", "_b1", "_b2", "_b3", "_b4")
+    __slots__ = ("dd", "n", "_b1", "_b2", "_b3", "_b4")
 
-    def __init__(self, p: ObserverParams, dt: float) -> None:
+    def __init__(self, p: ObserverParams, dt: float, n: int = 2) -> None:
         self.p = p
         self.dt = dt
+        self.n = n
         w = p.eso_bandwidth
         if p.eso_order == 2:
             self._b1, self._b2, self._b3, self._b4 = 4.0 * w, 6.0 * w * w, 4.0 * w ** 3, w ** 4
         else:
             self._b1, self._b2, self._b3, self._b4 = 3.0 * w, 3.0 * w * w, w ** 3, 0.0
-        self.lam1 = [self._b1, self._b1]  # reported in the lambda fields of the logs
-        self.lam2 = [self._b2, self._b2]
-        self.reset((0.0, 0.0), (0.0, 0.0))
+        self.lam1 = [self._b1] * n  # reported in the lambda fields of the logs
+        self.lam2 = [self._b2] * n
+        self.reset((0.0,) * n, (0.0,) * n)
 
-    def reset(self, q: tuple[float, float], dq: tuple[float, float]) -> None:
-        self.x1 = [float(q[0]), float(q[1])]
-        self.x2 = [float(dq[0]), float(dq[1])]
-        self.d = [0.0, 0.0]
-        self.dd = [0.0, 0.0]
+    def reset(self, q: tuple[float, ...], dq: tuple[float, ...]) -> None:
+        self.x1 = [float(x) for x in q]
+        self.x2 = [float(x) for x in dq]
+        self.d = [0.0] * self.n
+        self.dd = [0.0] * self.n
 
     def update(self, j: int, q: float, f: float) -> None:
         dt = self.dt
@@ -197,7 +200,7 @@ class KalmanObserver(Observer):
         self.lam2 = [self.m[1], self.m[1]]
         self.reset((0.0, 0.0), (0.0, 0.0))
 
-    def reset(self, q: tuple[float, float], dq: tuple[float, float]) -> None:
+    def reset(self, q: tuple[float, ...], dq: tuple[float, ...]) -> None:
         self.x1 = [float(q[0]), float(q[1])]
         self.x2 = [float(dq[0]), float(dq[1])]
         self.d = [0.0, 0.0]
@@ -232,7 +235,8 @@ class KalmanObserver(Observer):
         self.dd[j] += dt * d3
 
 
-def make_observer(p: ObserverParams, dt: float) -> Observer:
+def make_observer(p: ObserverParams, dt: float, n: int = 2) -> Observer:
+    """The observer of `p.kind` for n joints (kalman: the two-link arm only, its timeline is two-joint)."""
     if p.kind == "kalman":
         return KalmanObserver(p, dt)
-    return ExtendedStateObserver(p, dt) if p.kind == "eso" else SuperTwistingObserver(p, dt)
+    return ExtendedStateObserver(p, dt, n) if p.kind == "eso" else SuperTwistingObserver(p, dt, n)

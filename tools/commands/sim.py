@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tools.sim.report import write_sim_outputs
-    from tools.sim.simulator import simulate
+    from tools.sim.simulator_n import simulate_scenario as simulate  # two-link or N-joint
 
     if (rc := refuse("sim", out_problem(args.out, "dir"))) is not None:
         return rc

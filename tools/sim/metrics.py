@@ -9,6 +9,7 @@ because the physical arm is what a user cares about.
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import numpy as np
@@ -22,23 +23,34 @@ def _r(x: float) -> float:
     return float(f"{float(x):.12g}")
 
 
-def compute_metrics(res: SimResult) -> dict[str, Any]:
-    sc = res.scenario
-    c = sc.controller
+TRUE_VELOCITY = re.compile(r"dq\d+$")  # the true-velocity columns (NaN from a real drive)
+
+
+def joint_bounds(res: SimResult) -> tuple[int, Any, Any, Any, Any, np.ndarray]:
+    """(joints, rho, Kb1, Kb2, Ks, q*' per tick): the two-link scenario's pairs, or an N-joint result's own."""
+    if hasattr(res, "joint_bounds"):  # tools.sim.simulator_n.SimResultN
+        return res.joint_bounds()
+    c = res.scenario.controller
     ref = Reference(c.reference)
     t = res.column("t")
     ref_v = np.array([ref.at(x)[2:4] for x in t]) if len(t) else np.zeros((0, 2))
+    return 2, c.rho, c.kb1, c.kb2, c.ks, ref_v
+
+
+def compute_metrics(res: SimResult) -> dict[str, Any]:
+    c = res.scenario.controller
+    n_joints, rho, kb1, kb2, ks, ref_v = joint_bounds(res)
+    columns = getattr(res, "columns", COLUMNS)
     joints = []
     held = held_true = True
-    ks = c.ks
-    for j in range(2):
+    for j in range(n_joints):
         n = str(j + 1)
         q, dq, qd = res.column("q" + n), res.column("dq" + n), res.column("qd" + n)
         dq_hat, s_hat, tau = res.column(f"dq{n}_hat"), res.column("s" + n), res.column("tau" + n)
         d1 = q - qd
         d2 = dq_hat - ref_v[:, j]
         d2_true = dq - ref_v[:, j]
-        s_true = c.rho[j] * d1 + d2_true
+        s_true = rho[j] * d1 + d2_true
         a_d1, a_d2, a_s = float(np.max(np.abs(d1))), float(np.max(np.abs(d2))), float(np.max(np.abs(s_hat)))
         a_d2t, a_st = float(np.max(np.abs(d2_true))), float(np.max(np.abs(s_true)))
         m = {
@@ -48,11 +60,11 @@ def compute_metrics(res: SimResult) -> dict[str, Any]:
             "rms_delta1": _r(np.sqrt(np.mean(d1 * d1))),
             "max_abs_delta2_true": _r(a_d2t),
             "max_abs_s_true": _r(a_st),
-            "kb1": c.kb1[j], "kb2": c.kb2[j], "ks": _r(ks[j]),
-            "margin_delta1": _r(a_d1 / c.kb1[j]),
-            "margin_delta2": _r(a_d2 / c.kb2[j]),
+            "kb1": kb1[j], "kb2": kb2[j], "ks": _r(ks[j]),
+            "margin_delta1": _r(a_d1 / kb1[j]),
+            "margin_delta2": _r(a_d2 / kb2[j]),
             "margin_s": _r(a_s / ks[j]),
-            "margin_delta2_true": _r(a_d2t / c.kb2[j]),
+            "margin_delta2_true": _r(a_d2t / kb2[j]),
             "margin_s_true": _r(a_st / ks[j]),
             "peak_torque": _r(np.max(np.abs(tau))),
             "rms_torque": _r(np.sqrt(np.mean(tau * tau))),
@@ -60,14 +72,14 @@ def compute_metrics(res: SimResult) -> dict[str, Any]:
             "barrier_hits": int(res.barrier_hits[j]),
             "observer_rms_error": _r(np.sqrt(np.mean((dq_hat - dq) ** 2))),
         }
-        m["holds"] = {"delta1": a_d1 <= c.kb1[j], "delta2": a_d2 <= c.kb2[j], "s": a_s <= ks[j]}
-        m["holds_true"] = {"delta1": a_d1 <= c.kb1[j], "delta2": a_d2t <= c.kb2[j], "s": a_st <= ks[j]}
+        m["holds"] = {"delta1": a_d1 <= kb1[j], "delta2": a_d2 <= kb2[j], "s": a_s <= ks[j]}
+        m["holds_true"] = {"delta1": a_d1 <= kb1[j], "delta2": a_d2t <= kb2[j], "s": a_st <= ks[j]}
         if not res.ground_truth:  # a real drive: Δ1 on the measured position, no true velocity to judge
             for key in ("max_abs_delta2_true", "max_abs_s_true", "margin_delta2_true", "margin_s_true",
                         "observer_rms_error", "holds_true"):
                 del m[key]
         # every value finite (a real drive has no true velocity: its NaN columns do not count)
-        cols = [i for i, x in enumerate(COLUMNS) if i > 0 and (res.ground_truth or x not in ("dq1", "dq2"))]
+        cols = [i for i, x in enumerate(columns) if i > 0 and (res.ground_truth or not TRUE_VELOCITY.match(x))]
         finite = bool(np.all(np.isfinite(res.series[:, cols])))
         m["holds"] = {k: bool(v and finite) for k, v in m["holds"].items()}
         held = held and all(m["holds"].values())
@@ -92,6 +104,8 @@ def compute_metrics(res: SimResult) -> dict[str, Any]:
 
 def settings(res: SimResult) -> dict[str, Any]:
     """The run settings recorded beside the metrics (no wall-clock values: byte-identical reruns)."""
+    if hasattr(res, "settings"):  # an N-joint result (tools.sim.simulator_n)
+        return res.settings()
     sc = res.scenario
     c, s = sc.controller, sc.sensors
     return {

@@ -14,7 +14,8 @@ from tools.sim.simulator import COLUMNS, SimResult
 
 
 def write_timeseries(path: Path, res: SimResult) -> None:
-    np.savetxt(path, res.series, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.10g")
+    cols = getattr(res, "columns", COLUMNS)  # an N-joint result names its own
+    np.savetxt(path, res.series, delimiter=",", header=",".join(cols), comments="", fmt="%.10g")
 
 
 def verdict_table(metrics: dict[str, Any]) -> str:
@@ -43,6 +44,8 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
     parts = []
     if plots and (why := plotting_missing()):
         parts.append(why)
+    elif plots and hasattr(primary, "joint_bounds"):
+        parts.append("figures: the paper's figures are drawn for the two-link arm only (docs/arm.md)")
     elif plots:
         from tools.sim.plots import write_plots
 
