@@ -1,13 +1,13 @@
 """Write a serial arm's URDF from a standard Denavit-Hartenberg table and per-link inertial parameters.
 
-Why: the shipped arms (config/urdf/ur5_like.urdf, config/urdf/puma560_like.urdf) are written from published
+Why: the shipped arms (config/arm/urdf/ur5_like.urdf, config/arm/urdf/puma560_like.urdf) are written from published
 DH and inertia tables, and a table is easier to check against its source than hand-written XML. Standard DH:
 T_{i-1,i} = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i). URDF link i is DH frame i-1 turned by theta_i, so joint
 i+1's origin in link i is Tz(d_i) Tx(a_i) Rx(alpha_i) and every axis is z; a centre of mass and an inertia
 given in DH frame i go to link i through the same fixed transform (the inertial origin's xyz and rpy).
 
-    python scripts/dh_urdf.py ur5 > config/urdf/ur5_like.urdf
-    python scripts/dh_urdf.py puma560 > config/urdf/puma560_like.urdf
+    python scripts/dh_urdf.py ur5 > config/arm/urdf/ur5_like.urdf
+    python scripts/dh_urdf.py puma560 > config/arm/urdf/puma560_like.urdf
 """
 
 from __future__ import annotations

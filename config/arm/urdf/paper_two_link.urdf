@@ -6,7 +6,7 @@
      with v1 = (m1+m2) l1^2, v2 = m2 l2^2, v3 = m2 l1 l2, v4 = (m1+m2) g l1, v5 = m2 g l2.
      The arm moves in the x-z plane; both axes are -y, so that a joint angle of 0 is horizontal and a positive
      angle raises the link (height l sin a): with gravity (0, 0, -g) that is the paper's P(q).
-     The scenario sets gravity to the paper's 9.8 m/s^2 (config/paper-urdf.yaml). -->
+     The scenario sets gravity to the paper's 9.8 m/s^2 (config/arm/paper-urdf.yaml). -->
 <robot name="paper_two_link">
   <link name="base"/>
   <joint name="alpha" type="revolute">

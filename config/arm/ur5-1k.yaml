@@ -1,4 +1,4 @@
-# A 6-DOF arm from its URDF (config/urdf/ur5_like.urdf: UR5 DH, masses and centres of mass as Universal Robots
+# A 6-DOF arm from its URDF (config/arm/urdf/ur5_like.urdf: UR5 DH, masses and centres of mass as Universal Robots
 # publishes them, cylinder inertias; scripts/dh_urdf.py) under the digital BSM law at 1 kHz with a 10 kHz plant,
 # 17-bit encoders, 0.15 ms each way, 50 us jitter. Each joint follows its own sinusoid about a pose where gravity
 # loads the shoulder and elbow (tens of N m), and a disturbance torque of a few percent of its limit acts on it.

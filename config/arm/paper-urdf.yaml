@@ -1,4 +1,4 @@
-# The paper's example (config/paper.yaml) on the N-joint path: the arm from config/urdf/paper_two_link.urdf
+# The paper's example (config/paper.yaml) on the N-joint path: the arm from config/arm/urdf/paper_two_link.urdf
 # through Pinocchio, the per-joint law of firmware_py.core.controller_n, the N-joint plant. Every setting is
 # paper.yaml's; `bsm-hil sim` gives the same metrics (tests/test_arm.py, to 1e-9). Needs bsm-hil[urdf].
 name: paper-urdf
