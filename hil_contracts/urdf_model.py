@@ -161,6 +161,17 @@ def _subtree(root: ET.Element, top: str) -> set[str]:
     return out
 
 
+def inertial_links(root: ET.Element, chain: Chain, tip: str) -> tuple[str, ...]:
+    """The links that move with the chain and have an <inertial> (what a perturbation may name), file order."""
+    body = {j.find("child").get("link", "") for j in root.findall("joint")  # type: ignore[union-attr]
+            if j.get("name") in chain.joints}
+    moving: set[str] = set()
+    for b in body:
+        moving |= _subtree(root, b)
+    return tuple(ln.get("name", "") for ln in root.findall("link")
+                 if ln.get("name") in moving and ln.find("inertial") is not None)
+
+
 def _vec3(text: str | None) -> list[float]:
     return [float(x) for x in (text or "0 0 0").split()]
 

@@ -31,10 +31,17 @@ class DisturbanceN:
         self.none = all(not t for t in self.terms)
         self.single = [t[0] for t in self.terms] if all(len(t) == 1 for t in self.terms) else None
         self._zero = np.zeros(len(self.terms))
+        self._t, self._last = math.nan, self._zero
 
     def at(self, t: float) -> np.ndarray:
         if self.none:
             return self._zero
+        if t == self._t:  # an RK4 step's end is the next step's start: computed once
+            return self._last
+        self._t, self._last = t, self._at(t)
+        return self._last
+
+    def _at(self, t: float) -> np.ndarray:
         sin = math.sin  # math.sin, not np.sin: the two-link plant's libm call, bit for bit
         if self.single is not None:
             return np.array([a * sin(w * t + p) for a, w, p in self.single])

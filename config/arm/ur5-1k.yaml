@@ -7,22 +7,22 @@ name: ur5-1k
 description: UR5-like 6-DOF arm from its URDF, digital BSM law at 1 kHz, 10 kHz plant
 model: {urdf: urdf/ur5_like.urdf, base: base_link, tip: tool0, gravity: [0.0, 0.0, -9.81]}
 joints:
-  - {name: shoulder_pan, kb1: 0.02, kb2: 0.1, rho: 3.0, epsilon: 20.0, torque_limit: 150.0, gain_floor: 20.0,
+  - {name: shoulder_pan, kb1: 0.01, kb2: 0.04, rho: 3.0, epsilon: 20.0, torque_limit: 150.0, gain_floor: 20.0,
      ref_amp: 0.6, ref_omega: 0.8, q0: 0.002, dq0: 0.485, armature: 1.0,
      disturbance: [{amp: 3.0, omega: 20.0}]}
-  - {name: shoulder_lift, kb1: 0.02, kb2: 0.1, rho: 3.0, epsilon: 20.0, torque_limit: 150.0, gain_floor: 20.0,
+  - {name: shoulder_lift, kb1: 0.01, kb2: 0.04, rho: 3.0, epsilon: 20.0, torque_limit: 150.0, gain_floor: 20.0,
      ref_amp: 0.4, ref_omega: 1.0, ref_offset: -1.2, q0: -1.198, dq0: 0.405, armature: 1.0,
      disturbance: [{amp: 5.0, omega: 15.0}]}
-  - {name: elbow, kb1: 0.02, kb2: 0.1, rho: 3.0, epsilon: 20.0, torque_limit: 150.0, gain_floor: 20.0,
+  - {name: elbow, kb1: 0.01, kb2: 0.04, rho: 3.0, epsilon: 20.0, torque_limit: 150.0, gain_floor: 20.0,
      ref_amp: 0.5, ref_omega: 1.1, ref_offset: 1.2, q0: 1.202, dq0: 0.555, armature: 0.5,
      disturbance: [{amp: 3.0, omega: 25.0}]}
-  - {name: wrist_1, kb1: 0.03, kb2: 0.15, rho: 3.0, epsilon: 20.0, torque_limit: 28.0, gain_floor: 20.0,
+  - {name: wrist_1, kb1: 0.01, kb2: 0.05, rho: 3.0, epsilon: 20.0, torque_limit: 28.0, gain_floor: 20.0,
      ref_amp: 0.6, ref_omega: 1.3, ref_offset: -1.5, q0: -1.497, dq0: 0.785, armature: 0.1,
      disturbance: [{amp: 0.3, omega: 30.0}]}
-  - {name: wrist_2, kb1: 0.03, kb2: 0.15, rho: 3.0, epsilon: 20.0, torque_limit: 28.0, gain_floor: 20.0,
+  - {name: wrist_2, kb1: 0.01, kb2: 0.05, rho: 3.0, epsilon: 20.0, torque_limit: 28.0, gain_floor: 20.0,
      ref_amp: 0.6, ref_omega: 1.5, q0: 0.003, dq0: 0.905, armature: 0.1,
      disturbance: [{amp: 0.2, omega: 35.0}]}
-  - {name: wrist_3, kb1: 0.03, kb2: 0.15, rho: 3.0, epsilon: 20.0, torque_limit: 28.0, gain_floor: 20.0,
+  - {name: wrist_3, kb1: 0.01, kb2: 0.05, rho: 3.0, epsilon: 20.0, torque_limit: 28.0, gain_floor: 20.0,
      ref_amp: 0.8, ref_omega: 1.7, q0: 0.003, dq0: 1.365, armature: 0.1,
      disturbance: [{amp: 0.05, omega: 40.0}]}
 plant:

@@ -32,6 +32,7 @@ from typing import Any
 
 from hil_contracts.scenario import ConfigError, Scenario, scenario_from_text
 from hil_contracts.schema import read_yaml_text
+from tools.sim.sweep_arm import arm_perturbed, is_arm_name, spread_for
 from tools.sim.sweep_exec import MAX_ATTEMPTS
 
 PERTURBABLE = ("m1", "m2", "l1", "l2", "g", "dist")  # model factors, and the disturbance amplitude factor
@@ -76,7 +77,8 @@ def parse_perturb(text: str | None) -> dict[str, Any]:
         if sep and name == "payload":
             out[name] = _payload(part.strip(), val.strip())
             continue
-        if sep and name in PERTURBABLE and val.strip()[:1] in ("x", "×"):  # a fixed factor: dist=x1.5
+        known = name in PERTURBABLE or is_arm_name(name)  # an N-joint arm's links and joints (sweep_arm)
+        if sep and known and val.strip()[:1] in ("x", "×"):  # a fixed factor: dist=x1.5
             try:
                 fac = float(val.strip()[1:])
             except ValueError:
@@ -85,9 +87,10 @@ def parse_perturb(text: str | None) -> dict[str, Any]:
                 raise ConfigError(f"--perturb: {part.strip()!r}: factor must be in [0, 100]")
             out[name] = (fac, fac)
             continue
-        if not sep or name not in PERTURBABLE:
+        if not sep or not known:
             raise ConfigError(f"--perturb: {part.strip()!r}: expected NAME=±P% with NAME in "
-                              f"{', '.join(PERTURBABLE)}, or payload=KG[:KG]")
+                              f"{', '.join(PERTURBABLE)}, or payload=KG[:KG] (an N-joint arm: mass, inertia, "
+                              "mass.LINK, inertia.LINK, dist.JOINT)")
         val = val.strip().lstrip("±+").rstrip("%")
         try:
             frac = float(val) / 100.0
@@ -117,6 +120,8 @@ def draw_factors(seed: int, spread: dict[str, Any]) -> dict[str, float]:
 
 def perturbed(sc: Scenario, factors: dict[str, float]) -> Scenario:
     """The scenario with one run's plant factors applied (plant only; the controller keeps its model)."""
+    if hasattr(sc, "joints"):  # an N-joint arm: its links and joints by name
+        return arm_perturbed(sc, factors)  # type: ignore[arg-type]
     f = dict(factors)
     dist, payload = f.pop("dist", 1.0), f.pop("payload", 0.0)
     perturb = {**sc.plant.perturb, **f}
@@ -153,7 +158,7 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     """Run one job and return its row: the metrics as scalars, never the timeseries (which stays in the
     worker and is freed with the run), so the parent's memory does not grow with the runs."""
     from tools.sim.metrics import compute_metrics
-    from tools.sim.simulator import simulate
+    from tools.sim.simulator_n import simulate_scenario as simulate  # two-link or N-joint
 
     if job["bsm_hil"] != _version():
         raise ConfigError(f"sweep worker: bsm-hil {_version()} here, the client runs {job['bsm_hil']}: install the "
@@ -206,10 +211,10 @@ def run_sweep(configs: list[str], seeds: int | range, spread: dict[str, Any], jo
 
     # validate everything first: every config with the overrides (--duration <= 3600 s), the output directory
     texts = {c: read_yaml_text(c) for c in configs}
-    for c in configs:
-        scenario_from_text(texts[c], c).with_overrides(duration_s=duration)
+    spreads = {c: spread_for(scenario_from_text(texts[c], c).with_overrides(duration_s=duration), spread)
+               for c in configs}  # an N-joint arm's `mass` is one entry per link of its own (tools.sim.sweep_arm)
     seeds = range(seeds) if isinstance(seeds, int) else seeds
-    work = (make_job(i, texts[c], c, seed, draw_factors(seed, spread), duration)
+    work = (make_job(i, texts[c], c, seed, draw_factors(seed, spreads[c]), duration)
             for i, (c, seed) in enumerate((c, s) for c in configs for s in seeds))
     res = Sweep(planned=len(configs) * len(seeds))
     out.mkdir(parents=True, exist_ok=True)
@@ -264,11 +269,12 @@ class _Summary:
         a["n"] += 1
         a["held"] += bool(r["all_constraints_held"])
         a["held_true"] += bool(r["all_true_constraints_held"])
-        for j in (1, 2):
+        joints = range(1, 1 + sum(1 for k in r if k.endswith("_margin_delta1")))  # 2, or an N-joint arm's n
+        for j in joints:
             for q in ("delta1", "delta2", "s"):
                 k = f"j{j} {q}"
                 a["worst"][k] = max(a["worst"].get(k, -math.inf), r[f"j{j}_margin_{q}"])
-        a["tv"].append(r["j1_torque_total_variation"] + r["j2_torque_total_variation"])
+        a["tv"].append(sum(r[f"j{j}_torque_total_variation"] for j in joints))
         if "plausibility_would_fault_at_s" in r:
             a["alarms"] += r["plausibility_would_fault_at_s"] is not None
             a["residual"] = max(a["residual"], r["plausibility_residual_margin_max"])
