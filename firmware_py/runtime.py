@@ -317,7 +317,10 @@ class Firmware:
         still, so its samples do not differ and the first start is as before (bit-identical to sim)."""
         p = self._idle_sample
         if p is not None and index - p[0] == 1 and (p[1] != q1 or p[2] != q2):
-            return (q1 - p[1]) / self.period, (q2 - p[2]) / self.period
+            v1, v2 = (q1 - p[1]) / self.period, (q2 - p[2]) / self.period
+            vmax = self.monitor.vmax
+            if abs(v1) <= vmax[0] and abs(v2) <= vmax[1]:  # a plausible motion; a wild jump (a forged or corrupt
+                return v1, v2                              # sample) would start the residual observer diverging
         return self.ctrl.obs.x2[0], self.ctrl.obs.x2[1]
 
     def _implausible_text(self) -> str:

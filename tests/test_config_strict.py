@@ -58,7 +58,8 @@ def test_json_schema_is_derived_from_the_declarations():
                            "maxItems": 2, "description": "bound on the position error D1 [rad]",
                            "default": [0.25, 0.15]}
     assert s["properties"]["observer"]["properties"]["kind"]["enum"] == ["super_twisting", "eso", "kalman"]
-    assert s["properties"]["plant"]["properties"]["rate_hz"]["maximum"] == 100000.0
+    two_link_plant = s["properties"]["plant"]["anyOf"][0]   # the N-joint plant section is the other alternative
+    assert two_link_plant["properties"]["rate_hz"]["maximum"] == 100000.0
     assert "model" not in ctrl and "model" in s["properties"]   # the core's sections are top-level in YAML
     json.dumps(s)  # serialisable
 
