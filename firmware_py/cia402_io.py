@@ -92,6 +92,7 @@ class Cia402Error(Exception):
 class Cia402BusIO:
     resynced = False
     has_counter = False
+    count_pairs = False  # the SYNC number indexes each pair (publish_axis_pair's index)
     sync_master = True   # the controller produces SYNC: the loop is the bus's clock (firmware_py.loops)
     world = False        # world clock (emulation): set by firmware_py.loops.WallClockTicks(world=True)
 

@@ -61,7 +61,10 @@ class OdriveBusIO:
     """
 
     resynced = False  # no sample counter in CAN Simple: never a counter resync
-    has_counter = False  # a lost pair shows only in the receive times: the world clock cannot be told apart
+    has_counter = False  # a lost pair shows only in the receive times (the wall clock's strict reading)
+    count_pairs = False  # world clock in emulation: the n-th pair is sample n (use_world_clock)
+    burst_s = 0.0        # world clock: a pair completed sooner than this after the last one came in a burst
+    bursting = 0         # consecutive pairs that came in a burst (delayed in transport, not paused)
 
     def __init__(self, bus: can.BusABC, counters: Any, cfg: Any, event: Callable[[str], None] | None = None,
                  dry_run: bool = False, period_s: float | None = None,
@@ -114,6 +117,13 @@ class OdriveBusIO:
         self.started = False
         self._start_mono = 0.0
         self.last_torque = (0.0, 0.0)   # motor-side N.m of the last Set_Input_Torque pair (sent or, dry, not)
+
+    def use_world_clock(self) -> None:
+        """The emulator on the world clock skips no sample (its own or the host's stall pauses the world), so a
+        pair's index is its count: a silence is a pause, never a loss. A real drive keeps its own time, so the
+        launcher never asks this of `--drive external` (docs/hil.md)."""
+        self.has_counter = True
+        self.count_pairs = True
 
     # --- read() ------------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> None:

@@ -24,10 +24,11 @@ def resolve_clock(args: Any, sc: Scenario, external: bool) -> tuple[str, str]:
             return "world", "the emulator is the world and the controller's SYNC its clock"
         return asked, "asked for"
     if sc.bus.profile == "odrive-cansimple":
-        if asked == "world":
-            return "", (f"--clock world: the {sc.bus.profile} profile has no sample counter, so a paused world "
-                        "cannot be told from lost samples; use --clock wall")
-        return "wall", f"{sc.bus.profile} has no sample counter"
+        # CAN Simple's estimates carry no counter, but the emulator on the world clock skips none, so the
+        # controller counts the pairs: a stall of either process (or the host) is a world pause (docs/hil.md)
+        if asked == "auto":
+            return "world", "the emulator is the clock; the controller counts the estimate pairs"
+        return asked, "asked for"
     if asked == "auto":
         return "world", "the emulator is the clock"
     return asked, "asked for"
