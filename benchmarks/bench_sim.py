@@ -1,17 +1,24 @@
-"""Wall time of the 20 s paper scenario, 10 kHz plant and 10 kHz controller (issue 2 target: <= 1 s).
+"""Wall time of the 20 s paper scenario, 10 kHz plant and 10 kHz controller (issue 2 target: <= 1 s), and of the
+whole `bsm-hil sim --config config/paper.yaml` command against an independent numpy simulation (issue 25: the
+command <= 0.15x the reference).
 
 Prints the median of several runs beside a numpy-array transcription of the same plant step
-measured in the same process (the reference: an independent numpy simulation took ~7 s;
-docs/benchmarks.md (timing anchors): RK4 plain floats 2.8 us vs numpy 49 us per step).
-Usage: python benchmarks/bench_sim.py [--runs N]
+measured in the same process (docs/benchmarks.md (timing anchors): RK4 plain floats 2.8 us vs numpy 49 us per
+step). The reference for the whole command is a plain numpy RK4 of the same two-link arm over the same 20 s at
+10 kHz (200 000 steps), timed in this process, interleaved round by round with the command run as a user runs
+it (a fresh process, both laws, figures, outputs), so both see the same machine; the ratio is per round.
+Usage: python benchmarks/bench_sim.py [--runs N] [--rounds R] [--only-command]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,7 +33,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def numpy_rk4_step_us(n: int = 20000) -> float:
-    """Per-step cost of the same RK4 written with numpy 2-vectors (what plain floats avoid)."""
+    """Per-step cost of the same RK4 written with numpy 2-vectors (what plain floats avoid); n = 200 000 is the
+    independent numpy simulation of the paper's 20 s at 10 kHz."""
     v1, v2, v3, v4, v5 = 0.288, 0.054, 0.108, 4.704, 1.764
 
     def f(x, u):
@@ -57,10 +65,38 @@ def plain_rk4_step_us(sc, n: int = 20000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
+def command_vs_numpy(rounds: int) -> None:
+    """The whole `bsm-hil sim` of paper.yaml beside the numpy reference of 200 000 RK4 steps, interleaved."""
+    cmd = [sys.executable, "-m", "tools.cli", "sim", "--config", str(ROOT / "config" / "paper.yaml"), "--quiet"]
+    ratios, walls, refs = [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([*cmd, "--out", f"{tmp}/warm", "--duration", "0.1"], cwd=ROOT, check=True)  # caches warm
+        for r in range(rounds):
+            ref = numpy_rk4_step_us(200_000) * 0.2  # us per step x 200 000 steps -> s
+            t0 = time.perf_counter()
+            subprocess.run([*cmd, "--out", f"{tmp}/r{r}"], cwd=ROOT, check=True)
+            wall = time.perf_counter() - t0
+            walls.append(wall)
+            refs.append(ref)
+            ratios.append(wall / ref)
+            print(f"  round {r + 1}: bsm-hil sim {wall:.2f} s, numpy reference {ref:.2f} s: ratio {wall / ref:.3f}",
+                  flush=True)
+    print(f"whole `bsm-hil sim --config config/paper.yaml` (both laws, 5 figures, metrics.json, timeseries.npz): "
+          f"median {statistics.median(walls):.2f} s against the numpy reference's median "
+          f"{statistics.median(refs):.2f} s, ratio median {statistics.median(ratios):.3f} "
+          f"(min {min(ratios):.3f}, max {max(ratios):.3f}); issue 25 target <= 0.15; load average "
+          f"{os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the whole command against the reference")
+    ap.add_argument("--only-command", action="store_true", help="only the whole command against the reference")
     args = ap.parse_args()
+    command_vs_numpy(args.rounds)
+    if args.only_command:
+        return
     sc = load_scenario(ROOT / "config" / "paper.yaml")
     pl = sc.controller.plausibility
     off = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller,

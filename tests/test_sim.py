@@ -71,10 +71,12 @@ def test_same_config_and_seed_give_byte_identical_metrics(tmp_path):
 def test_cli_writes_outputs(tmp_path):
     r = _cli_sim(tmp_path, "--duration", "0.5")
     assert r.returncode == 0, r.stderr
-    header = (tmp_path / "timeseries.csv").read_text().splitlines()[0]
-    assert header == "t,q1,q2,dq1,dq2,qd1,qd2,dq1_hat,dq2_hat,s1,s2,tau1,tau2"
-    rows = np.loadtxt(tmp_path / "timeseries.csv", delimiter=",", skiprows=1)
-    assert rows.shape == (5001, 13)
+    assert not (tmp_path / "timeseries.csv").exists()  # the text form only on request (--csv)
+    with np.load(tmp_path / "timeseries.npz") as z:
+        assert list(z.files) == "t,q1,q2,dq1,dq2,qd1,qd2,dq1_hat,dq2_hat,s1,s2,tau1,tau2".split(",")
+        cols = {k: z[k] for k in z.files}
+    assert all(v.shape == (5001,) for v in cols.values())
+    np.testing.assert_allclose(np.diff(cols["t"]), 1e-4, rtol=1e-6)
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert set(m["joints"][0]) >= {"max_abs_delta1", "max_abs_delta2", "max_abs_s", "rms_delta1", "peak_torque",
                                    "rms_torque", "torque_total_variation", "barrier_hits",
@@ -83,3 +85,48 @@ def test_cli_writes_outputs(tmp_path):
     for name in ("fig3_velocity_estimate", "fig4_tracking", "fig5_sliding_surface", "fig6_delta1", "fig7_delta2"):
         png = tmp_path / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20000
+
+
+def test_csv_on_request_holds_the_same_series_as_the_npz(tmp_path):
+    r = _cli_sim(tmp_path, "--duration", "0.3", "--csv", "--no-plots", "--no-compare")
+    assert r.returncode == 0, r.stderr
+    header = (tmp_path / "timeseries.csv").read_text().splitlines()[0]
+    assert header == "t,q1,q2,dq1,dq2,qd1,qd2,dq1_hat,dq2_hat,s1,s2,tau1,tau2"
+    rows = np.loadtxt(tmp_path / "timeseries.csv", delimiter=",", skiprows=1)
+    with np.load(tmp_path / "timeseries.npz") as z:
+        np.testing.assert_allclose(rows, np.column_stack([z[k] for k in header.split(",")]), rtol=1e-9, atol=1e-12)
+
+
+def test_laws_side_by_side_give_the_outputs_of_one_after_the_other(tmp_path, monkeypatch):
+    """The comparison law in a forked child (two CPUs) and in this process (one CPU): the same metrics.json."""
+    import tools.sim.report as rep
+
+    sc = load_scenario(CONFIG / "digital-1k.yaml").with_overrides(duration_s=0.5)
+    for side in (True, False):
+        monkeypatch.setattr(rep, "parallel_ok", lambda side=side: side)
+        rep.simulate_and_write(tmp_path / str(side), sc, ["bsm", "smc"], plots=False)
+    a, b = ((tmp_path / str(s) / "metrics.json").read_bytes() for s in (True, False))
+    assert a == b and b'"comparison"' in a
+
+
+def test_a_failing_comparison_run_raises_its_error_in_the_parent(monkeypatch):
+    from tools.sim.forked import Forked
+
+    def boom(x):
+        raise ValueError(f"bad law {x}")
+
+    with pytest.raises(ValueError, match="bad law 3"):
+        Forked(boom, 3).result()
+    with pytest.raises(RuntimeError, match="died"):
+        Forked(__import__("os")._exit, 9).result()
+
+
+def test_envelope_keeps_every_peak_in_about_2000_points():
+    from tools.sim.plots import MAX_POINTS, envelope
+
+    t = np.arange(200_001) * 1e-4
+    y = np.sin(t)
+    y[[7, 123_457, 200_000]] = (5.0, -6.0, 7.0)  # single-sample spikes, one in the last partial bucket
+    tt, yy = envelope(t, y)
+    assert len(tt) <= MAX_POINTS + 2 and len(tt) >= MAX_POINTS // 2
+    assert {5.0, -6.0, 7.0} <= set(yy.tolist()) and np.all(np.diff(tt) >= 0)

@@ -113,7 +113,7 @@ def test_lockstep_over_vcan0_is_bit_identical_to_sim(tmp_path):
 
     sim = tmp_path / "sim"
     s = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(CONFIG), "--duration", "0.3",
-                        "--out", str(sim), "--no-plots", "--no-compare", "--quiet"],
+                        "--out", str(sim), "--no-plots", "--no-compare", "--quiet", "--csv"],
                        cwd=ROOT, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
     assert s.returncode == 0, _explain(s)
 

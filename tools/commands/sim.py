@@ -17,6 +17,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--no-compare", dest="compare", action="store_false",
                    help="do not also run the other law for the comparison figures")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    s.add_argument("--csv", action="store_true",
+                   help="also write timeseries.csv (text; timeseries.npz, one array per column, is always written)")
     s.add_argument("--check", action="store_true",
                    help="exit 1 unless all constraints held, on the estimate and on the true velocity")
     s.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
@@ -25,8 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.sim.report import write_sim_outputs
-    from tools.sim.simulator import simulate
+    from tools.sim.report import simulate_and_write
 
     if (rc := refuse("sim", out_problem(args.out, "dir"))) is not None:
         return rc
@@ -35,11 +36,8 @@ def run(args: argparse.Namespace) -> int:
     def bar(law: str) -> Fraction:
         return Fraction(f"sim {sc.name} {law}", args.quiet, args.progress)
 
-    results = {sc.controller.law: simulate(sc, bar(sc.controller.law))}
-    if args.compare:
-        other = "smc" if sc.controller.law == "bsm" else "bsm"
-        results[other] = simulate(sc.with_overrides(law=other), bar(other))
-    summary = write_sim_outputs(out, results, plots=not args.no_plots)
+    laws = [sc.controller.law] + (["smc" if sc.controller.law == "bsm" else "bsm"] if args.compare else [])
+    summary = simulate_and_write(out, sc, laws, plots=not args.no_plots, csv=args.csv, progress=bar)
     if not args.quiet:
         print(summary)
     primary = json.loads((out / "metrics.json").read_text())

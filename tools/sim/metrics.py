@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_py.core.reference import Reference
+from firmware_py.core.params import ReferenceParams
 from tools.sim.simulator import COLUMNS, SimResult
 
 
@@ -22,12 +22,18 @@ def _r(x: float) -> float:
     return float(f"{float(x):.12g}")
 
 
+def reference_velocity(p: ReferenceParams, t: np.ndarray) -> np.ndarray:
+    """q*'(t) per joint (columns), vectorised: firmware_py.core.reference.Reference.at(t)[2:4] on every tick, in
+    one numpy pass instead of 200 000 calls (the same formula; numpy's cos may differ from math.cos in the last
+    bit, below the 12 digits the metrics keep)."""
+    t = np.asarray(t, dtype=float)
+    return np.column_stack([p.amp[j] * p.omega[j] * np.cos(p.omega[j] * t + p.phase[j]) for j in range(2)])
+
+
 def compute_metrics(res: SimResult) -> dict[str, Any]:
     sc = res.scenario
     c = sc.controller
-    ref = Reference(c.reference)
-    t = res.column("t")
-    ref_v = np.array([ref.at(x)[2:4] for x in t]) if len(t) else np.zeros((0, 2))
+    ref_v = reference_velocity(c.reference, res.column("t"))
     joints = []
     held = held_true = True
     ks = c.ks

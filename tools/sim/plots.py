@@ -1,19 +1,22 @@
-"""PNG figures in the style of the paper's figures 3-7 (matplotlib, Agg backend)."""
+"""PNG figures in the style of the paper's figures 3-7 (matplotlib, Agg backend).
+
+Why decimated: a figure 990 px wide shows about 2000 points per line, so each line is drawn from its min/max
+envelope (every peak kept) rather than from the 200 001 ticks of a 10 kHz run; drawing them all cost most of
+`bsm-hil sim`'s time. The figures are laid out by hand (no tight_layout, which draws each figure once more) and
+written with light PNG compression."""
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from tools.sim.metrics import reference_velocity
+from tools.sim.simulator import SimResult
 
-from firmware_py.core.reference import Reference  # noqa: E402
-from tools.sim.simulator import SimResult  # noqa: E402
-
-MAX_POINTS = 4000
+MAX_POINTS = 2000       # per line: about the figure's width in pixels
+PNG = {"compress_level": 3}  # zlib level: 6 (the default) costs twice the time for 10 % smaller files
 LAW_STYLE = {"bsm": dict(color="tab:blue", lw=1.0), "smc": dict(color="tab:red", lw=0.8, alpha=0.8)}
 
 
@@ -22,7 +25,7 @@ def envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tupl
     n = len(t)
     if n <= max_points:
         return t, y
-    b = n // (max_points // 2)
+    b = -(-n // (max_points // 2))  # samples per bucket, rounded up: at most max_points points
     m = (n // b) * b
     tb = t[:m].reshape(-1, b)
     yb = y[:m].reshape(-1, b)
@@ -32,12 +35,14 @@ def envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tupl
     second = np.maximum(lo, hi)
     tt = np.column_stack([tb[rows, first], tb[rows, second]]).ravel()
     yy = np.column_stack([yb[rows, first], yb[rows, second]]).ravel()
+    if m < n:  # the last, partial bucket: its peaks too
+        i, j = sorted((m + int(np.argmin(y[m:])), m + int(np.argmax(y[m:]))))
+        tt, yy = np.append(tt, (t[i], t[j])), np.append(yy, (y[i], y[j]))
     return tt, yy
 
 
 def _ref_velocity(res: SimResult) -> np.ndarray:
-    ref = Reference(res.scenario.controller.reference)
-    return np.array([ref.at(x)[2:4] for x in res.column("t")])
+    return reference_velocity(res.scenario.controller.reference, res.column("t"))
 
 
 def _bounds(ax, t: np.ndarray, bound: float, label: str) -> None:  # noqa: ANN001
@@ -45,27 +50,45 @@ def _bounds(ax, t: np.ndarray, bound: float, label: str) -> None:  # noqa: ANN00
     ax.axhline(-bound, color="k", ls="--", lw=0.8)
 
 
-def write_plots(out: Path, results: dict[str, SimResult]) -> list[Path]:
-    """Figures for the primary run and, where given, the comparison law. Returns the files."""
+FIGURES = ("fig3_velocity_estimate.png", "fig4_tracking.png", "fig5_sliding_surface.png", "fig6_delta1.png",
+           "fig7_delta2.png")
+
+
+def write_plots(out: Path, results: dict[str, SimResult], only: Collection[str] | None = None) -> list[Path]:
+    """Figures for the primary run and, where given, the comparison law (`only`: those of FIGURES). Returns the
+    files."""
+    from matplotlib.figure import Figure  # here, not at the top: envelope() and FIGURES are used without drawing
+
     out.mkdir(parents=True, exist_ok=True)
     primary = next(iter(results.values()))
     c = primary.scenario.controller
     ks = c.ks
-    vref = {law: _ref_velocity(r) for law, r in results.items()}
+    vref = {law: _ref_velocity(r) for law, r in results.items()} if only is None or FIGURES[4] in only else {}
     files = []
+    # one figure for all five, its lines and legends replaced between them: the axes and their ticks (most of
+    # matplotlib's cost per figure) are built once; the canvas is Agg (Figure without pyplot)
+    f = Figure(figsize=(9, 6))
+    axes = f.subplots(2, 1, sharex=True)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    f.subplots_adjust(left=0.09, right=0.98, bottom=0.08, top=0.93, hspace=0.08)
 
     def fig(name: str, title: str, draw) -> None:  # noqa: ANN001
-        f, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        if only is not None and name not in only:
+            return
         for j, ax in enumerate(axes):
+            for line in list(ax.lines):
+                line.remove()
+            if (old := ax.get_legend()) is not None:
+                old.remove()
             draw(j, ax)
-            ax.grid(alpha=0.3)
+            ax.relim()
+            ax.autoscale_view()
             ax.legend(loc="upper right", fontsize=8)
-        axes[-1].set_xlabel("t [s]")
         f.suptitle(title)
-        f.tight_layout()
         path = out / name
-        f.savefig(path, dpi=110)
-        plt.close(f)
+        f.savefig(path, dpi=110, pil_kwargs=PNG)
         files.append(path)
 
     def velocity(j: int, ax) -> None:  # noqa: ANN001
@@ -109,9 +132,9 @@ def write_plots(out: Path, results: dict[str, SimResult]) -> list[Path]:
         ax.set_ylabel(f"Δ2,{n} [rad/s]")
 
     name = primary.scenario.name
-    fig("fig3_velocity_estimate.png", f"{name}: velocity estimate vs truth ({c.law.upper()})", velocity)
-    fig("fig4_tracking.png", f"{name}: tracking", tracking)
-    fig("fig5_sliding_surface.png", f"{name}: sliding variable s (controller's) with ±Ks", sliding)
-    fig("fig6_delta1.png", f"{name}: position error Δ1 with ±Kb1", delta1)
-    fig("fig7_delta2.png", f"{name}: velocity error Δ2 (q̂' − q*') with ±Kb2", delta2)
+    fig(FIGURES[0], f"{name}: velocity estimate vs truth ({c.law.upper()})", velocity)
+    fig(FIGURES[1], f"{name}: tracking", tracking)
+    fig(FIGURES[2], f"{name}: sliding variable s (controller's) with ±Ks", sliding)
+    fig(FIGURES[3], f"{name}: position error Δ1 with ±Kb1", delta1)
+    fig(FIGURES[4], f"{name}: velocity error Δ2 (q̂' − q*') with ±Kb2", delta2)
     return files
