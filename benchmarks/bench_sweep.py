@@ -1,7 +1,9 @@
-"""Sweep throughput, local process pool vs Dask with 2 local workers, against issue 12's goals.
+"""Sweep throughput, local process pool vs Dask with 2 local workers, against issue 12's and issue 25's goals.
 
-Goals (issue 12): 1000 runs of digital-1k (20 s, 10 kHz plant) in <= 120 s on the 2 local cores; through
-the distributed executor with 2 local workers within 1.3x of that. This runs a smaller N (default 40) of
+Goals: issue 25: 100 runs of digital-1k (20 s, 10 kHz plant) in <= 10 s and 1000 runs in <= 90 s on the 2 local
+cores (issue 12: 1000 in <= 120 s); through the distributed executor with 2 local workers within 1.3x of local.
+The per-run overhead is priced against the loop alone (simulate() of the same run in this process, timed
+beside the sweeps): (sweep wall x jobs / runs) - loop. This runs N (default 100) of
 the same runs through both executors, interleaved round by round so that both see the same machine, and
 extrapolates linearly to 1000 (said in the output: the per-run cost does not depend on N, the parent holds no
 rows; start-up is measured apart and added once). It also samples the parent's RSS during the local sweep,
@@ -26,7 +28,8 @@ from tools.sim.sweep import run_sweep  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = str(ROOT / "config" / "digital-1k.yaml")
-GOAL_RUNS, GOAL_S, GOAL_RATIO = 1000, 120.0, 1.3
+GOAL_RUNS, GOAL_S, GOAL_RATIO = 1000, 90.0, 1.3   # issue 25 (issue 12: 120 s)
+GOAL_100_S = 10.0
 
 
 class PeakRss:
@@ -70,6 +73,16 @@ def one(executor: str, runs: int, duration: float, jobs: int, out: Path) -> floa
     return wall
 
 
+def loop_alone_s(duration: float) -> float:
+    """The loop of one run alone (simulate(), in this process, median of 3): what the sweep's overhead is priced
+    against."""
+    from hil_contracts.scenario import load_scenario
+    from tools.sim.simulator import simulate
+
+    sc = load_scenario(CONFIG).with_overrides(duration_s=duration)
+    return statistics.median(simulate(sc.with_overrides(seed=s)).wall_s for s in range(3))
+
+
 def cluster_start_s(jobs: int) -> float:
     from distributed import Client
 
@@ -83,7 +96,7 @@ def cluster_start_s(jobs: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=40)
+    ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--duration", type=float, default=20.0, help="run length [s] (the goal's: 20)")
     ap.add_argument("--jobs", type=int, default=2)
@@ -95,6 +108,7 @@ def main() -> None:
                 walls[ex].append(one(ex, a.runs, a.duration, a.jobs, Path(tmp) / f"{ex}{r}"))
                 print(f"round {r + 1} {ex:5s}: {a.runs} runs in {walls[ex][-1]:.1f} s "
                       f"({a.runs / walls[ex][-1]:.2f} runs/s)", flush=True)
+        loop = loop_alone_s(a.duration)
         start = statistics.median(cluster_start_s(a.jobs) for _ in range(2))
         flat = {}
         for n in (100, 1600):  # short runs, after the sweeps above warmed the parent up (imports, matplotlib)
@@ -113,6 +127,13 @@ def main() -> None:
           f"{start:.1f} s, counted once)")
     print("| goal | measured | met |")
     print("|---|---|---|")
+    if a.runs == 100 and a.duration == 20.0:
+        print(f"| 100 runs of digital-1k in <= {GOAL_100_S:g} s on {a.jobs} local cores (issue 25) | local: "
+              f"{local:.1f} s measured | {'yes' if local <= GOAL_100_S else 'no'} |")
+    over = local * a.jobs / a.runs - loop
+    print(f"| (the price of a run) the loop alone {loop:.3f} s in-process; a run in the sweep "
+          f"{local * a.jobs / a.runs:.3f} s of a worker's time: {over * 1e3:+.0f} ms of overhead per run (process "
+          f"start, scenario, metrics, the row, margins.png, spread over the runs) | | |")
     print(f"| {GOAL_RUNS} runs of digital-1k in <= {GOAL_S:g} s on {a.jobs} local cores | local: {a.runs} runs in "
           f"{local:.1f} s = {a.runs / local:.2f} runs/s -> {ext_local:.0f} s for {GOAL_RUNS} (extrapolated) | "
           f"{'yes' if ext_local <= GOAL_S else 'no'} |")

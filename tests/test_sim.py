@@ -130,3 +130,17 @@ def test_envelope_keeps_every_peak_in_about_2000_points():
     tt, yy = envelope(t, y)
     assert len(tt) <= MAX_POINTS + 2 and len(tt) >= MAX_POINTS // 2
     assert {5.0, -6.0, 7.0} <= set(yy.tolist()) and np.all(np.diff(tt) >= 0)
+
+
+def test_a_prewarmed_child_runs_one_call_later_or_none():
+    import math
+
+    from tools.sim.forked import Prewarmed
+
+    w = Prewarmed(("json",))
+    assert w.proc is not None and w.call(math.hypot, 3.0, 4.0) == 5.0
+    idle = Prewarmed(("json",))
+    idle.stop()  # stopped without a call: no child left
+    assert not idle.proc.is_alive()
+    with pytest.raises(ZeroDivisionError):
+        Prewarmed(()).call(divmod, 1, 0)

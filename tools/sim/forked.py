@@ -74,3 +74,41 @@ class Forked:
         if self.proc is not None and self.proc.is_alive():
             self.proc.kill()
             self.proc.join()
+
+
+def _warm_child(conn: Any, modules: tuple[str, ...]) -> None:
+    import importlib
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for m in modules:
+        try:
+            importlib.import_module(m)
+        except ImportError:
+            pass  # the call will say so (plotting_missing)
+    try:
+        fn, args = conn.recv()
+    except EOFError:
+        return  # the parent stopped without a call
+    _child(conn, fn, args)
+
+
+class Prewarmed(Forked):
+    """A forked child that imports `modules` now, beside the caller's work, and runs one call later (`call`): a
+    sweep's margins.png is drawn at the end, but matplotlib's ~0.9 s import is paid while the workers run, on
+    CPU the parent would leave idle between rows. Without fork (or `run_here`) `call` runs in the caller."""
+
+    def __init__(self, modules: tuple[str, ...], run_here: bool = False) -> None:  # noqa: D107
+        self.proc = None
+        if run_here or "fork" not in mp.get_all_start_methods():
+            return
+        ctx = mp.get_context("fork")
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_warm_child, args=(child, modules), daemon=True)
+        self.proc.start()
+        child.close()
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        if self.proc is None:
+            return fn(*args)
+        self.conn.send((fn, args))
+        return self.result()

@@ -191,6 +191,7 @@ class Sweep:
     interrupted: bool = False
     summary: str = ""
     first_config_held: bool = True
+    error: Exception | None = None  # a run that raised (after the rows done so far were finalised)
 
 
 def run_sweep(configs: list[str], seeds: int | range, spread: dict[str, Any], jobs: int, out: Path,
@@ -200,9 +201,9 @@ def run_sweep(configs: list[str], seeds: int | range, spread: dict[str, Any], jo
     """Run the sweep, streaming each finished run's row to out/rows.jsonl, then derive sweep.csv, sweep.json,
     margins.png and the summary from that file (also after Ctrl-C: the rows done so far). `run_fn` is the
     worker's function; only tests pass another one (e.g. one that kills its worker once)."""
-    from tools.progress import bar
-    from tools.sim.sweep_exec import executor_runs
-    from tools.sim.sweep_out import RowLog, finalise
+    from tools.optional import have
+    from tools.sim.forked import Prewarmed
+    from tools.sim.sweep_out import finalise
 
     # validate everything first: every config with the overrides (--duration <= 3600 s), the output directory
     texts = {c: read_yaml_text(c) for c in configs}
@@ -214,9 +215,32 @@ def run_sweep(configs: list[str], seeds: int | range, spread: dict[str, Any], jo
     res = Sweep(planned=len(configs) * len(seeds))
     out.mkdir(parents=True, exist_ok=True)
     meta = {"configs": configs, "seeds": [seeds.start, seeds.stop], "perturb": spread, "executor": executor}
-    with RowLog(out / "rows.jsonl") as log, bar(res.planned, "sweep", quiet, progress) as b:
+    # margins.png's matplotlib imports in a child from now on, while this process imports what the runs need
+    # (the local pool's workers are forked from it with the core loaded) and the runs go
+    drawer = Prewarmed(("matplotlib.figure", "matplotlib.backends.backend_agg"), run_here=not have("matplotlib"))
+    try:
+        _sweep_runs(work, res, out / "rows.jsonl", (quiet, progress), executor, jobs, address, run_fn)
+        with _sigint_ignored():  # nor leave half-written outputs
+            res.summary, res.first_config_held = finalise(out, meta, res, summary,
+                                                          drawer.call if drawer.proc is not None else None)
+    finally:
+        drawer.stop()
+    if res.error is not None:
+        raise res.error
+    return res
+
+
+def _sweep_runs(work: Iterator[dict[str, Any]], res: Sweep, rows: Path, show: tuple[bool, bool], executor: str,
+                jobs: int, address: str | None, run_fn: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
+    """The runs, each finished row appended to `rows` (rows.jsonl); a run that raised is kept in res.error."""
+    import tools.sim.metrics
+    import tools.sim.simulator  # noqa: F401 - loaded once here, inherited by the local pool's forked workers
+    from tools.progress import bar
+    from tools.sim.sweep_exec import executor_runs
+    from tools.sim.sweep_out import RowLog
+
+    with RowLog(rows) as log, bar(res.planned, "sweep", show[0], show[1]) as b:
         runs = executor_runs(executor, work, max(1, min(jobs, res.planned)), address, run_fn)
-        error: Exception | None = None
         try:
             for run, row, attempts, why in runs:
                 if row is None:
@@ -229,15 +253,10 @@ def run_sweep(configs: list[str], seeds: int | range, spread: dict[str, Any], jo
         except KeyboardInterrupt:
             res.interrupted = True
         except Exception as e:  # noqa: BLE001 - a run that raised: the rows done so far are still finalised
-            error = e
+            res.error = e
         finally:
             with _sigint_ignored():  # a second Ctrl-C must not stop the stopping half way
                 runs.close()  # stops the workers (terminates them after Ctrl-C), closes a LocalCluster
-    with _sigint_ignored():  # nor leave half-written outputs
-        res.summary, res.first_config_held = finalise(out, meta, res, summary)
-    if error is not None:
-        raise error
-    return res
 
 
 @contextlib.contextmanager

@@ -75,9 +75,11 @@ def rows_in_order(path: Path) -> tuple[list[str], Iterator[dict[str, Any]]]:
     return keys, rows()
 
 
-def finalise(out: Path, meta: dict[str, Any], res: Any, summary: Callable[[Any], str]) -> tuple[str, bool]:
+def finalise(out: Path, meta: dict[str, Any], res: Any, summary: Callable[[Any], str],
+             draw: Callable[..., Any] | None = None) -> tuple[str, bool]:
     """Write sweep.csv, sweep.json and margins.png from out/rows.jsonl; return the summary text and whether
-    every run of the first config held. `res` (tools.sim.sweep.Sweep) gives the counts sweep.json records."""
+    every run of the first config held. `res` (tools.sim.sweep.Sweep) gives the counts sweep.json records;
+    `draw(plot, path, margins, names)` draws the figure elsewhere (a prewarmed process, tools.sim.forked)."""
     keys, rows = rows_in_order(out / "rows.jsonl")
     plotted: dict[str, dict[str, array]] = {}  # config -> margin field -> one double per run (8 bytes, not a dict)
     names: list[str] = []
@@ -115,25 +117,26 @@ def finalise(out: Path, meta: dict[str, Any], res: Any, summary: Callable[[Any],
 
         text = summary(written())
         fj.write("\n ]\n}\n")
-    if plotted and not plotting_missing():
+    if plotted and draw is not None:
+        draw(plot, out / "margins.png", plotted, names)
+    elif plotted and not plotting_missing():
         plot(out / "margins.png", plotted, names)
     return text, first_held
 
 
 def plot(path: Path, margins: dict[str, dict[str, array]], names: list[str]) -> None:
     """margins.png: per joint, every run's max |x| / bound of each quantity, one column group per config."""
-    import matplotlib
+    import numpy as np
+    from matplotlib.figure import Figure  # Agg, without pyplot's figure manager
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+    fig = Figure(figsize=(11, 4.5))
+    axes = fig.subplots(1, 2, sharey=True)
     for j, ax in enumerate(axes, start=1):
         for ci, name in enumerate(names):
             for qi, (q, marker) in enumerate((("delta1", "o"), ("delta2", "s"), ("s", "^"))):
-                ys = margins[name][f"j{j}_margin_{q}"]
-                xs = [ci * 4 + qi + (i / max(1, len(ys)) - 0.5) * 0.6 for i in range(len(ys))]
-                ax.scatter(xs, ys, s=10, marker=marker, label=f"{name} {q}" if j == 1 else None)
+                ys = np.frombuffer(margins[name][f"j{j}_margin_{q}"], dtype=float)
+                xs = ci * 4 + qi + (np.arange(len(ys)) / max(1, len(ys)) - 0.5) * 0.6
+                ax.plot(xs, ys, ls="none", marker=marker, ms=3, label=f"{name} {q}" if j == 1 else None)
         ax.axhline(1.0, color="k", ls="--", lw=0.8)
         ax.set_yscale("log")
         ax.set_title(f"joint {j}: max |x| / bound per run (< 1 holds)")
@@ -142,4 +145,3 @@ def plot(path: Path, margins: dict[str, dict[str, array]], names: list[str]) -> 
     axes[0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
