@@ -1,9 +1,8 @@
-# The product's loop at 2 kHz (digital-1k.yaml at twice the rate): 2 kHz controller over a CAN bus, 17-bit/rev
-# encoders, 0.15 ms transport each
-# way, sampling jitter U[0, 50 us], torque limits [12, 5] N m at 1 mN m LSB. Start inside the
-# constraints (|zeta(0)| = 0.1). The digital BSM law (docs/digital.md): ESO with the nominal model,
-# disturbance feed-forward, implicit switching, delay compensation, computed-torque input map.
-# `digital-1k-naive.yaml` is the same loop with the paper's law transcribed naively.
+# The product's loop at 2 kHz: digital-1k.yaml's law and plant with the rate a number. Every gain is the same
+# physical quantity as at 1 kHz: the Kalman-type ESO's noise model is per second (rate noise density) and per
+# sample (the encoder's LSB^2 / 12), so its discrete gain follows from the rate; the implicit switching's
+# horizon is in periods, so 8 ms is 16 periods here; the gain floor [rad/s^2], the delays [s] and the bounds are
+# unchanged. Nothing was tuned on seeds (docs/digital.md, "one law across rates").
 name: digital-2k
 description: 2 kHz, 17-bit encoders, 0.15 ms each way, 50 us jitter, digital BSM law
 model: {m1: 0.2, m2: 0.6, l1: 0.6, l2: 0.3, g: 9.8, m12: corrected, coriolis: sin, upsilon5: m2_g_l2}
@@ -37,17 +36,23 @@ controller:
   torque_limit: [12.0, 5.0]
   torque_lsb: 0.001
 observer:
-  kind: eso
-  eso_bandwidth: 200.0      # all poles at -200 rad/s (0.1 rad per 0.5 ms tick)
-  eso_order: 2              # estimate the disturbance and its rate
+  kind: kalman              # Kalman-type ESO (docs/digital.md, round 2): gain from the encoder's noise
+  eso_order: 2              # states q, q', d, d'
+  encoder_cpr: 131072          # measurement noise LSB^2 / 12, LSB = 2 pi / cpr (the firmware's own encoder)
+  kalman_rate_noise: 5.0e+5 # density of the white noise driving d'' [(rad/s^4)^2 s]
+  kalman_init_sd: [0.05, 10.0, 500.0, 5000.0]  # prior sd of q', d, d', d'' at start: start-up gains (harsh-1k's, chosen on seeds 500..519)
   input_term: model
 digital:
   switching: implicit
-  implicit_horizon: 8.0     # s decays over ~8 ms inside the boundary layer
+  implicit_horizon: 16.0    # joint 2: s decays over ~8 ms inside the boundary layer (16 periods of 0.5 ms)
+  horizon_factor: [8.0, 1.0]  # joint 1 horizon x8 (64 ms, as at 1 kHz): its torque steps stay out of joint 2
   disturbance_ff: true
-  delay_compensation_s: 0.0   # measured: no gain here (docs/digital.md)
+  delay_compensation_s: 0.0   # round 1's constant-acceleration prediction (off; the timeline replaces it)
   gain_cap: 0.0
+  gain_floor: [10.0, 20.0]  # [rad/s^2] k >= this near zeta = 0 (A7 gives eps/2 = [6.5, 3]): the start-up transient
   actuator_scaling: true    # u2 of both joints scaled together to fit the torque limits
+  sample_delay_s: 0.000175    # delay_up + mean sample age (jitter / 2): the sample's instant before the tick
+  actuator_delay_s: 0.00015  # delay_down: when this tick's torque starts acting (prediction horizon)
 plausibility:               # the firmware's encoder monitor (docs/safety.md); these are the defaults
   enabled: true
   max_speed: [10.0, 10.0]   # [rad/s] the joints' physical top speed: a faster change is a sensor fault

@@ -155,8 +155,9 @@ def read_candump(path: Path) -> tuple[list[Any], int, str]:
     return msgs, bad, first
 
 
-def load(path: str | Path) -> RunData:
-    """An MCAP run (fast columnar reader) or a frame log python-can reads (.log, .asc, .blf)."""
+def load(path: str | Path, max_decompressed: int | None = None) -> RunData:
+    """An MCAP run (fast columnar reader) or a frame log python-can reads (.log, .asc, .blf). `max_decompressed`:
+    the cap on what an MCAP's chunks decompress to in all (tools.recording.reader.decompressed_cap)."""
     t0 = time.perf_counter()
     p = Path(path)
     suffix = p.suffix.lower()
@@ -172,10 +173,10 @@ def load(path: str | Path) -> RunData:
         rd = RunData(str(p), suffix[1:], frames_from_messages(msgs, RESOLUTION_NS[suffix]),
                      counts={"frames": len(msgs)}, bad_lines=bad, first_bad_line=first_bad)
     else:
-        log = ml.read_run(p, {ml.TOPIC_RAW, ml.TOPIC_STATE, ml.TOPIC_TRUTH, ml.TOPIC_EVENTS})
+        log = ml.read_run(p, {ml.TOPIC_RAW, ml.TOPIC_STATE, ml.TOPIC_TRUTH, ml.TOPIC_EVENTS}, max_decompressed)
         state = log.tables.get(ml.TOPIC_STATE)
         if state is None or len(state) == 0:  # a file with only the loop topic: read that
-            state = ml.read_run(p, {ml.TOPIC_LOOP}).tables.get(ml.TOPIC_LOOP)
+            state = ml.read_run(p, {ml.TOPIC_LOOP}, max_decompressed).tables.get(ml.TOPIC_LOOP)
         ev = log.table(ml.TOPIC_EVENTS)
         events = [{k: (ev[k][i].item() if hasattr(ev[k][i], "item") else ev[k][i]) for k in ev.columns}
                   for i in range(min(len(ev), 500))]

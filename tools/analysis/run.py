@@ -127,7 +127,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         with steps:
             loaded = []
             for f in args.files:
-                loaded.append(load(f))
+                loaded.append(load(f, getattr(args, "max_decompressed", None)))
                 steps.update(1)
             for rd in loaded:
                 error, warning = read_problem(rd)

@@ -15,6 +15,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no summary, no progress bar")
     p.add_argument("--progress", action="store_true", help="show the progress bar (stderr) even when not a terminal")
+    p.add_argument("--max-decompressed", type=_size, metavar="SIZE",
+                   help="cap on what an MCAP's chunks decompress to in all, e.g. 8G (default: 64x the file's size, "
+                        "at least 64 MiB): a decompression bomb is refused in one line naming the chunk")
+
+
+def _size(text: str) -> int:
+    from tools.recording.reader import parse_size
+
+    try:
+        return parse_size(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -122,6 +122,35 @@ class RunLog:
         return self.tables.get(topic) or Table(topic, {"log_time": np.zeros(0, dtype=np.int64)})
 
 
+DECOMPRESSED_FLOOR = 64 * 1024 * 1024  # the default total cap of a small file: one chunk of the largest size
+DECOMPRESSED_RATIO = 64                # ... or this many times the file's size (our recordings: 4-5.3x)
+
+
+class DecompressionLimit(ValueError):
+    """The chunks decompress to more than the reader's total cap: a decompression bomb, refused (not a cut)."""
+
+
+def decompressed_cap(file_size: int, limit: int | None = None) -> int:
+    """The total a file's chunks may decompress to: `limit` when given (analyze --max-decompressed), else the
+    larger of DECOMPRESSED_FLOOR and DECOMPRESSED_RATIO x the file's size. Each chunk is also capped alone
+    (MAX_CHUNK_BYTES); this bounds their sum, so that 50 chunks of 60 MiB in a 300 kB file are not 3 GB."""
+    return limit if limit is not None else max(DECOMPRESSED_FLOOR, DECOMPRESSED_RATIO * file_size)
+
+
+def parse_size(text: str) -> int:
+    """'4G', '512M', '100000000' -> bytes (binary units); ValueError with the reason."""
+    t = str(text).strip().upper().removesuffix("B").removesuffix("I")
+    mult = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}.get(t[-1:], 1)
+    num = t[:-1] if mult > 1 else t
+    try:
+        n = int(float(num) * mult)
+    except ValueError:
+        raise ValueError(f"{text!r}: expected a size in bytes, e.g. 4G, 512M or 100000000") from None
+    if n < 1:
+        raise ValueError(f"{text!r}: must be at least 1 byte")
+    return n
+
+
 def _decompress(compression: str, data: Any, size: int) -> bytes:
     """At most `size` bytes out (the chunk's declared size, already checked against MAX_CHUNK_BYTES)."""
     if compression == "zstd":
@@ -286,8 +315,12 @@ class _Walker:
     chunk): with them the messages are located with numpy and only the gaps between them (schema and
     channel records) are walked in Python; without them (a cut file) the chunk is walked record by record."""
 
-    def __init__(self, path: str | Path, log: RunLog, wanted: set[str] | None) -> None:
+    def __init__(self, path: str | Path, log: RunLog, wanted: set[str] | None, cap: int | None = None) -> None:
         self.log = log
+        self.cap_arg = cap              # total decompressed bytes allowed (None: decompressed_cap's default)
+        self.cap = 0
+        self.decompressed = 0           # declared uncompressed sizes of the chunks so far
+        self.chunks = 0
         self.wanted = wanted
         self.collectors: dict[int, _Collector] = {}
         self.schemas: dict[int, str] = {}
@@ -302,6 +335,7 @@ class _Walker:
                 self.log.truncated = True
                 self.log.stop_reason = f"{size} bytes, shorter than the MCAP magic"
                 return
+            self.cap = decompressed_cap(size, self.cap_arg)
             mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
             try:
                 self._top(mm, size)
@@ -365,7 +399,7 @@ class _Walker:
                     self.log.finished = True  # the summary section follows: nothing new in it
                     return
             except (ValueError, struct.error, zlib.error) as e:
-                if isinstance(e, ValueError) and "unsupported" in str(e):
+                if isinstance(e, DecompressionLimit) or (isinstance(e, ValueError) and "unsupported" in str(e)):
                     raise
                 self._pending = None
                 self.log.truncated = True  # a corrupt record: keep what came before
@@ -378,6 +412,15 @@ class _Walker:
         if usize > MAX_CHUNK_BYTES:  # before anything is decompressed: a declared size is a hostile allocation
             raise zlib.error(f"a chunk declares {usize} bytes uncompressed, over the reader's limit of "
                              f"{MAX_CHUNK_BYTES} (tools.recording.format.MAX_CHUNK_BYTES)")
+        self.chunks += 1
+        self.decompressed += usize
+        if self.decompressed > self.cap:  # the sum, before this chunk is decompressed
+            why = ("--max-decompressed" if self.cap_arg is not None else
+                   f"{DECOMPRESSED_RATIO}x the file's size, at least {DECOMPRESSED_FLOOR >> 20} MiB")
+            raise DecompressionLimit(
+                f"chunk {self.chunks} (at byte {body - 9}) would bring what the chunks decompress to "
+                f"{self.decompressed} bytes, over the cap of {self.cap} ({why}): a decompression bomb? Raise the cap "
+                "with --max-decompressed SIZE if the file is genuine")
         compression, p = _string(mm, body + CHUNK_HEAD.size)
         (n,) = U64.unpack_from(mm, p)
         try:  # a copy of the compressed bytes (no view of mm survives an exception)
@@ -460,10 +503,11 @@ class _Walker:
         self.log.channels[cid] = ChannelInfo(cid, topic, self.schemas.get(sid, ""), enc, meta)
 
 
-def read_run(path: str | Path, topics: Iterable[str] | None = None) -> RunLog:
+def read_run(path: str | Path, topics: Iterable[str] | None = None, max_decompressed: int | None = None) -> RunLog:
     """Read an MCAP file into columns, only `topics` (all when None). Never raises for a truncated file:
-    `truncated` is set and everything up to the last complete record is returned."""
+    `truncated` is set and everything up to the last complete record is returned. Raises DecompressionLimit when
+    the chunks would decompress to more than decompressed_cap(file size, max_decompressed) in all."""
     log = RunLog(str(path))
-    _Walker(path, log, None if topics is None else set(topics)).run()
+    _Walker(path, log, None if topics is None else set(topics), max_decompressed).run()
     return log
 
