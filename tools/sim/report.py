@@ -1,5 +1,6 @@
 """Write a simulation's outputs: metrics.json, timeseries.npz (and timeseries.csv on request), figures, and a
-text summary; `simulate_and_write` is `bsm-hil sim`: the laws run side by side on the two cores, then the
+text summary; `simulate_and_write` is `bsm-hil sim` (a two-link or an N-joint scenario,
+tools.sim.simulator_n.simulate_scenario): the laws run side by side on the two cores, then the
 figures are drawn by two processes at once (tools.sim.forked).
 
 Why .npz: one array per column, written at disk speed (20 MB for the paper's 200 001 ticks in ~30 ms, against
@@ -20,18 +21,21 @@ from hil_contracts.scenario import Scenario
 from tools.optional import plotting_missing
 from tools.sim.forked import Forked, parallel_ok
 from tools.sim.metrics import compute_metrics, settings
-from tools.sim.simulator import COLUMNS, SimResult, simulate
+from tools.sim.simulator import COLUMNS, SimResult
+from tools.sim.simulator_n import simulate_scenario  # two-link or N-joint
 
 Metrics = dict[str, Any]
 
 
 def write_timeseries(path: Path, res: SimResult) -> None:
-    np.savetxt(path, res.series, delimiter=",", header=",".join(COLUMNS), comments="", fmt="%.10g")
+    cols = getattr(res, "columns", COLUMNS)  # an N-joint result names its own
+    np.savetxt(path, res.series, delimiter=",", header=",".join(cols), comments="", fmt="%.10g")
 
 
 def write_timeseries_npz(path: Path, res: SimResult) -> None:
-    """One array per column of COLUMNS (uncompressed: the time is in the formatting, not the bytes)."""
-    np.savez(path, **{name: np.ascontiguousarray(res.series[:, i]) for i, name in enumerate(COLUMNS)})
+    """One array per column (uncompressed: the time is in the formatting, not the bytes)."""
+    cols = getattr(res, "columns", COLUMNS)
+    np.savez(path, **{name: np.ascontiguousarray(res.series[:, i]) for i, name in enumerate(cols)})
 
 
 def verdict_table(metrics: dict[str, Any]) -> str:
@@ -47,7 +51,7 @@ def verdict_table(metrics: dict[str, Any]) -> str:
 
 
 def _law_run(sc: Scenario, law: str) -> tuple[SimResult, Metrics]:
-    res = simulate(sc.with_overrides(law=law))
+    res = simulate_scenario(sc.with_overrides(law=law))
     return res, compute_metrics(res)
 
 
@@ -59,7 +63,8 @@ def simulate_and_write(out: Path, sc: Scenario, laws: list[str], plots: bool = T
     side = parallel_ok()
     others = {law: Forked(_law_run, sc, law, run_here=not side) for law in laws[1:]}
     try:
-        primary = simulate(sc.with_overrides(law=laws[0]), None if progress is None else progress(laws[0]))
+        primary = simulate_scenario(sc.with_overrides(law=laws[0]),
+                                    None if progress is None else progress(laws[0]))
         results, metrics = {laws[0]: primary}, {}
         for law, f in others.items():
             results[law], metrics[law] = f.result()
@@ -78,6 +83,9 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
     parts, files = [], ["metrics.json", "timeseries.npz"] + (["timeseries.csv"] if csv else [])
     drawer: Forked | None = None
     mine: Collection[str] | None = None
+    if plots and hasattr(primary, "joint_bounds"):  # an N-joint result (tools.sim.simulator_n)
+        parts.append("figures: the paper's figures are drawn for the two-link arm only (docs/arm.md)")
+        plots = False
     if plots and side_by_side:  # the child finds out whether matplotlib imports (its import is the slow part)
         from tools.sim.plots import FIGURES
 
