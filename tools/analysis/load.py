@@ -213,7 +213,9 @@ def load(path: str | Path, max_decompressed: int | None = None) -> RunData:
         rd = RunData(str(p), suffix[1:], frames_from_messages(msgs, RESOLUTION_NS[suffix]),
                      counts={"frames": len(msgs)}, bad_lines=bad, first_bad_line=first_bad)
     else:
-        log = ml.read_run(p, {ml.TOPIC_RAW, ml.TOPIC_STATE, ml.TOPIC_TRUTH, ml.TOPIC_EVENTS}, max_decompressed)
+        from tools.recording.parallel import read_run_parallel  # the chunks on every CPU: the same RunLog
+
+        log = read_run_parallel(p, {ml.TOPIC_RAW, ml.TOPIC_STATE, ml.TOPIC_TRUTH, ml.TOPIC_EVENTS}, max_decompressed)
         state = log.tables.get(ml.TOPIC_STATE)
         if state is None or len(state) == 0:  # a file with only the loop topic: read that
             state = ml.read_run(p, {ml.TOPIC_LOOP}, max_decompressed).tables.get(ml.TOPIC_LOOP)

@@ -315,20 +315,27 @@ class _Walker:
     chunk): with them the messages are located with numpy and only the gaps between them (schema and
     channel records) are walked in Python; without them (a cut file) the chunk is walked record by record."""
 
-    def __init__(self, path: str | Path, log: RunLog, wanted: set[str] | None, cap: int | None = None) -> None:
+    def __init__(self, path: str | Path, log: RunLog, wanted: set[str] | None, cap: int | None = None,
+                 span: tuple[int, int | None] = (0, None), chunks_before: int = 0,
+                 decompressed_before: int = 0) -> None:
         self.log = log
         self.cap_arg = cap              # total decompressed bytes allowed (None: decompressed_cap's default)
         self.cap = 0
-        self.decompressed = 0           # declared uncompressed sizes of the chunks so far
-        self.chunks = 0
+        self.decompressed = decompressed_before  # declared uncompressed sizes of the chunks so far
+        self.chunks = chunks_before
         self.wanted = wanted
         self.collectors: dict[int, _Collector] = {}
         self.schemas: dict[int, str] = {}
         self.channel_counts: dict[int, int] = {}
         self.path = path
+        # the top-level records from span[0] (a record's start; 0: the file's) up to span[1] (a chunk's start;
+        # None: the file's end), for tools.recording.parallel: the whole file is read when span is (0, None)
+        self.span = span
+        self.defined_in_chunk = 0       # schema/channel records inside chunks (foreign writers)
+        self._in_chunk = False
         self._pending: tuple[bytes, list[tuple[int, np.ndarray]]] | None = None
 
-    def run(self) -> None:
+    def run(self, tables: bool = True) -> None:
         with open(self.path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             if size < len(MAGIC):
@@ -346,14 +353,30 @@ class _Walker:
             ch = self.log.channels.get(cid)
             topic = ch.topic if ch else f"<channel {cid}>"
             self.log.counts[topic] = self.log.counts.get(topic, 0) + n
-        for c in self.collectors.values():
-            self.log.tables[c.topic] = c.table()
+        if tables:
+            for c in self.collectors.values():
+                self.log.tables[c.topic] = c.table()
+
+    def _damaged(self, pos: int, e: Exception) -> None:
+        if isinstance(e, DecompressionLimit) or (isinstance(e, ValueError) and "unsupported" in str(e)):
+            raise e
+        self._pending = None
+        self.log.truncated = True  # a corrupt record: keep what came before
+        self.log.stop_reason = f"a damaged record at byte {pos} ({' '.join(str(e).split())[:120]})"
 
     def _top(self, mm: mmap.mmap, size: int) -> None:
-        if mm[:8] != MAGIC:
-            raise ValueError(f"{self.path}: not an MCAP file (bad magic)")
-        pos = 8
+        pos, stop = self.span
+        if pos == 0:
+            if mm[:8] != MAGIC:
+                raise ValueError(f"{self.path}: not an MCAP file (bad magic)")
+            pos = 8
         while True:
+            if stop is not None and pos >= stop:  # the next span's first chunk: as the whole file's walk meets it
+                try:
+                    self._flush()
+                except (ValueError, struct.error, zlib.error) as e:
+                    self._damaged(pos, e)
+                return
             if pos + 9 > size:
                 self.log.truncated = True
                 self.log.stop_reason = f"cut at byte {pos} (no footer)"
@@ -399,11 +422,7 @@ class _Walker:
                     self.log.finished = True  # the summary section follows: nothing new in it
                     return
             except (ValueError, struct.error, zlib.error) as e:
-                if isinstance(e, DecompressionLimit) or (isinstance(e, ValueError) and "unsupported" in str(e)):
-                    raise
-                self._pending = None
-                self.log.truncated = True  # a corrupt record: keep what came before
-                self.log.stop_reason = f"a damaged record at byte {pos} ({' '.join(str(e).split())[:120]})"
+                self._damaged(pos, e)
                 return
             pos = end
 
@@ -437,7 +456,11 @@ class _Walker:
         if self._pending is not None:
             data, index = self._pending
             self._pending = None
-            self._records(data, index)
+            self._in_chunk = True
+            try:
+                self._records(data, index)
+            finally:
+                self._in_chunk = False
 
     def _walk(self, buf: bytes, pos: int, stop: int, offs: list[int] | None) -> None:
         """Records in buf[pos:stop]: schemas and channels are registered, message offsets collected."""
@@ -451,8 +474,10 @@ class _Walker:
             elif op == OP_SCHEMA:
                 (sid,) = U16.unpack_from(buf, pos + 9)
                 self.schemas[sid], _ = _string(buf, pos + 11)
+                self.defined_in_chunk += self._in_chunk
             elif op == OP_CHANNEL:
                 self._channel(buf, pos + 9)
+                self.defined_in_chunk += self._in_chunk
             pos += 9 + ln
 
     def _records(self, buf: bytes, index: list[tuple[int, np.ndarray]] | None = None) -> None:

@@ -65,7 +65,7 @@ def _run_bounds(run: dict[str, str] | None) -> tuple[tuple[float, float, float, 
         return None
 
 
-def _margin_row(seq: int, vals: tuple, bounds: tuple) -> tuple:
+def margin_row(seq: int, vals: tuple, bounds: tuple) -> tuple:
     """One /ctrl/margins row (MARGIN_FIELDS order) from a /ctrl/state row."""
     t, st, late, work, q1, qd1, dq1, dqd1, s1, tau1, q2, qd2, dq2, dqd2, s2, tau2 = (vals[i] for i in _M)
     out = [seq, t, int(st), late / 1e3, work / 1e3]
@@ -180,7 +180,7 @@ class RecordWriter:
                 sink.write(self._state, t_ns, self._fmt_state((seq, *vals)), t_ns, seq)
                 self.stats["telemetry"]["ctrl"] += 1
                 if self._margins is not None:
-                    sink.write(self._margins, t_ns, self._fmt_margins(_margin_row(seq, vals, self._bounds)), t_ns, seq)
+                    sink.write(self._margins, t_ns, self._fmt_margins(margin_row(seq, vals, self._bounds)), t_ns, seq)
                 if self.status is not None:
                     self.status.ctrl(vals)
             elif kind == b"T" and len(data) == TRUTH_STRUCT.size:

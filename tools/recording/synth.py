@@ -27,6 +27,7 @@ BASE_MONO_NS = 1_000_000_000_000
 ENC_BUS_NS, CTRL_RX_NS, DEADLINE_NS, START_NS, WORK_NS, TORQUE_BUS_NS = 50_000, 55_000, 500_000, 10_000, 20_000, 30_000
 LATENESS_NS = 2_000
 KB1, KB2, RHO = (0.25, 0.15), (0.5, 0.18), (1.5, 1.5)
+TORQUE_LIMIT = 30.0
 
 
 @dataclass
@@ -40,6 +41,7 @@ class Synthetic:
     bad_crc_torque: set[int] = field(default_factory=set)   # cycles whose Torque frame has a corrupt CRC
     late: dict[int, int] = field(default_factory=dict)      # cycle -> wake-up lateness [ns]
     timing: str = "realtime"                                # the run metadata's timing (lockstep: bits per period)
+    margins: bool = False  # also /ctrl/margins, as the recorder derives it (README command 1's topic mix: 8.4/cycle)
     applied_delay_ns: int | None = None  # the emulator logs each torque's effect this long after its frame
                                          # (truth applied_index / applied_ns); None: read from the torque columns
     messages: int = 0
@@ -52,8 +54,15 @@ def _msg(fid: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=fid, data=data, is_extended_id=False, check=False)
 
 
-def write_synthetic_run(path: str | Path, syn: Synthetic, chunk_size: int = ml.CHUNK_SIZE) -> Synthetic:
-    """Write the synthetic run to `path` with the recorder's conventions; returns `syn` (messages set)."""
+def _tau(t: float) -> tuple[float, float]:
+    return codec.quantize_torque(2.0 * math.sin(7 * t)), codec.quantize_torque(-1.0 + 0.5 * math.cos(t))
+
+
+def write_synthetic_run(path: str | Path, syn: Synthetic, chunk_size: int = ml.CHUNK_SIZE,
+                        first: int = 0) -> Synthetic:
+    """Write the synthetic run to `path` with the recorder's conventions; returns `syn` (messages set).
+    `first`: start at that cycle, every counter and sequence as the whole run has it there, so that the data
+    sections of segments written in parallel concatenate into the whole run (benchmarks/synth_hour.py)."""
     period = int(round(1e9 / syn.rate_hz))
     sink = ml.McapSink(path, library="bsm-hil synthetic run", chunk_size=chunk_size)
     dbc = codec.DBC_PATH.read_bytes()
@@ -70,12 +79,24 @@ def write_synthetic_run(path: str | Path, syn: Synthetic, chunk_size: int = ml.C
     f_loop, f_state, f_truth = (ml.NumericFormatter(ml.LOOP_FIELDS), ml.NumericFormatter(ml.STATE_FIELDS),
                                 ml.NumericFormatter(ml.TRUTH_TOPIC_FIELDS))
     loop_idx = [CTRL_FIELDS.index(f) for f in ml.LOOP_FIELDS[1:]]
+    margins = f_margins = bounds = None
+    if syn.margins:
+        from tools.recording.record_writer import margin_row
+
+        margins = sink.channel(ml.TOPIC_MARGINS, ml.MARGIN_SCHEMA)
+        f_margins = ml.NumericFormatter(ml.MARGIN_FIELDS)
+        bounds = tuple((KB1[j], KB2[j], ks[j], TORQUE_LIMIT) for j in (0, 1))
     rad = 2 * math.pi / 4194304
-    tq_counter = status_counter = 0
-    ctrl_seq = emu_seq = 0
-    tau_prev = (0.0, 0.0)
+    tq_counter, status_counter = first & 0xFF, (first // 10) & 0xFF
+    ctrl_seq = emu_seq = first
+    frames.seq = (2 * first + 2 * (first // 10) - sum(1 for d in syn.drop_encoder if d < first)
+                  + sum(1 for d in syn.dup_torque if d < first))
+    tau_prev = _tau((first - 1) / syn.rate_hz) if first else (0.0, 0.0)
     applied_prev = (-1, 0)
-    for m in range(syn.cycles):
+    if first and syn.applied_delay_ns is not None:
+        applied_prev = (first - 1, BASE_MONO_NS + (first - 1) * period + DEADLINE_NS + syn.lateness(first - 1)
+                        + START_NS + WORK_NS + TORQUE_BUS_NS + syn.applied_delay_ns)
+    for m in range(first, syn.cycles):
         t = m / syn.rate_hz
         sampled = BASE_MONO_NS + m * period
         # truth of sample m (the torque it carries is the previous cycle's)
@@ -93,7 +114,7 @@ def write_synthetic_run(path: str | Path, syn: Synthetic, chunk_size: int = ml.C
         start = wake + START_NS
         done = start + WORK_NS
         ctrl_rx = sampled + CTRL_RX_NS
-        tau = (codec.quantize_torque(2.0 * math.sin(7 * t)), codec.quantize_torque(-1.0 + 0.5 * math.cos(t)))
+        tau = _tau(t)
         qd1, qd2 = 0.01 * math.sin(5 * t) + 0.002, -0.01 * math.cos(3 * t) - 0.001
         dqd1, dqd2 = 0.05 * math.cos(5 * t), 0.03 * math.sin(3 * t)
         dq1_hat, dq2_hat = dqd1 + 0.02, dqd2 - 0.01
@@ -106,6 +127,8 @@ def write_synthetic_run(path: str | Path, syn: Synthetic, chunk_size: int = ml.C
         t_ctrl = done + 2_000 + OFFSET_NS
         sink.write(loop, t_ctrl, f_loop((ctrl_seq, *[vals[i] for i in loop_idx])), None, ctrl_seq)
         sink.write(state, t_ctrl, f_state((ctrl_seq, *vals)), None, ctrl_seq)
+        if margins is not None:
+            sink.write(margins, t_ctrl, f_margins(margin_row(ctrl_seq, vals, bounds)), None, ctrl_seq)
         data = codec.encode_torque(tau[0], tau[1], tq_counter, m & 0xFF, codec.FLAG_ENABLED)
         tq_counter = (tq_counter + 1) & 0xFF
         if m in syn.bad_crc_torque:
