@@ -1,11 +1,16 @@
-"""Analysis speed on a large recording: ~7 million MCAP records (target: the whole analysis in <= 60 s).
+"""Analysis speed on a large recording: ~7 million MCAP records, or one hour (issue 25: `bsm-hil analyze` <= 60 s).
 
 Generates a synthetic run with the recorder's conventions (tools/mcap_synth.py: per 1 kHz cycle an
 Encoder and a Torque frame raw and decoded, /ctrl/loop, /ctrl/state, /plant/truth; status frames at
 100 Hz: ~7.4 records per cycle), cached under the temp directory, then times `bsm-hil analyze`'s
 steps. Figures only, never an assertion.
 
+--file RUN.mcap (one hour: benchmarks/synth_hour.py, README command 1's topic mix, 30.2 M records) times
+instead, side by side: the chunks read by one process (read_run) and by all CPUs (tools.recording.parallel, what
+analyze does), their ratio, and `bsm-hil analyze RUN.mcap` as a user runs it, the whole command.
+
 Usage: python benchmarks/bench_analyze.py [--records 7000000] [--keep] [--no-plots]
+       python benchmarks/bench_analyze.py --file /tmp/bsm-hour.mcap [--no-serial]
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import argparse
 import math
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -22,6 +28,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from tools import analysis as an  # noqa: E402
+from tools import recording as ml  # noqa: E402
+from tools.recording.parallel import read_run_parallel  # noqa: E402
 from tools.recording.synth import Synthetic, write_synthetic_run  # noqa: E402
 
 RECORDS_PER_CYCLE = 7.4
@@ -33,7 +41,11 @@ def main() -> None:
     ap.add_argument("--records", type=int, default=7_000_000)
     ap.add_argument("--keep", action="store_true", help="keep the generated file for the next run")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--file", help="time this recording: serial vs parallel read, and bsm-hil analyze end to end")
+    ap.add_argument("--no-serial", action="store_true", help="with --file: skip the one-process read")
     args = ap.parse_args()
+    if args.file:
+        return one_hour(Path(args.file), args.no_serial, args.no_plots)
     cycles = math.ceil(args.records / RECORDS_PER_CYCLE)
     path = Path(tempfile.gettempdir()) / f"bsm-bench-analyze-{cycles}.mcap"
     print(f"bench_analyze: Python {platform.python_version()}, {os.cpu_count()} CPUs; {REFERENCE}")
@@ -74,6 +86,32 @@ def main() -> None:
           f"lateness max {r['loop']['lateness_us']['max']} us (200 injected)")
     if not args.keep:
         path.unlink()
+
+
+def one_hour(path: Path, no_serial: bool, no_plots: bool) -> None:
+    topics = {ml.TOPIC_RAW, ml.TOPIC_STATE, ml.TOPIC_TRUTH, ml.TOPIC_EVENTS}  # what analyze reads
+    print(f"bench_analyze: Python {platform.python_version()}, {len(os.sched_getaffinity(0))} CPUs; {path} "
+          f"({path.stat().st_size / 1e6:.0f} MB); load average {os.getloadavg()[0]:.1f}")
+    print("target (issue 25 item 5): one hour of README command 1's recording analysed in <= 60 s")
+    t0 = time.perf_counter()
+    par = read_run_parallel(path, topics)
+    t_par = time.perf_counter() - t0
+    print(f"  chunks read by all CPUs   {t_par:6.1f} s  ({par.records / 1e6:.1f} M records)")
+    del par
+    if not no_serial:
+        t0 = time.perf_counter()
+        ser = ml.read_run(path, topics)
+        t_ser = time.perf_counter() - t0
+        print(f"  chunks read by one process {t_ser:5.1f} s  (parallel / serial = {t_par / t_ser:.2f})")
+        del ser
+    with tempfile.TemporaryDirectory() as d:
+        cmd = [sys.executable, "-m", "tools.cli", "analyze", str(path), "--out", d, "--quiet"]
+        cmd += ["--no-plots"] if no_plots else []
+        t0 = time.perf_counter()
+        rc = subprocess.run(cmd, cwd=Path(__file__).resolve().parent.parent).returncode
+        t_cli = time.perf_counter() - t0
+    print(f"  bsm-hil analyze (the whole command{', no plots' if no_plots else ''}) {t_cli:.1f} s, exit {rc} "
+          f"(target <= 60 s); load average after {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":
