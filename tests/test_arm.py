@@ -242,7 +242,8 @@ def test_bsm_hil_sim_on_the_6_dof_arm_end_to_end(tmp_path):
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert len(m["joints"]) == 6 and m["settings"]["model"]["joints"][0] == "shoulder_pan"
     assert m["controller_faults"] == 0 and m["all_constraints_held"] is True
-    header = (tmp_path / "o" / "timeseries.csv").read_text().splitlines()[0].split(",")
+    with np.load(tmp_path / "o" / "timeseries.npz") as ts:  # the columnar series (CSV only with --csv)
+        header = list(ts.files)
     assert header[:3] == ["t", "q1", "q2"] and "tau6" in header
 
 
