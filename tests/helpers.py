@@ -64,3 +64,29 @@ def firmware_on_virtual_bus(params, encoder_cpr: int, cfg=None, **firmware_kw):
             return out
 
         yield fw, peer, step
+
+
+def free_port() -> int:
+    """A loopback TCP port free now (the live-view tests listen on it)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ws_connect(port: int, deadline: float, subprotocols: list[str], timeout_s: float = 2):  # noqa: ANN201
+    """A websocket-client connection to ws://127.0.0.1:port, retried until the deadline (the server is still
+    starting); its reads time out after timeout_s."""
+    import pytest
+
+    websocket = pytest.importorskip("websocket")
+    while True:
+        try:
+            ws = websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=subprotocols, timeout=10)
+            ws.settimeout(timeout_s)
+            return ws
+        except (OSError, websocket.WebSocketException):
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import socket
 import struct
 import subprocess
 import sys
@@ -15,28 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import ROOT
+from tests.helpers import ROOT, free_port, ws_connect
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]  # the protocol's name before and since SDK 0.x
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _connect(port: int, deadline: float):  # noqa: ANN202 - websocket.WebSocket
-    websocket = pytest.importorskip("websocket")
-    while True:
-        try:
-            ws = websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, timeout=10)
-            ws.settimeout(2)
-            return ws
-        except (OSError, websocket.WebSocketException):
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.1)
 
 
 @pytest.mark.integration
@@ -45,7 +25,7 @@ def test_live_view_streams_a_realtime_run_to_a_foxglove_client(tmp_path):
     reads the advertise message, subscribes to /ctrl/state and receives its messages, as JSON of its schema."""
     pytest.importorskip("foxglove")
     websocket = pytest.importorskip("websocket")
-    port = _free_port()
+    port = free_port()
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", str(ROOT / "config" / "digital-1k.yaml"),
            "--duration", "2", "--out", str(out), "--no-plots", "--quiet", "--live", "--port", str(port)]
@@ -54,7 +34,7 @@ def test_live_view_streams_a_realtime_run_to_a_foxglove_client(tmp_path):
     channels: dict[str, dict] = {}
     try:
         deadline = time.monotonic() + 30
-        ws = _connect(port, deadline)
+        ws = ws_connect(port, deadline, SUBPROTOCOLS)
         assert ws.getsubprotocol() in SUBPROTOCOLS
         sub = None
         while time.monotonic() < deadline and len(got) < 200:

@@ -199,6 +199,8 @@ def live_refused(cmd: str, args: argparse.Namespace) -> int | None:
         if DOOR_ENV not in os.environ:  # (set: this is the re-execution inside the private namespace)
             try:
                 os.environ[DOOR_ENV] = open_door(args.host, args.port)
+            except ValueError as e:  # not a host name (a 300-character label, say)
+                return refuse(cmd, str(e))
             except OSError as e:
                 return refuse(cmd, f"--port {args.port}: cannot listen on {args.host}:{args.port} ({e.strerror or e})")
             if not is_loopback(args.host):

@@ -45,9 +45,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if (rc := refuse("run", out_problem(args.out, "dir"))) is not None:  # before any process starts
         return rc
+    sc = scenario(args)  # --seed, --duration (<= 3600 s), --ctrl-hz checked like the file; before --live's listener
     if (rc := live_refused("run", args)) is not None:
         return rc
-    sc = scenario(args)  # --seed, --duration (<= 3600 s), --ctrl-hz checked like the file
     from tools.hil.launcher import run_hil
 
     return run_hil(args, sc)

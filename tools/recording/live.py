@@ -41,14 +41,26 @@ def live_missing() -> str | None:
     return None
 
 
+def resolve(host: str, port: int) -> tuple[Any, ...]:
+    """The first address getaddrinfo gives for host:port (family, type, proto, canonname, sockaddr); OSError or
+    ValueError with one line when the name is not one (a 300-character label: UnicodeError, 'label too long')."""
+    import socket
+
+    try:
+        return socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except (socket.gaierror, UnicodeError, ValueError) as e:  # UnicodeError is a ValueError: the IDNA codec
+        raise ValueError(f"--host {host[:60]}{'...' if len(host) > 60 else ''}: not a host name or address "
+                         f"({' '.join(str(e).split())[:80]})") from None
+
+
 def is_loopback(host: str) -> bool:
+    """The address `host` resolves to is a loopback one (127.1 is 127.0.0.1; localhost; ::1)."""
     import ipaddress
 
-    if host == "localhost":
-        return True
     try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
+        addr = resolve(host, 0)[4][0]
+        return ipaddress.ip_address(addr.split("%")[0]).is_loopback
+    except (ValueError, OSError):
         return False
 
 
@@ -57,10 +69,9 @@ def port_problem(host: str, port: int) -> str | None:
     import socket
 
     try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
-    except (socket.gaierror, UnicodeError) as e:
-        return f"--host {host}: {e}"
-    fam, _, _, _, addr = infos[0]
+        fam, _, _, _, addr = resolve(host, port)
+    except ValueError as e:
+        return str(e)
     with socket.socket(fam, socket.SOCK_STREAM) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -70,60 +81,84 @@ def port_problem(host: str, port: int) -> str | None:
     return None
 
 
+def _listen(host: str, port: int) -> Any:
+    import socket
+
+    fam, _, _, _, addr = resolve(host, port)
+    tcp = socket.socket(fam, socket.SOCK_STREAM)
+    tcp.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    tcp.bind(addr)
+    tcp.listen(64)
+    return tcp
+
+
 # --- the door: the live view's port in the host's network namespace ---------------------------------------
 # `bsm-hil run` on udp-netns re-executes itself in a private network namespace, where the writer process's
 # 127.0.0.1 is not the host's. So before that, `run` binds HOST:PORT itself and forks a small door process
 # that stays in the host's namespace: it accepts each WebSocket connection and hands the connected socket
-# (SCM_RIGHTS over a Unix socket, whose path is not namespaced) to the writer process, which pumps it to
-# its Foxglove server on the namespace's own loopback. Loopback traffic only, on both sides.
+# (SCM_RIGHTS over a Unix socket, whose path is not namespaced) to the writer process, whose gate
+# (tools/recording/live_gate.py: connection cap, handshake deadline) pumps it to its Foxglove server on the
+# namespace's own loopback. Loopback traffic only, on both sides. The door dies with the `run` process that
+# forked it (parent-death signal, and the parent checked after setting it: a parent gone before is seen), and
+# the Unix socket's directory is removed as soon as the writer has connected, or when the door ends.
 DOOR_ENV = "BSM_HIL_LIVE_DOOR"  # "UNIX_PATH HOST PORT", inherited by the launcher, the recorder and its writer
 
 
 def open_door(host: str, port: int) -> str:
-    """Bind host:port (OSError when it cannot), fork the door process; returns the DOOR_ENV value."""
+    """Bind host:port (OSError when it cannot; ValueError: not a host), fork the door process; returns the
+    DOOR_ENV value."""
     import socket
     import tempfile
 
-    fam, _, _, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
-    tcp = socket.socket(fam, socket.SOCK_STREAM)
-    tcp.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    tcp.bind(addr)
-    tcp.listen(16)
+    tcp = _listen(host, port)
     port = tcp.getsockname()[1]
-    path = str(Path(tempfile.mkdtemp(prefix="bsm-hil-live-")) / "door.sock")
+    tmp = tempfile.mkdtemp(prefix="bsm-hil-live-")
+    path = str(Path(tmp) / "door.sock")
     unix = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     unix.bind(path)
     unix.listen(1)
+    parent = os.getpid()
     pid = os.fork()
     if pid == 0:  # the door process
         code = 0
         try:
+            import signal
+
             from hil_contracts.process import die_with_parent
 
+            signal.signal(signal.SIGTERM, _exit_on_signal)  # the parent's death: leave by the finally below
             die_with_parent()
-            _door(tcp, unix)
+            if os.getppid() != parent:  # it died before the kernel was asked: no signal will come
+                raise SystemExit(0)
+            _door(tcp, unix, tmp)
         except BaseException:  # noqa: BLE001 - never return into the CLI from a forked child
             code = 1
         finally:
-            for f in (path,):
-                try:
-                    os.unlink(f)
-                    os.rmdir(os.path.dirname(f))
-                except OSError:
-                    pass
+            _remove(tmp)
             os._exit(code)
     tcp.close()
     unix.close()
     return f"{path} {host} {port}"
 
 
-def _door(tcp: Any, unix: Any) -> None:
+def _exit_on_signal(signum: int, frame: Any) -> None:  # noqa: ARG001
+    raise SystemExit(0)
+
+
+def _remove(tmp: str) -> None:
+    import shutil
+
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _door(tcp: Any, unix: Any, tmp: str) -> None:
     import signal
     import socket
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run's Ctrl-C is the launcher's; SIGTERM (its death) ends us
     writer, _ = unix.accept()  # the writer process of this run
     unix.close()
+    _remove(tmp)  # connected: the path is needed no more
     while True:
         conn, _ = tcp.accept()
         try:
@@ -135,28 +170,43 @@ def _door(tcp: Any, unix: Any) -> None:
 
 
 class LiveServer:
-    """The Foxglove WebSocket server of the writer process (foxglove.start_server); behind the door of
-    DOOR_ENV when there is one (then it listens on its namespace's 127.0.0.1, any port)."""
+    """The Foxglove WebSocket server of the writer process (foxglove.start_server) on its own 127.0.0.1 (any
+    port), reached only through the gate (tools/recording/live_gate.py): from the door of DOOR_ENV when there is
+    one, else from a listener on host:port in this process."""
 
     def __init__(self, host: str, port: int, name: str = "bsm-hil") -> None:
+        import threading
+
         import foxglove
 
+        from tools.recording.live_gate import Gate, install_client_log
+
         self._foxglove = foxglove
+        self.log = install_client_log()  # before the server: every line it logs about a client is cleaned
         door = os.environ.get(DOOR_ENV, "").split()
-        self.server = foxglove.start_server(name=name, host="127.0.0.1" if door else host, port=0 if door else port)
+        self.server = foxglove.start_server(name=name, host="127.0.0.1", port=0)
         port_ = self.server.port
         self.local_port = port_() if callable(port_) else port_
-        self.host, self.port = host, self.local_port
+        self.gate = Gate(self.local_port)
         if len(door) == 3:
-            import threading
-
             self.host, self.port = door[1], int(door[2])
             threading.Thread(target=self._door_thread, args=(door[0],), name="live-door", daemon=True).start()
+        else:
+            self.listener = _listen(host, port)
+            self.host, self.port = host, self.listener.getsockname()[1]
+            threading.Thread(target=self._accept_thread, name="live-accept", daemon=True).start()
+
+    def _accept_thread(self) -> None:
+        while True:
+            try:
+                conn, _ = self.listener.accept()
+            except OSError:
+                return
+            self.gate.offer(conn)
 
     def _door_thread(self, path: str) -> None:
-        """Connections handed over by the door: each pumped both ways to the local server."""
+        """Connections handed over by the door, each to the gate."""
         import socket
-        import threading
 
         door = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         door.connect(path)
@@ -168,37 +218,16 @@ class LiveServer:
             if not fds:
                 return
             for fd in fds:
-                outer = socket.socket(fileno=fd)
-                try:
-                    inner = socket.create_connection(("127.0.0.1", self.local_port), timeout=5)
-                    inner.settimeout(None)
-                except OSError:
-                    outer.close()
-                    continue
-                for a, b in ((outer, inner), (inner, outer)):
-                    threading.Thread(target=_pump, args=(a, b), name="live-pump", daemon=True).start()
+                self.gate.offer(socket.socket(fileno=fd))
 
     def channel(self, topic: str, schema: dict[str, Any], metadata: dict[str, str] | None) -> Any:
         return self._foxglove.Channel(topic, schema=schema, metadata=dict(metadata or {}))
 
     def stop(self) -> None:
+        if hasattr(self, "listener"):
+            self.listener.close()
         self.server.stop()
-
-
-def _pump(src: Any, dst: Any) -> None:
-    import socket
-
-    try:
-        while data := src.recv(1 << 16):
-            dst.sendall(data)
-    except OSError:
-        pass
-    finally:
-        for s in (src, dst):
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
+        self.log.close()
 
 
 class LiveSink(McapSink):
