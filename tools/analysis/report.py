@@ -62,8 +62,16 @@ def write_plots(out: Path, runs: list[Analysis]) -> list[Path]:
     if st is not None and len(st) > 1:
         t = (st["mono_ns"] - st["mono_ns"][0]) / 1e9
         f, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
-        axes[0].plot(*envelope(t, st["lateness_ns"] / 1e3), lw=0.7)
-        axes[0].set_ylabel("lateness [us]")
+        rx, start = a0.chain.get("ctrl_rx"), a0.chain.get("law_start")
+        if world_clock(a0.report) and rx is not None and start is not None and np.isfinite(start).any():
+            ok = np.isfinite(start) & np.isfinite(rx)  # lateness is 0 by construction: what measures it there
+            axes[0].plot(*envelope((start[ok] - st["mono_ns"][0]) / 1e9, (start[ok] - rx[ok]) / 1e3), lw=0.7)
+            axes[0].set_ylabel("sample arrival ->\nlaw start [us]")
+            axes[0].set_title("world clock: the tick follows the sample (wake-up lateness is 0 by construction)",
+                              fontsize=9)
+        else:
+            axes[0].plot(*envelope(t, st["lateness_ns"] / 1e3), lw=0.7)
+            axes[0].set_ylabel("lateness [us]")
         axes[1].plot(*envelope(t, st["work_ns"] / 1e3), lw=0.7, color="tab:orange")
         axes[1].set_ylabel("work [us]")
         axes[1].set_xlabel("t [s]")
@@ -156,18 +164,84 @@ def _stats_rows(runs: list[Analysis], getter: Any, keys: tuple[str, ...]) -> lis
     return rows
 
 
+WORLD_CLOCK_NOTE = ("On the world clock the emulator is the clock: the controller's tick starts when a sample "
+                    "arrives, so it has no wall-clock deadline to wake late from, and its wake-up lateness is 0 by "
+                    "construction. What measures the loop's promptness there is the time from the sample's arrival "
+                    "at the controller to the start of the control law (sample arrival -> law start), shown instead.")
+
+
+def world_clock(report: dict[str, Any]) -> bool:
+    """A realtime run on the world clock: said by the recording (run.clock, from `bsm-hil run`), else seen in it:
+    every tick's lateness is exactly 0, which only a tick triggered by its sample has (a timer-woken tick is
+    always late by some ns)."""
+    clock = report["run"].get("clock")
+    if clock:
+        return clock == "world"
+    lat = report["loop"].get("lateness_us", {})
+    return report["loop"].get("timing") == "realtime" and lat.get("n", 0) > 0 and lat.get("max") == 0.0
+
+
+def _verdict(a: Analysis) -> tuple[str, str]:
+    """(word, sentence) of a run's verdict, for the top of the report: a verdict covers only what was observed."""
+    c = a.report["constraints"]
+    held = c.get("all_constraints_held")
+    ticks = a.report["loop"].get("ticks", 0)
+    if not c.get("available") or held is None:
+        return "NOT JUDGED", "no constraint bounds or controller telemetry in this file: nothing to judge"
+    if not ticks:
+        return "NOT JUDGED", "no controller tick was recorded"
+    true = c.get("all_true_constraints_held")
+    word = "HELD" if held else "VIOLATED"
+    text = f"constraints {word} over {ticks} recorded ticks"
+    if true is not None:
+        text += f" (on the true velocity: {'held' if true else 'violated'})"
+    if a.report.get("truncated"):
+        text += "; the file is truncated: the verdict covers the part read"
+    return word, text
+
+
+def _event_rows(a: Analysis) -> tuple[list[list[Any]], str]:
+    """The first run's events with times in seconds since the recording began (its first frame or event), not
+    epoch seconds (1.798e+09 in every row)."""
+    ev = a.report["events"]
+    starts = [t for t in (e.get("t") for e in ev) if isinstance(t, (int, float))]
+    if len(a.rd.frames):
+        starts.append(float(a.rd.frames.t_ns.min()) / 1e9)
+    t0 = min(starts) if starts else 0.0
+    rows = [[round(e["t"] - t0, 6) if isinstance(e.get("t"), (int, float)) else None, e.get("source"), e.get("kind"),
+             e.get("text")] for e in ev[:100]]
+    return rows, "t [s since the recording began]"
+
+
 def write_html(out: Path, runs: list[Analysis], images: list[Path]) -> Path:
-    """One self-contained HTML file: tables of the key figures, every plot inlined as base64 PNG."""
+    """One self-contained HTML file: the verdict first, then tables of the key figures, every plot inlined as
+    base64 PNG."""
     names = [_label(a, i) for i, a in enumerate(runs)]
     keys = ("n", "mean", "p50", "p90", "p99", "p99.9", "max")
     parts = [f"<h1>bsm-hil run report</h1><p>{html.escape(', '.join(names))}</p>"]
+    verdicts = []
+    for i, a in enumerate(runs):
+        word, text = _verdict(a)
+        colour = {"HELD": "#176b2c", "VIOLATED": "#a11"}.get(word, "#555")
+        verdicts.append(f"<p class='verdict' id='verdict-{i}'><b style='color:{colour}'>{html.escape(word)}</b> "
+                        f"{html.escape(names[i])}: {html.escape(text)}</p>")
+    parts.append("<h2>Verdict</h2>" + "".join(verdicts))
     info = [[k, *[a.report["run"].get(k) for a in runs]] for k in
             ("scenario", "law", "rate_hz", "timing", "bus", "duration_s", "seed", "started_utc")]
     info.append(["file truncated", *[a.report["truncated"] for a in runs]])
     parts.append("<h2>Run</h2>" + _table(info, ["", *names]))
     parts.append("<h2>Control loop</h2>")
-    parts.append("<h3>wake-up lateness [us]</h3>" + _table(_stats_rows(runs, lambda a: a.report["loop"].get(
-        "lateness_us"), keys), ["", *names]))
+    world = [world_clock(a.report) for a in runs]
+    if any(world):
+        parts.append(f"<p class='clock-note'>{html.escape(WORLD_CLOCK_NOTE)} (world clock: "
+                     f"{html.escape(', '.join(n for n, w in zip(names, world, strict=True) if w))})</p>")
+        parts.append("<h3>sample arrival -&gt; law start [us] (world clock)</h3>" + _table(_stats_rows(
+            runs, lambda a: a.report["latency_chain"].get("stages_us", {}).get("ctrl_rx_to_law_start"), keys),
+            ["", *names]))
+    if not all(world):
+        parts.append("<h3>wake-up lateness [us]</h3>" + _table(_stats_rows(
+            runs, lambda a: None if world_clock(a.report) else a.report["loop"].get("lateness_us"), keys),
+            ["", *names]))
     parts.append("<h3>tick work [us]</h3>" + _table(_stats_rows(runs, lambda a: a.report["loop"].get("work_us"),
                                                                 keys), ["", *names]))
     parts.append(_table([["ticks", *[a.report["loop"].get("ticks") for a in runs]],
@@ -234,11 +308,9 @@ def write_html(out: Path, runs: list[Analysis], images: list[Path]) -> Path:
         b64 = base64.b64encode(p.read_bytes()).decode()
         parts.append(f"<h3>{html.escape(p.stem.replace('_', ' '))}</h3><img alt='{html.escape(p.stem)}' "
                      f"src='data:image/png;base64,{b64}'>")
-    ev = runs[0].report["events"]
-    if ev:
-        parts.append("<h2>Events (first run)</h2>" + _table([[e.get("t"), e.get("source"), e.get("kind"),
-                                                               e.get("text")] for e in ev[:100]],
-                                                             ["t [s epoch]", "source", "kind", "text"]))
+    if runs[0].report["events"]:
+        rows, head = _event_rows(runs[0])
+        parts.append("<h2>Events (first run)</h2>" + _table(rows, [head, "source", "kind", "text"]))
     style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse;"
              "margin:0.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;font-size:13px;text-align:right}"
              "th{background:#eee}img{max-width:100%}")
@@ -263,7 +335,10 @@ def summary_text(doc: dict[str, Any]) -> str:
         crc = sum((d.get("crc_fail") or 0) for d in frames["per_id"].values())
         line = (f"{Path(r['file']).name}: {frames['total']} frames (lost {lost}, duplicated {dup}, CRC fail {crc}), "
                 f"{lp.get('ticks', 0)} ticks")
-        if lat.get("n"):
+        arrival = ch.get("stages_us", {}).get("ctrl_rx_to_law_start", {})
+        if world_clock(r) and arrival.get("n"):  # lateness is 0 by construction there (WORLD_CLOCK_NOTE)
+            line += f", sample arrival -> law start p99 {arrival['p99']:.1f} us max {arrival['max']:.1f} us"
+        elif lat.get("n"):
             line += f", lateness p99 {lat['p99']:.1f} us max {lat['max']:.1f} us"
         if enc2tq.get("n"):
             line += f", encoder->torque on the bus p50 {enc2tq['p50']:.1f} p99 {enc2tq['p99']:.1f} us"

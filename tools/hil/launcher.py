@@ -211,10 +211,13 @@ def _telemetry_path(out: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix="bsm-hil-")) / "telemetry.sock"
 
 
-def _start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool) -> Child:
-    """The recorder first, so it hears every frame and has bound the telemetry socket before anyone sends."""
+def _start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool,
+                    clock: str = "wall") -> Child:
+    """The recorder first, so it hears every frame and has bound the telemetry socket before anyone sends. The
+    run's clock goes into the recording's metadata (the report shows what measures the loop on each clock)."""
     argv = ["--bus", str(spec), "--out", str(out / "run.mcap"), "--telemetry", str(sock), "--config", str(args.config),
-            "--stats", str(out / "recorder.json"), "--meta", f"timing={args.timing}", "--meta", "launcher=bsm-hil run"]
+            "--stats", str(out / "recorder.json"), "--meta", f"timing={args.timing}", "--meta", "launcher=bsm-hil run",
+            "--meta", f"clock={clock}"]
     profile = getattr(getattr(sc, "bus", None), "profile", "bsm-hil")
     if profile == "odrive-cansimple":  # decode that profile's frames (every frame is recorded raw either way)
         nodes = ",".join(str(n) for n in sc.bus.node_ids)
@@ -447,7 +450,7 @@ def _run_hil(args: Any, sc: Scenario) -> int:
     try:
         if getattr(args, "record", True):
             sock = _telemetry_path(out)
-            recorder = _start_recorder(args, sc, spec, out, sock, quiet)
+            recorder = _start_recorder(args, sc, spec, out, sock, quiet, clock)
             _keep_off(recorder, loop_cpu_for(args, clock))
             tele = ["--telemetry", str(sock)]
             if not recorder.wait_ready(20):
