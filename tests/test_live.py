@@ -118,19 +118,24 @@ def test_layout_is_generated_and_names_recorded_fields():
     assert '"topicToRender": "/events"' in text
 
 
-def test_status_line_on_a_terminal():
+@pytest.mark.parametrize("clock,figure", [(None, "lateness p99 1 µs"), ("wall", "lateness p99 1 µs"),
+                                          ("world", "arrival->law p99 120 µs")])
+def test_status_line_on_a_terminal(clock, figure):
+    """The figure of promptness: wake-up lateness, or on the world clock (where it is 0 by construction) the
+    sample's age at the law's start; a tick without a sample (age -1 or inf) counts in neither."""
     from can_dbc import codec
     from hil_contracts.telemetry import CTRL_FIELDS
     from tools.recording.live import StatusLine
 
     master, slave = os.openpty()
+    meta = {"kb1": "[0.1, 0.1]", "kb2": "[1.0, 1.0]", "ks": "[2.0, 2.0]", **({"clock": clock} if clock else {})}
     try:
-        st = StatusLine(os.ttyname(slave), {"kb1": "[0.1, 0.1]", "kb2": "[1.0, 1.0]", "ks": "[2.0, 2.0]"},
-                        period_s=0.0)
+        st = StatusLine(os.ttyname(slave), meta, period_s=0.0)
         row = dict.fromkeys(CTRL_FIELDS, 0.0)
         for k in range(100):
             row.update(t=k / 1000, state=float(codec.STATE_ENABLED), sample_index=float(k if k != 50 else 49),
-                       lateness_ns=float(3000 if k == 99 else 1000), dq2_hat=0.5, s1=-1.0)
+                       lateness_ns=float(3000 if k == 99 else 1000), dq2_hat=0.5, s1=-1.0,
+                       rx_age_s={98: -1.0, 99: float("inf")}.get(k, 120.5e-6))
             st.ctrl(tuple(row[f] for f in CTRL_FIELDS))
         st.maybe_show()
         st.close()
@@ -138,7 +143,7 @@ def test_status_line_on_a_terminal():
     finally:
         os.close(master)
         os.close(slave)
-    assert out.startswith("\r") and "ENABLED" in out and "0.50 of its bound" in out and "p99 1 µs" in out
+    assert out.startswith("\r") and "ENABLED" in out and "0.50 of its bound" in out and figure in out, out
     assert "\x1b" not in out
 
 

@@ -252,7 +252,7 @@ class LiveSink(McapSink):
 
 # --- the terminal status line --------------------------------------------------------------------------
 _I = {name: CTRL_FIELDS.index(name) for name in ("t", "lateness_ns", "state", "sample_index", "q1", "q2", "qd1",
-                                                  "qd2", "dq1_hat", "dq2_hat", "dqd1", "dqd2", "s1", "s2")}
+                                                  "qd2", "dq1_hat", "dq2_hat", "dqd1", "dqd2", "s1", "s2", "rx_age_s")}
 _LATE_BINS_US = 1 << 14  # 1 µs bins up to 16 ms; later wakes count in the last bin
 
 
@@ -272,8 +272,13 @@ class StatusLine:
         except (KeyError, ValueError, TypeError, IndexError):
             bounds = []
         self.bounds = bounds
+        # on the world clock the tick starts when its sample arrives (wake-up lateness 0 by construction): the
+        # figure there is the sample's age at the law's start, sample arrival -> law start (rx_age_s)
+        self.world = bool(run_meta) and run_meta.get("clock") == "world"
+        self.figure = "arrival->law p99" if self.world else "lateness p99"
         self.worst, self.worst_what = 0.0, ""
         self.hist = [0] * _LATE_BINS_US
+        self.counted = 0
         self.ticks = 0
         self.t = 0.0
         self.state = "-"
@@ -287,8 +292,10 @@ class StatusLine:
         self.t = vals[i["t"]]
         st = vals[i["state"]]
         self.state = codec.STATE_NAMES.get(int(st), str(st))
-        late_us = int(vals[i["lateness_ns"]] // 1000)
-        self.hist[min(max(late_us, 0), _LATE_BINS_US - 1)] += 1
+        if not self.world:
+            self._count(int(vals[i["lateness_ns"]] // 1000))
+        elif 0 <= (age := vals[i["rx_age_s"]]) < 1.0:  # a tick without a sample has none (-1, or inf)
+            self._count(int(age * 1e6))
         si = vals[i["sample_index"]]
         if si >= 0:
             if self.last_sample is not None and si > self.last_sample + 1:
@@ -305,10 +312,14 @@ class StatusLine:
                     if m > self.worst and math.isfinite(m):
                         self.worst, self.worst_what = m, f"{what} joint {n}"
 
+    def _count(self, us: int) -> None:
+        self.hist[min(max(us, 0), _LATE_BINS_US - 1)] += 1
+        self.counted += 1
+
     def p99_us(self) -> int:
-        if not self.ticks:
+        if not self.counted:
             return 0
-        want, acc = 0.99 * self.ticks, 0
+        want, acc = 0.99 * self.counted, 0
         for us, n in enumerate(self.hist):
             acc += n
             if acc >= want:
@@ -317,7 +328,7 @@ class StatusLine:
 
     def line(self) -> str:
         margin = f"{self.worst:.2f} of its bound ({self.worst_what})" if self.worst_what else "-"
-        return (f"t {self.t:6.1f} s  {self.state:<8}  worst margin {margin}  lateness p99 {self.p99_us()} µs  "
+        return (f"t {self.t:6.1f} s  {self.state:<8}  worst margin {margin}  {self.figure} {self.p99_us()} µs  "
                 f"encoder samples lost {self.lost}")
 
     def maybe_show(self) -> None:
