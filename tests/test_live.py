@@ -21,14 +21,16 @@ SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]  # the protocol's na
 
 @pytest.mark.integration
 def test_live_view_streams_a_realtime_run_to_a_foxglove_client(tmp_path):
-    """A 2 s realtime run with --live on a free loopback port: a real client of the Foxglove WebSocket protocol
-    reads the advertise message, subscribes to /ctrl/state and receives its messages, as JSON of its schema."""
+    """A 5 s realtime run with --live on a free loopback port: a real client of the Foxglove WebSocket protocol
+    reads the advertise message, subscribes to /ctrl/state and receives its messages, as JSON of its schema.
+    (5 s, not 2: on a loaded host the viewer connected 4-11 s after the start, and once its connection ended
+    after 7 messages, most likely with the run.)"""
     pytest.importorskip("foxglove")
     websocket = pytest.importorskip("websocket")
     port = free_port()
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", str(ROOT / "config" / "digital-1k.yaml"),
-           "--duration", "2", "--out", str(out), "--no-plots", "--quiet", "--live", "--port", str(port)]
+           "--duration", "5", "--out", str(out), "--no-plots", "--quiet", "--live", "--port", str(port)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     got: list[bytes] = []
     channels: dict[str, dict] = {}

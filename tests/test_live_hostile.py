@@ -282,12 +282,12 @@ def foxglove_node_client() -> Path:
 def test_foxglove_ws_protocol_client_offering_only_the_spec_subprotocol_is_served_a_run(tmp_path,
                                                                                           foxglove_node_client):
     """FoxgloveClient (npm @foxglove/ws-protocol 0.8, offering only foxglove.websocket.v1) was refused with HTTP
-    400: it now gets the server info, the run's channels and /ctrl/state messages of a 2 s realtime --live run;
+    400: it now gets the server info, the run's channels and /ctrl/state messages of a 5 s realtime --live run;
     and the run leaves no bsm-hil-live-* directory behind."""
     port = free_port()
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config",
-                             str(CONFIG / "digital-1k.yaml"), "--duration", "2", "--out", str(out), "--no-plots",
+                             str(CONFIG / "digital-1k.yaml"), "--duration", "5", "--out", str(out), "--no-plots",
                              "--quiet", "--live", "--port", str(port)], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=_env(tmp_path))
     try:
