@@ -137,9 +137,10 @@ def telemetry_path(out: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix="bsm-hil-")) / "telemetry.sock"
 
 
-def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool,
+def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool, *,
                    clock: str = "wall") -> Child:
-    """The recorder first, so it hears every frame and has bound the telemetry socket before anyone sends."""
+    """The recorder first, so it hears every frame and has bound the telemetry socket before anyone sends.
+    `clock` (keyword): the run's clock, in the recording's metadata (the report's measure of the loop differs)."""
     argv = ["--bus", str(spec), "--out", str(out / "run.mcap"), "--telemetry", str(sock), "--config", str(args.config),
             "--stats", str(out / "recorder.json"), "--meta", f"timing={args.timing}", "--meta", "launcher=bsm-hil run",
             "--meta", f"clock={clock}"]

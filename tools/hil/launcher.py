@@ -145,7 +145,7 @@ def _run_hil(args: Any, sc: Scenario) -> int:
     try:
         if getattr(args, "record", True):
             sock = telemetry_path(out)
-            recorder = start_recorder(args, sc, spec, out, sock, quiet, clock)
+            recorder = start_recorder(args, sc, spec, out, sock, quiet, clock=clock)
             keep_off(recorder, loop_cpu_for(args, clock))
             tele = ["--telemetry", str(sock)]
             if not recorder.wait_ready(20):
