@@ -145,6 +145,10 @@ class Cia402BusIO:
         # (epoch, s) for controller.json); a watch counts only the silence observed awake, so the stalled total at
         # each heartbeat is kept to subtract
         self.own_stalled_s = 0.0
+        self.answer_wait_s = 0.05  # world clock: awake wait for the drives' answers to a SYNC (the dead bound)
+        self.world_wait_ns = 0     # world clock: how long the last cycle ran past TPDO_WAIT (the tick source's shift)
+        self.silent_cycles = 0     # world clock: SYNCs left unanswered for answer_wait_s awake
+        self.reanchor = False      # a blocking step (start-up, shut-down over SDO/NMT) ran: the clock restarts
         self.stalls: list[tuple[float, float]] = []
         self.hb_stalled = [0.0, 0.0]
         self._tpdo_n = [0, 0]    # TPDO1s per drive since start-up, and our SYNC count then (world clock indexing)
@@ -283,15 +287,13 @@ class Cia402BusIO:
             self.handle(msg)
 
     def cycle(self, deadline_ns: int | None = None) -> None:
-        """The realtime read(): SYNC, then both TPDO1s (at most TPDO_WAIT periods); the loop's clock is ours.
+        """The realtime read(): SYNC, then both TPDO1s; the loop's clock is ours.
 
-        Wall clock: the drives latch their positions when SYNC arrives, so a SYNC sent more than SYNC_LATE periods
-        after the tick's deadline (a late wake-up) latches a sample off the period grid the law assumes: its answer
-        is not used (a miss: the observer coasts one period), though the SYNC goes out (the drives' SYNC watch and
-        the sample count stay in step). World clock (emulation): the world advances one period per SYNC, so a
-        late SYNC is on the world's grid and its answer is used; the wait counts only time this process was awake
-        (a wake-up more than OWN_STALL_S past the earlier of its timeout and the frame that woke it is our own
-        stall: the deadline moves by it, so a pair the emulator sends after a host stall still counts)."""
+        Wall clock: the pair is waited for at most TPDO_WAIT periods. The drives latch their positions when SYNC
+        arrives, so a SYNC sent more than SYNC_LATE periods after the tick's deadline (a late wake-up) latches a
+        sample off the period grid the law assumes: its answer is not used (a miss: the observer coasts one
+        period), though the SYNC goes out (the drives' SYNC watch and the sample count stay in step).
+        World clock (emulation): _await_world."""
         self.drain()
         if not self.started or self.lockstep:
             return
@@ -300,46 +302,69 @@ class Cia402BusIO:
             self.fresh = self._new[0] = self._new[1] = False
         self._send(co.SYNC_ID, b"")
         self.syncs += 1
+        if self.world:
+            self._await_world()
+            return
         now, wait = time.monotonic(), TPDO_WAIT * self.cycle_s
-        world = self.world
-        off_grid = (not world and deadline_ns is not None
-                    and now * 1e9 - deadline_ns > SYNC_LATE * self.cycle_s * 1e9)
+        off_grid = deadline_ns is not None and now * 1e9 - deadline_ns > SYNC_LATE * self.cycle_s * 1e9
         deadline, limit = now + wait, time.time() + wait  # monotonic, and epoch for the frames' receive times
         recv = self.recv
-        t_prev = now  # world clock: a gap between two steps of this wait longer than OWN_STALL_S is our own stall
         while not self.fresh:
-            # past the deadline only what is queued: a pair that arrived in time while we were descheduled counts
-            t_w = time.monotonic()
-            if world and t_w - t_prev > OWN_STALL_S:
-                self.own_stall(t_w - t_prev, t_w)  # (descheduled after the SYNC went out, or while handling)
-                deadline += t_w - t_prev
-                limit += t_w - t_prev
-            left = deadline - t_w
-            timeout = left if left > 0.0 else 0.0
-            msg = recv(timeout)
-            if world:
-                t_r = time.monotonic()
-                woke_for = (t_w + timeout if msg is None
-                            else max(t_w, min(t_w + timeout, _mono(msg.timestamp, t_r))))
-                own = t_r - woke_for
-                if own > OWN_STALL_S:
-                    self.own_stall(own, t_r)
-                    deadline += own
-                    limit += own
-                t_prev = t_r
+            left = deadline - time.monotonic()
+            msg = recv(left if left > 0.0 else 0.0)  # past the deadline only what is queued
             if msg is None:
-                if world and time.monotonic() < deadline:
-                    continue
                 break
             self.handle(msg)
-            if world and self.fresh and self.sample_index != self.syncs - 1:
-                self.fresh = False  # the late answer to an earlier SYNC: not this cycle's sample
-                self.c.encoder_stale += 1
-            t_prev = time.monotonic()
         if self.fresh and (off_grid or max(self._t) > limit):
             self.fresh = False
             self.c.encoder_stale += 1
         self.sync_late += off_grid
+
+    def _await_world(self) -> None:
+        """World clock (emulation): the world advances one period per SYNC, so a late SYNC is on the world's grid
+        and its answer is used, and an answer that is late is the world's pause (the emulator was descheduled: its
+        world waits, and so does ours: no SYNC goes out meanwhile), never a miss. So both drives' answers to this
+        SYNC are waited for (rejected ones count as answers), counting only the time this process was awake, up
+        to answer_wait_s (the emulator-dead bound, 50 ms: then no sample, a miss, and two such in a row fault).
+        A wake-up more than OWN_STALL_S past the earlier of its timeout and the frame that woke it, or a step of
+        the wait that took that long, is our own stall (listed, not counted as waiting). The time the cycle took
+        past TPDO_WAIT is handed to the tick source (`world_wait_ns`), which moves its grid by it: the next SYNC
+        is then one period after this cycle's end in world time, not late (before: answers that came after the
+        budget were stale, and after an 8-9 ms stall of the controller "2 encoder periods missed" faulted it)."""
+        n = self.syncs - self._sync0
+        recv, mono = self.recv, time.monotonic
+        t0 = t_prev = mono()
+        awake = 0.0
+        while min(self._tpdo_n) < n:
+            left = self.answer_wait_s - awake
+            if left <= 0.0:
+                self.silent_cycles += 1
+                if self.silent_cycles == 1:
+                    self.event(f"cia402: no answer to SYNC for {self.answer_wait_s * 1e3:g} ms observed awake "
+                               "(world clock: the emulator-dead bound)")
+                break
+            msg = recv(left)
+            t_r = mono()
+            woke_for = (t_prev + left if msg is None
+                        else max(t_prev, min(t_prev + left, _mono(msg.timestamp, t_r))))
+            own = t_r - woke_for
+            if own > OWN_STALL_S:
+                self.own_stall(own, t_r)
+            else:
+                own = 0.0
+            awake += t_r - t_prev - own
+            if msg is not None:
+                self.handle(msg)
+            t_prev = mono()
+            if t_prev - t_r > OWN_STALL_S:  # descheduled while handling
+                self.own_stall(t_prev - t_r, t_prev)
+            else:
+                awake += t_prev - t_r
+        if self.fresh and self.sample_index != self.syncs - 1:
+            self.fresh = False  # the answer to an earlier SYNC (after a silence): not this cycle's sample
+            self.c.encoder_stale += 1
+        over = mono() - t0 - TPDO_WAIT * self.cycle_s
+        self.world_wait_ns = int(over * 1e9) if over > 0.0 else 0
 
     def own_stall(self, seconds: float, ended_mono: float) -> None:
         """World clock: this process was descheduled for `seconds` up to `ended_mono` (it observed nothing)."""
@@ -506,6 +531,7 @@ class Cia402BusIO:
         if self.lockstep:
             self._send(co.SYNC_ID, b"")
         self.started = True
+        self.reanchor = True  # the SDO exchange above blocked the loop for ~10 ms: not a stall of ours
         self._start_mono = time.monotonic()
         self.event(f"cia402: start-up over SDO on nodes {self.nodes[0]}, {self.nodes[1]}: device type, CST, "
                    f"cycle {period_us} us, rated torque {self.rated_mnm} mN m, max torque {list(self.max_permille)} "

@@ -67,7 +67,7 @@ class WallClockTicks:
     """Fixed-rate ticks phase-locked to the encoder stream; a tick without a fresh sample is a miss."""
 
     def __init__(self, fw: Firmware, duration_s: float | None = None, phase: float = 0.25,
-                 world: bool = False) -> None:
+                 world: bool = False, dead_s: float = 0.05) -> None:
         self.fw, self.phase, self.done = fw, phase, False
         # world: a SYNC master in emulation (the world follows our SYNC; our own stall pauses it)
         self.world = world and getattr(fw.io, "sync_master", False)
@@ -82,6 +82,7 @@ class WallClockTicks:
         fw.recheck = fw.recheck_none if self.world else fw.recheck_wall  # world: no sample is newer than our SYNC
         if self.world:
             fw.io.world = True
+            fw.io.answer_wait_s = dead_s
         # a SYNC master (cia402) reads by SYNC and waits for the answer: its sample is as old as its own SYNC,
         # so there is nothing to phase-lock to (and it is told the deadline: a late SYNC latches off the grid)
         self.phase_lock = not getattr(fw.io, "sync_master", False)
@@ -89,6 +90,11 @@ class WallClockTicks:
 
     def next(self) -> tuple[int, int, float] | None:
         fw, clock, io = self.fw, self.clock, self.fw.io
+        if self.world and io.reanchor:
+            # a blocking step of the drive management (start-up over SDO) ran in the last tick: the grid restarts
+            # from now, that time was no stall (no SYNC was due: the drives were not yet in the cycle)
+            io.reanchor = False
+            clock.next_ns = time.monotonic_ns() + clock.period_ns
         timing = clock.wait()
         if self.end_ns is not None and timing.deadline_ns >= self.end_ns:
             self.done = True
@@ -109,6 +115,9 @@ class WallClockTicks:
             if late_ns > OWN_STALL_S * 1e9:
                 own_s = late_ns * 1e-9
                 fw.io.own_stall(own_s, timing.woke_ns * 1e-9)
+                # the world paused with us: its grid restarts at this late SYNC (a wake-up late out of the sleep
+                # skips nothing, so the next tick would skip to the old grid and list the same stall again)
+                clock.next_ns = timing.woke_ns + clock.period_ns
         elif stalled >= fw.cfg.max_skipped and fw.state == codec.STATE_ENABLED:
             fw._fault(codec.FAULT_OVERRUN_LIMIT, f"host stall: {stalled} control periods lost")
         if self.phase_lock:
@@ -118,6 +127,9 @@ class WallClockTicks:
             self.read(timing.deadline_ns)
             if self.world:
                 own_s = fw.io.own_stalled_s - stalled_before  # a sample is as old as the world saw it
+                # the answers came late (the world paused meanwhile): the grid moves with the pause, so the next
+                # SYNC is one period on in world time, not late (and no stall of ours is read into it)
+                clock.next_ns += io.world_wait_ns
         now_epoch = time.time() - own_s if self.world else time.time()
         if io.fresh and self.phase_lock:
             # phase lock: keep the newest sample `phase` periods old at the tick, so that transport latency

@@ -362,7 +362,7 @@ class Firmware:
                      dead_s: float = 0.05) -> None:
         if clock is ClockMode.WORLD and getattr(self.io, "sync_master", False):
             # the controller's SYNC is the world's clock (cia402): fixed-rate ticks, its own stalls a world pause
-            self.ticks = WallClockTicks(self, duration_s, world=True)
+            self.ticks = WallClockTicks(self, duration_s, world=True, dead_s=dead_s)
         else:
             self.ticks = (WorldClockTicks(self, dead_s, duration_s) if clock is ClockMode.WORLD
                           else WallClockTicks(self, duration_s))

@@ -590,3 +590,67 @@ def test_world_clock_pause_for_a_late_sync_is_listed_as_the_masters():
     assert r["pause_list"] == [] and len(r["sync_pause_list"]) == 1
     start_epoch, length = r["sync_pause_list"][0]
     assert abs(start_epoch - (100.009 + clock.epoch_minus_mono)) < 1e-6 and abs(length - 0.0015) < 1e-9
+
+
+class _ScriptedBus:
+    """recv() hands out the scripted frames (each after `delay_s` of awake waiting, as a late answer would come);
+    send() is kept."""
+
+    def __init__(self, frames, delay_s: float) -> None:
+        self.frames, self.delay_s, self.sent = list(frames), delay_s, []
+
+    def send(self, msg, timeout=None) -> None:  # noqa: ANN001, ARG002
+        self.sent.append(msg.arbitration_id)
+
+    def recv(self, timeout=None):  # noqa: ANN001, ANN201
+        if not self.frames or timeout == 0.0:
+            if timeout:
+                time.sleep(min(timeout, 0.002))
+            return None
+        time.sleep(self.delay_s)
+        msg = self.frames.pop(0)
+        msg.timestamp = time.time()  # its kernel arrival: it came late, the master was awake
+        return msg
+
+
+def _world_master(frames, delay_s: float):  # noqa: ANN001, ANN202
+    from firmware_py.cia402_io import Cia402BusIO
+    from firmware_py.runtime import Counters
+
+    sc = parse_scenario({"name": "cia402-wait", "bus": {"profile": "cia402"}})
+    bus = _ScriptedBus(frames, delay_s)
+    events = []
+    io = Cia402BusIO(bus, Counters(), sc.bus, event=events.append, period_s=0.001)
+    io.world, io.started, io.answer_wait_s = True, True, 0.02
+    return io, bus, events
+
+
+def _tpdo1(node: int, position: int) -> can.Message:
+    return can.Message(arbitration_id=co.TPDO1_BASE + node, data=co.encode_tpdo1(0x0237, position),
+                       is_extended_id=False)
+
+
+def test_world_clock_master_waits_for_a_late_answer_and_uses_it():
+    """World clock: the answers to a SYNC that come after the wall-clock budget (0.75 T; here 2 ms each, the
+    emulator descheduled meanwhile, or the master itself) are the world's pause, not a miss: the pair is this
+    cycle's sample, nothing is stale, and the tick source is told how far to move its grid (before: answers after
+    the budget were counted encoder_stale, and two in a row faulted the master after its own 8-9 ms stall)."""
+    io, bus, _ = _world_master([_tpdo1(2, 100), _tpdo1(3, 200)], delay_s=0.002)
+    io.cycle()
+    assert bus.sent == [co.SYNC_ID]
+    assert io.fresh and io.sample_index == 0 and io.positions == (100, 200)
+    assert io.c.encoder_stale == 0 and io.silent_cycles == 0
+    assert io.world_wait_ns > 0  # the cycle ran past the budget: the next SYNC is one period after it
+
+
+def test_world_clock_master_gives_up_after_the_dead_bound_awake():
+    """No answer for answer_wait_s observed awake: no sample (a miss), told once; the next cycle's SYNC is sent and
+    the late pair of the silent SYNC, when it comes, is not taken for the newer SYNC's sample."""
+    io, bus, events = _world_master([], delay_s=0.0)
+    io.cycle()
+    assert not io.fresh and io.silent_cycles == 1
+    assert events == ["cia402: no answer to SYNC for 20 ms observed awake (world clock: the emulator-dead bound)"]
+    bus.frames = [_tpdo1(2, 100), _tpdo1(3, 200), _tpdo1(2, 101), _tpdo1(3, 201)]
+    io.cycle()
+    assert bus.sent == [co.SYNC_ID, co.SYNC_ID]
+    assert io.fresh and io.sample_index == 1 and io.positions == (101, 201)  # the second SYNC's pair

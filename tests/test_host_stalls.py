@@ -2,8 +2,9 @@
 stopped faults (the world ran on without it: the drive's watchdog trips); the emulator alone stopped pauses the
 world and nothing faults (on the strict wall clock it faults); both stopped at once (a host stall) pauses the
 world with the controller, nothing faults. The same three on CiA 402 (the controller's SYNC is the world's clock): the
-controller alone stopped -> the drives lose SYNC and zero their torque; the emulator alone stopped -> the controller
-faults on the missing TPDO pair (or heartbeat); both at once -> a world pause, no fault. Outcomes, not timings: the
+controller alone stopped -> the drives lose SYNC and zero their torque; the emulator alone stopped -> a world pause
+(the master waits for the answers, awake up to the 50 ms dead bound; longer faults it); both at once -> a world
+pause, no fault. Outcomes, not timings: the
 numbers are printed."""
 
 from __future__ import annotations
@@ -128,15 +129,27 @@ def test_cia402_controller_alone_stopped_the_drives_lose_sync_and_zero_torque(tm
     assert hil["verdict"] == "NOT JUDGED"
 
 
-def test_cia402_emulator_alone_stopped_the_controller_faults(tmp_path):
+def test_cia402_emulator_alone_stopped_pauses_the_world_and_nothing_faults(tmp_path):
+    """As on the project's bus: the SYNC master waits for the answers (counting only its awake time, up to the
+    50 ms dead bound); the emulator's stall is its world's pause, and ours, since no SYNC goes out meanwhile."""
     hil, ctrl, emu, _ = _run_cia(tmp_path, "pause-emulator@0.12:ms=30")
+    t_inj = _inject_time(tmp_path)
+    _cia_natural_fault(ctrl, hil, t_inj)
+    w = hil["world"]
+    print("world:", {k: v for k, v in w.items() if "list" not in k})
+    assert w["stalled"]["emulator_alone"]["longest_ms"] >= 25  # its own stall: a pause of its world
+    assert not [text for t, text in ctrl["events"] if "-> FAULT" in text and t >= t_inj], ctrl["events"]
+    assert not [text for _, text in emu["events"] if "fault 0x" in text]
+    assert hil["verdict"] == "HELD" and hil["duration_covered_s"] >= 0.6
+
+
+def test_cia402_emulator_stopped_past_the_dead_bound_faults_the_controller(tmp_path):
+    hil, ctrl, emu, _ = _run_cia(tmp_path, "pause-emulator@0.12:ms=150")
     t_inj = _inject_time(tmp_path)
     _cia_natural_fault(ctrl, hil, t_inj)
     fault = [text for t, text in ctrl["events"] if "-> FAULT" in text and t >= t_inj]
     assert fault and any(s in fault[0] for s in ("encoder periods missed", "heartbeat lost")), ctrl["events"]
-    w = hil["world"]
-    print("world:", {k: v for k, v in w.items() if "list" not in k})
-    assert w["stalled"]["emulator_alone"]["longest_ms"] >= 25  # its own stall: a pause of its world only
+    assert any("no answer to SYNC for 50 ms observed awake" in text for _, text in ctrl["events"]), ctrl["events"]
     assert hil["verdict"] == "NOT JUDGED"
 
 
