@@ -33,6 +33,21 @@ def _libc() -> ctypes.CDLL | None:
 def setup_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) -> list[str]:
     """Try each real-time measure; return one 'name: ok/failed (why)' line per attempt."""
     out = []
+    # Memory and the GC first, as an ordinary task on any CPU: mlockall populates every mapping (86-128 ms of
+    # kernel work for a process this size, measured) and gc.collect walks the heap (39-69 ms). Done after the
+    # switch to SCHED_FIFO on the loop's CPU, that work ran at realtime priority beside a loop already running
+    # there (the controller starts before the emulator), in a kernel without preemption ("Dynamic Preempt:
+    # none" on this VM): docs/hil.md, "Where the controller's own stalls come from".
+    libc = _libc()
+    if lock_memory:
+        if libc is not None and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            out.append("mlockall(MCL_CURRENT|MCL_FUTURE): ok")
+        else:
+            err = ctypes.get_errno() if libc is not None else 0
+            out.append(f"mlockall: failed ({os.strerror(err) if err else 'no libc'})")
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         out.append(f"SCHED_FIFO priority {priority}: ok")
@@ -46,20 +61,10 @@ def setup_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
             out.append(f"CPU affinity {{{cpu}}}: failed ({getattr(e, 'strerror', None) or e})")
     else:
         out.append("CPU affinity: not requested")
-    libc = _libc()
-    if lock_memory:
-        if libc is not None and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
-            out.append("mlockall(MCL_CURRENT|MCL_FUTURE): ok")
-        else:
-            err = ctypes.get_errno() if libc is not None else 0
-            out.append(f"mlockall: failed ({os.strerror(err) if err else 'no libc'})")
     if libc is not None and libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
         out.append("timer slack 1 ns: ok")
     else:
         out.append("timer slack: failed")
-    gc.collect()
-    gc.freeze()
-    gc.disable()
     out.append("GC: collected, frozen and disabled for the tick path")
     return out
 
