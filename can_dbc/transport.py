@@ -210,6 +210,8 @@ def fast_receiver(bus: can.BusABC):  # noqa: ANN201 - recv(timeout) -> Frame | c
     rsock.settimeout(0.0)
     anc = mc.received_ancillary_buffer_size
     ts = struct.Struct(mc.received_timestamp_struct)
+    from can_dbc.udp_wire import parse_standard as parse
+
     unpackb = msgpack.unpackb
     recvmsg, sel = rsock.recvmsg, select.select
     echo = getattr(bus, "echo_port", None) if not getattr(bus, "echo_filtered", True) else None
@@ -229,6 +231,13 @@ def fast_receiver(bus: can.BusABC):  # noqa: ANN201 - recv(timeout) -> Frame | c
                 wait = None if end is None else max(0.0, end - monotonic())
                 if not sel((rsock,), (), (), wait)[0]:
                     return None
+                continue
+            f = parse(data, 0.0)  # python-can's own layout of a classic frame: no dict (can_dbc.udp_wire)
+            if f is not None and len(ancdata) == 1 and len(ancdata[0][2]) == ts.size:
+                sec, nsec = ts.unpack(ancdata[0][2])
+                f.timestamp = sec + nsec * 1e-9
+                if echo is None or addr[1] != echo:
+                    return f
                 continue
             try:
                 d = unpackb(data, raw=False)

@@ -11,6 +11,7 @@ import can
 
 from can_dbc import codec
 from can_dbc.counter_window import OUT_OF_WINDOW, REPEAT, RESYNC, CounterWindow
+from can_dbc.udp_wire import fast_sender
 from firmware_py.operator_frames import handle_operator_frame
 
 
@@ -79,6 +80,7 @@ class BusIO:
     def __init__(self, bus: can.BusABC, counters: Counters, rad_per_count: float = 1.0) -> None:
         self.bus = bus
         self.recv = bus.recv  # the process binds a faster reader of the same bus (can_dbc.transport.fast_receiver)
+        self.send_frame = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
         self.c = counters
         self.rad_per_count = rad_per_count
         self.last_counter = -1            # last accepted encoder SampleCounter (u8)
@@ -194,7 +196,7 @@ class BusIO:
 
     def _send(self, fid: int, data: bytes) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.0005)
+            self.send_frame(fid, data)
         except can.CanError:
             self.c.send_errors += 1
 

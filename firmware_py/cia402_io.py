@@ -34,6 +34,7 @@ import can
 
 from can_dbc import cia402 as co
 from can_dbc import codec
+from can_dbc.udp_wire import fast_sender
 from firmware_py.bus_io import publish_axis_pair
 from firmware_py.cia402_drives import (  # noqa: F401 - re-exported: the names a user of the master imports
     HEARTBEAT_LOST,
@@ -77,6 +78,7 @@ class Cia402BusIO(Cia402Management):
                  torque_limit: tuple[float, float] = (32.767, 32.767)) -> None:
         self.bus = bus
         self.recv = bus.recv
+        self.send_frame = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
         self.c = counters
         self.cfg = cfg
         self.period_s = period_s
@@ -391,6 +393,6 @@ class Cia402BusIO(Cia402Management):
         if fid == co.NMT_ID:
             self._sent_nmt.add(data)
         try:
-            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.0005)
+            self.send_frame(fid, data)
         except can.CanError:
             self.c.send_errors += 1

@@ -32,6 +32,7 @@ import can
 
 from can_dbc import codec
 from can_dbc import odrive as od
+from can_dbc.udp_wire import fast_sender
 from firmware_py.bus_io import publish_axis_pair
 from firmware_py.operator_frames import handle_operator_frame
 
@@ -72,6 +73,7 @@ class OdriveBusIO:
         self.absolute_position = (absolute_position if absolute_position is not None
                                   else getattr(cfg, "absolute_position_rad", None))
         self.recv = bus.recv  # the process binds a faster reader of the same bus (can_dbc.transport.fast_receiver)
+        self.send_frame = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
         self.period_s = period_s  # the estimates' period: indexes a pair by its receive time (no counter here)
         self.c = counters
         self.cfg = cfg
@@ -289,7 +291,7 @@ class OdriveBusIO:
 
     def _send(self, fid: int, data: bytes) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.0005)
+            self.send_frame(fid, data)
         except can.CanError:
             self.c.send_errors += 1
 
