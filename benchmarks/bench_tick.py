@@ -132,6 +132,7 @@ def one_round(config: str, ticks: int) -> dict[str, np.ndarray]:
     for k in range(1, ticks + 1):
         t_next += period_ns  # paced at the control rate: the world clock takes samples closer than T/2 for a burst
         time.sleep(max(0, t_next - time.monotonic_ns()) * 1e-9)
+        source.prev_end_ns = time.monotonic_ns()  # (a run waits inside next(); here the pacing is outside it)
         encoder(k)
         t = source.next()
         if t is None:

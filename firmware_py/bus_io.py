@@ -58,6 +58,8 @@ class Counters:
         return {name: getattr(self, name) for name in self.__slots__}
 
 
+_decode_encoder = codec.decode_encoder_checked
+_FRAME_OK, _BAD_LENGTH = codec.FrameError.OK, codec.FrameError.BAD_LENGTH
 RESYNC_RUN = 3  # consecutive in-sequence frames, all out of the old window, that restart the counter
 
 
@@ -118,12 +120,12 @@ class BusIO:
             self.c.unknown_id += 1
 
     def _encoder(self, msg: can.Message) -> None:
-        status, value = codec.decode_encoder_checked(msg.data)
-        if status == codec.FrameError.BAD_LENGTH:
-            self.c.encoder_bad_length += 1
-            return
-        if status != codec.FrameError.OK:
-            self.c.encoder_bad_crc += 1
+        status, value = _decode_encoder(msg.data)
+        if status != _FRAME_OK:
+            if status == _BAD_LENGTH:
+                self.c.encoder_bad_length += 1
+            else:
+                self.c.encoder_bad_crc += 1
             return
         c1, c2, counter = value
         first = self.window.last < 0

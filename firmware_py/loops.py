@@ -174,10 +174,10 @@ class WorldClockTicks:
         arrival = now if msg is None else _mono_ns(msg.timestamp, now)
         late = now - max(t_wait, min(arrival, t_wait + timeout_ns))
         own_wait = late if late > OWN_STALL_S * 1e9 else 0
-        for t_end, d in ((t_wait, own_busy), (now, own_wait)):
-            if d:
-                self.stalls.append((time.time() - (now - t_end + d) * 1e-9, d * 1e-9))
-                self.stalled_ns += d
+        if own_busy:
+            self._stalled(now, t_wait, own_busy)
+        if own_wait:
+            self._stalled(now, now, own_wait)
         # the part of our own stalls that a frame spent waiting for us is not its age in the world
         own = min(own_busy + own_wait, now - arrival)
         if msg is not None:
@@ -203,6 +203,12 @@ class WorldClockTicks:
         if io.enable_request >= 0 or io.estop:
             return now, 0, now_epoch
         return None
+
+
+    def _stalled(self, now: int, t_end: int, d: int) -> None:
+        """Our own stall of d ns that ended at t_end (monotonic ns): listed (epoch, s) and summed."""
+        self.stalls.append((time.time() - (now - t_end + d) * 1e-9, d * 1e-9))
+        self.stalled_ns += d
 
 
 def _mono_ns(epoch_s: float, now_ns: int) -> int:

@@ -178,7 +178,8 @@ class Firmware:
         """update() + write() after read(): exactly one torque frame per tick once a sample was seen."""
         t_start = time.monotonic_ns()
         io = self.io
-        self._commands()
+        if io.enable_request >= 0 or io.estop:
+            self._commands()
         why = io.service(self.state)
         if why is not None and self.state in (WAITING_ENCODER, ENABLED):
             self._fault(FAULT_DRIVE, why)
@@ -213,8 +214,9 @@ class Firmware:
         elif fresh and self.state != ENABLED:
             self._idle_sample = (io.sample_index, *io.q())  # the arm's motion while the law is off (re-enable)
         mon = self.monitor
-        if self.state == ENABLED and fresh and mon is not None:
-            q1, q2 = io.q()
+        if fresh and self.state == ENABLED:
+            q1, q2 = io.q()  # (the sample's angles: the same for the monitor and the law)
+        if mon is not None and fresh and self.state == ENABLED:
             if mon.check(io.sample_index, q1, q2) != OK:
                 # valid frame, impossible motion: never reaches the law; the tick is a miss
                 self.counters.encoder_implausible += 1
@@ -222,8 +224,10 @@ class Firmware:
                 if mon.implausible_fault:
                     self._fault(codec.FAULT_ENCODER_IMPLAUSIBLE,
                                 f"{self._implausible_text()}; last: sample {io.sample_index}, {mon.why}")
-        if self.world and self.state == ENABLED and fresh and self.last_law_index >= 0:
-            fresh = self._world_gap(io.sample_index - self.last_law_index - 1, deadline_ns, lateness_ns, t_start)
+        if self.world and fresh and self.state == ENABLED and self.last_law_index >= 0:
+            gap = io.sample_index - self.last_law_index - 1
+            if gap > 0:
+                fresh = self._world_gap(gap, deadline_ns, lateness_ns, t_start)
             if fresh and io.bursting:
                 # this sample came hard on the previous one's heels: that one was late on the way (the world did
                 # not pause: it resumes a period on), so the law ran on a stale sample; max_missed in a row fault
@@ -236,7 +240,6 @@ class Firmware:
             if fresh:
                 self.missed_in_row = 0
                 self.last_law_index = io.sample_index
-                q1, q2 = io.q()
                 tau1, tau2 = self.ctrl.update(self.k * self.period, q1, q2)
                 if self.ctrl.rec.fault:
                     self._fault(codec.FAULT_NONFINITE, "non-finite or implausible measurement/result")
