@@ -314,7 +314,7 @@ class Cia402BusIO(Cia402Management):
         n = self.syncs - self._sync0
         recv, mono = self.recv, time.monotonic
         t0 = t_prev = mono()
-        awake = 0.0
+        awake, step = 0.0, 0.25 * self.cycle_s
         while min(self._tpdo_n) < n:
             left = self.answer_wait_s - awake
             if left <= 0.0:
@@ -323,10 +323,13 @@ class Cia402BusIO(Cia402Management):
                     self.event(f"cia402: no answer to SYNC for {self.answer_wait_s * 1e3:g} ms observed awake "
                                "(world clock: the emulator-dead bound)")
                 break
-            msg = recv(left)
+            # at most a quarter period per wait, as the emulator does: a stop of this process (with the host, or
+            # SIGSTOP) shows as a late wake-up, where a select() woken by the answers sent after it would hide it
+            wait = left if left < step else step
+            msg = recv(wait)
             t_r = mono()
-            woke_for = (t_prev + left if msg is None
-                        else max(t_prev, min(t_prev + left, _mono(msg.timestamp, t_r))))
+            woke_for = (t_prev + wait if msg is None
+                        else max(t_prev, min(t_prev + wait, _mono(msg.timestamp, t_r))))
             own = t_r - woke_for
             if own > OWN_STALL_S:
                 self.own_stall(own, t_r)
