@@ -11,6 +11,7 @@ import can
 
 from can_dbc import codec
 from can_dbc.counter_window import OUT_OF_WINDOW, REPEAT, RESYNC, CounterWindow
+from can_dbc.udp_wire import fast_sender
 from firmware_py.operator_frames import handle_operator_frame
 
 
@@ -57,6 +58,8 @@ class Counters:
         return {name: getattr(self, name) for name in self.__slots__}
 
 
+_decode_encoder = codec.decode_encoder_checked
+_FRAME_OK, _BAD_LENGTH = codec.FrameError.OK, codec.FrameError.BAD_LENGTH
 RESYNC_RUN = 3  # consecutive in-sequence frames, all out of the old window, that restart the counter
 
 
@@ -79,6 +82,7 @@ class BusIO:
     def __init__(self, bus: can.BusABC, counters: Counters, rad_per_count: float = 1.0) -> None:
         self.bus = bus
         self.recv = bus.recv  # the process binds a faster reader of the same bus (can_dbc.transport.fast_receiver)
+        self.send_frame = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
         self.c = counters
         self.rad_per_count = rad_per_count
         self.last_counter = -1            # last accepted encoder SampleCounter (u8)
@@ -116,12 +120,12 @@ class BusIO:
             self.c.unknown_id += 1
 
     def _encoder(self, msg: can.Message) -> None:
-        status, value = codec.decode_encoder_checked(msg.data)
-        if status == codec.FrameError.BAD_LENGTH:
-            self.c.encoder_bad_length += 1
-            return
-        if status != codec.FrameError.OK:
-            self.c.encoder_bad_crc += 1
+        status, value = _decode_encoder(msg.data)
+        if status != _FRAME_OK:
+            if status == _BAD_LENGTH:
+                self.c.encoder_bad_length += 1
+            else:
+                self.c.encoder_bad_crc += 1
             return
         c1, c2, counter = value
         first = self.window.last < 0
@@ -194,7 +198,7 @@ class BusIO:
 
     def _send(self, fid: int, data: bytes) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.0005)
+            self.send_frame(fid, data)
         except can.CanError:
             self.c.send_errors += 1
 
