@@ -66,8 +66,7 @@ class PlantN:
         self.h = 1.0 / rate_hz
         self.n = 0
         self.t = 0.0
-        self.q = np.array(q0, dtype=float)
-        self.dq = np.array(dq0, dtype=float)
+        self.x = np.concatenate((np.array(q0, dtype=float), np.array(dq0, dtype=float)))  # (q, q')
         self.tau = np.zeros(dyn.n)
         self.limit = np.array(torque_limit, dtype=float)
         self._queue: deque[tuple[float, np.ndarray]] = deque()
@@ -86,21 +85,29 @@ class PlantN:
         self.tau = np.zeros(self.n_joints)
 
     def _rk4(self, t: float, dt: float) -> None:
-        """plant_emulator.plant.ArmPlant._rk4's operations, on vectors."""
-        acc, dist = self._accel, self.xi
-        q, dq, u = self.q, self.dq, self.tau
+        """plant_emulator.plant.ArmPlant._rk4's operations on the stacked state x = (q, q'): the stage k_i is
+        (its velocity, its acceleration), so x + h k_i gives the two-link code's stage positions and velocities
+        and x + s (k1 + 2 k2 + 2 k3 + k4) its final sums, each in the same order (fewer numpy calls)."""
+        acc, dist, n, cat = self._accel, self.xi, self.n_joints, np.concatenate
+        x, u = self.x, self.tau
         hh = 0.5 * dt
-        k1 = acc(q, dq, u - dist.at(t))
+        k1 = cat((x[n:], acc(x[:n], x[n:], u - dist.at(t))))
         r = u - dist.at(t + hh)
-        dq2 = dq + hh * k1
-        k2 = acc(q + hh * dq, dq2, r)
-        dq3 = dq + hh * k2
-        k3 = acc(q + hh * dq2, dq3, r)
-        dq4 = dq + dt * k3
-        k4 = acc(q + dt * dq3, dq4, u - dist.at(t + dt))
-        s = dt / 6.0
-        self.q = q + s * (dq + 2.0 * dq2 + 2.0 * dq3 + dq4)
-        self.dq = dq + s * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        x2 = x + hh * k1
+        k2 = cat((x2[n:], acc(x2[:n], x2[n:], r)))
+        x3 = x + hh * k2
+        k3 = cat((x3[n:], acc(x3[:n], x3[n:], r)))
+        x4 = x + dt * k3
+        k4 = cat((x4[n:], acc(x4[:n], x4[n:], u - dist.at(t + dt))))
+        self.x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.x[: self.n_joints]
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self.x[self.n_joints:]
 
     def advance_to(self, t_end: float) -> None:
         """Integrate to t_end on the fixed grid, splitting steps at queued torque changes (ArmPlant's rule)."""
