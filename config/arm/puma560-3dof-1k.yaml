@@ -30,7 +30,7 @@ controller:
   xi0: 1.0
   input_map: computed_torque
   zeta_max: 0.999
-  torque_lsb: 0.001
+  torque_lsb: 0.01  # N m per count: the bus profile's int16 torque carries +-327.7 N m (docs/arm.md)
 observer:
   kind: eso
   eso_order: 2

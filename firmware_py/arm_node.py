@@ -1,0 +1,137 @@
+"""The N-joint arm's controller over the bus (`python -m firmware_py.arm_node`): the per-joint BSM law
+(firmware_py.core.controller_n on the scenario's nominal URDF) behind the bsm-hil arm profile
+(can_dbc.arm_frames).
+
+A tick runs when every encoder group of one sample has arrived (the emulator is the clock, in both timings);
+its index is the sample counter unwrapped, its time index x T, so lockstep is the sim's tick for tick. Never
+stale: a sample older than MAX_AGE_S at the tick (realtime, from its frames' kernel receive stamps) is not used;
+a lost or stale sample is a miss (the observer coasts, nothing is sent); more than MAX_MISSED in a row, or a
+non-finite torque: FAULT, zero torque with the enabled flag clear, until the run ends. Logged per tick
+(controller.npy): k, q*, q'-hat, s, tau per joint, the fault flag and the tick's work.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import can
+
+from can_dbc import arm_frames
+from firmware_py.core.arm import make_model
+from firmware_py.core.controller_n import ControllerN
+from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
+from hil_contracts.arm_bus import Stop, is_enable, node_args, scenario_and_bus, write_log
+
+MAX_AGE_S = 0.002
+MAX_MISSED = 2
+
+
+class Samples:
+    """Encoder groups collected per sample counter until one sample is complete."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.g = n, arm_frames.groups(n)
+        self.ids = frozenset(arm_frames.encoder_ids(n))
+        self.parts: dict[int, dict[int, tuple[int, int]]] = {}
+        self.first_rx: dict[int, float] = {}
+        self.counts = {"encoder_ok": 0, "encoder_bad": 0, "unknown_id": 0, "samples": 0}
+
+    def take(self, msg: can.Message) -> tuple[int, list[int], float] | None:
+        """(sample counter, counts, oldest group's receive time) once a sample is complete, else None."""
+        fid = msg.arbitration_id
+        if fid not in self.ids:
+            self.counts["unknown_id"] += 1
+            return None
+        d = arm_frames.decode_sample_group(fid, bytes(msg.data))
+        if d is None:
+            self.counts["encoder_bad"] += 1
+            return None
+        self.counts["encoder_ok"] += 1
+        g, a, b, c = d
+        part = self.parts.setdefault(c, {})
+        part[g] = (a, b)
+        rx = self.first_rx.setdefault(c, msg.timestamp)
+        if len(part) < self.g:
+            return None
+        for e in [e for e in self.parts if (c - e) & 0xFF < 128]:  # this one and any older partial sample
+            del self.parts[e]
+            self.first_rx.pop(e, None)
+        self.counts["samples"] += 1
+        return c, [x for gi in range(self.g) for x in part[gi]][: self.n], rx
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = node_args("firmware_py.arm_node", argv)
+    sc, bus = scenario_and_bus(args)
+    stop = Stop()
+    if args.timing == "realtime":
+        from hil_contracts.rt import setup_realtime
+
+        setup_realtime()
+    c, n = sc.controller, sc.n
+    period = 1.0 / c.rate_hz
+    rad_per_count = 2.0 * math.pi / sc.sensors.encoder_cpr
+    ctrl = ControllerN(c, sc.joints, make_model("urdf", sc.nominal_spec()))
+    rec, lsb = ctrl.rec, c.torque_lsb
+    samples = Samples(n)
+    rows: list[float] = []
+    info = {"timing": args.timing, "stale": 0, "lost": 0, "misses": 0, "fault": None, "torque_sent": 0}
+    print("ready", flush=True)
+    enabled = False
+    k, last_c, missed_run, faulted, started, tx = -1, -1, 0, False, False, 0
+    realtime = args.timing == "realtime"
+    while not stop.flag:
+        msg = bus.recv(0.1)
+        if msg is None:
+            continue
+        if not enabled:
+            enabled = is_enable(msg)
+            continue
+        got = samples.take(msg)
+        if got is None:
+            continue
+        t_work = time.perf_counter()
+        cnt, counts, rx = got
+        gap = 1 if last_c < 0 else (cnt - last_c) & 0xFF
+        if gap == 0 or gap > 128:  # a repeat or an old sample
+            info["stale"] += 1
+            continue
+        info["lost"] += gap - 1
+        k, last_c = k + gap, cnt
+        run = missed_run + gap - 1  # misses in a row before this sample (a lost sample is one)
+        for _ in range(gap - 1 if started else 0):
+            ctrl.coast()
+        fresh = not (realtime and rx and time.time() - rx > MAX_AGE_S)
+        if not fresh:
+            info["stale"] += 1
+        missed_run = 0 if fresh else run + 1
+        if max(run, missed_run) > MAX_MISSED and not faulted:
+            faulted, info["fault"] = True, f"ENCODER_TIMEOUT at tick {k}"
+        if not fresh and not faulted:
+            info["misses"] += 1
+            if started:
+                ctrl.coast()
+            continue
+        q = [x * rad_per_count for x in counts]
+        if not started:
+            ctrl.reset(k * period, q)
+            started = True
+        tau = [0.0] * n if faulted else ctrl.update(k * period, q)
+        if rec.fault and not faulted:
+            faulted, info["fault"] = True, f"NONFINITE at tick {k}"
+            tau = [0.0] * n
+        for fid, data in arm_frames.encode_torques(tau, lsb, tx, cnt, 0 if faulted else arm_frames.FLAG_ENABLED):
+            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        tx += 1
+        info["torque_sent"] += 1
+        rows += [float(k), *rec.q_ref, *rec.dq_hat, *rec.s, *tau, float(faulted),
+                 (time.perf_counter() - t_work) * 1e6]
+    info.update(samples.counts)
+    write_log(args.out, "controller", rows, 4 * n + 3, info)
+    bus.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

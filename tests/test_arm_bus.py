@@ -1,0 +1,91 @@
+"""The N-joint arm over the bus: the bsm-hil arm profile's frames (can_dbc.arm_frames) and the two processes
+(firmware_py.arm_node, plant_emulator.arm_node) in lockstep, bit-identical to `bsm-hil sim`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from can_dbc import arm_frames, codec
+from tests.helpers import CONFIG, ROOT
+from tools.hil.netns import probe
+
+pytest.importorskip("pinocchio")
+NETNS_OK, NETNS_WHY = probe()
+needs_netns = pytest.mark.skipif(not NETNS_OK, reason=f"no private network namespace here: {NETNS_WHY}")
+ARM = CONFIG / "arm"
+
+
+def bsm(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def test_groups_round_trip_and_an_odd_joint_pads_its_group():
+    counts = [8388607, -8388608, 12345, -1, 0]
+    frames = arm_frames.encode_samples(counts, 300)
+    assert [f for f, _ in frames] == [0x120, 0x121, 0x122]
+    got = [arm_frames.decode_sample_group(f, d) for f, d in frames]
+    assert [x for g in got for x in g[1:3]] == [*counts, 0]
+    assert {g[3] for g in got} == {300 & 0xFF}
+    tau = [150.0, -149.995, 0.005, 27.3]
+    tq = arm_frames.encode_torques(tau, 0.005, 7, 9, arm_frames.FLAG_ENABLED)
+    dec = [arm_frames.decode_torque_group(f, d, 0.005) for f, d in tq]
+    assert [x for g in dec for x in g[1:3]] == [round(x / 0.005) * 0.005 for x in tau]
+    assert all(g[3:] == (7, 9, arm_frames.FLAG_ENABLED) for g in dec)
+
+
+def test_a_frame_of_one_group_does_not_pass_as_another_and_a_bit_flip_is_rejected():
+    (fid, data), _ = arm_frames.encode_samples([1, 2, 3, 4], 0)
+    assert arm_frames.decode_sample_group(fid + 1, data) is None  # the id is in the CRC
+    flipped = bytes([data[0] ^ 0x10]) + data[1:]
+    assert arm_frames.decode_sample_group(fid, flipped) is None
+    assert arm_frames.decode_sample_group(fid, data[:7]) is None
+    assert arm_frames.decode_torque_group(0x130, data, 0.001) is None
+    two_link = codec.encode_encoder(1, 2, 0)  # the two-link frame is not a group frame
+    assert arm_frames.decode_sample_group(0x120, two_link) is None
+
+
+def test_a_torque_limit_the_int16_field_cannot_carry_is_named():
+    why = arm_frames.torque_range_problem(["a", "shoulder"], [20.0, 150.0], 0.001)
+    assert why is not None and why.startswith("joints.shoulder.torque_limit") and "0.00458" in why
+    assert arm_frames.torque_range_problem(["a", "shoulder"], [20.0, 150.0], 0.005) is None
+    assert arm_frames.bus_load(6, 1000.0) == pytest.approx(6 * 135 * 1000 / 1e6)
+
+
+def test_run_refuses_a_scenario_whose_torques_do_not_fit_the_bus(tmp_path):
+    raw = yaml.safe_load((ARM / "ur5-1k.yaml").read_text())
+    raw["controller"]["torque_lsb"] = 0.001
+    raw["model"]["urdf"] = str(ARM / "urdf" / "ur5_like.urdf")
+    f = tmp_path / "s.yaml"
+    f.write_text(yaml.safe_dump(raw))
+    r = bsm("run", "--config", str(f), "--timing", "lockstep", "--bus", "virtual", "--out", str(tmp_path / "o"))
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1].startswith("bsm-hil: joints.shoulder_pan.torque_limit: 150 N m")
+
+
+@needs_netns
+@pytest.mark.parametrize("name,n", [("ur5-1k", 6), ("puma560-3dof-1k", 3)])
+def test_the_arm_in_lockstep_over_the_bus_is_bit_identical_to_the_sim(tmp_path, name, n):
+    """The 6-DOF arm, and a 3-DOF one whose last group carries one joint."""
+    from hil_contracts.scenario import load_scenario
+    from tools.hil.arm_run import series
+    from tools.sim.simulator_n import simulate_arm
+
+    r = bsm("run", "--config", str(ARM / f"{name}.yaml"), "--bus", "udp-netns", "--timing", "lockstep",
+            "--duration", "0.3", "--seed", "3", "--out", str(tmp_path), "--no-plots", "--quiet")
+    assert r.returncode == 0, r.stdout + r.stderr
+    over_bus = series(n, np.load(tmp_path / "controller" / "controller.npy"),
+                      np.load(tmp_path / "emulator" / "emulator.npy"))
+    in_process = simulate_arm(load_scenario(ARM / f"{name}.yaml").with_overrides(duration_s=0.3, seed=3)).series
+    assert over_bus.shape == in_process.shape == (301, 1 + 6 * n)
+    assert np.array_equal(over_bus, in_process)  # bit for bit, every column, every tick
+    hil = json.loads((tmp_path / "hil.json").read_text())
+    assert hil["frame_groups"] == (n + 1) // 2 and hil["controller"]["lost"] == 0 and hil["controller"]["fault"] is None
+    assert hil["controller"]["samples"] == 301 and hil["emulator"]["answers"] == 301
+    assert json.loads((tmp_path / "metrics.json").read_text())["all_constraints_held"]
