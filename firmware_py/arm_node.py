@@ -65,10 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     args = node_args("firmware_py.arm_node", argv)
     sc, bus = scenario_and_bus(args)
     stop = Stop()
+    info_rt: list[str] = []
     if args.timing == "realtime":
         from hil_contracts.rt import setup_realtime
 
-        setup_realtime()
+        info_rt = setup_realtime()
     c, n = sc.controller, sc.n
     period = 1.0 / c.rate_hz
     rad_per_count = 2.0 * math.pi / sc.sensors.encoder_cpr
@@ -76,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     rec, lsb = ctrl.rec, c.torque_lsb
     samples = Samples(n)
     rows: list[float] = []
-    info = {"timing": args.timing, "stale": 0, "lost": 0, "misses": 0, "fault": None, "torque_sent": 0}
+    info = {"timing": args.timing, "realtime_setup": info_rt, "stale": 0, "lost": 0, "misses": 0, "fault": None,
+            "torque_sent": 0}
     print("ready", flush=True)
     enabled = False
     k, last_c, missed_run, faulted, started, tx = -1, -1, 0, False, False, 0

@@ -7,7 +7,9 @@ scenario's perturbed URDF) behind the bsm-hil arm profile (can_dbc.arm_frames).
 - realtime: world t = 0 is two periods after the Enable; sample m is taken at the schedule's instant t_m
   (m T - delay_up - jitter) and sent delay_up later on the wall clock; a torque acts delay_down after its
   frame's kernel arrival. An answer to a sample 2 or more periods older than the newest is stale (not applied);
-  no complete answer for 20 ms after the first: zero torque, latched (the watchdog).
+  no complete answer for 20 ms after the first: zero torque, latched (the watchdog). World clock: a send later
+  than min(T/4, 0.5 ms) pauses the world by its lateness (world time is the wall clock minus every pause), so
+  an emulator or host stall is not integrated as time in which the drive held its torque (docs/hil.md).
 
 Logged per sample (emulator.npy): t, q1..qn, dq1..dqn (the truth at the sample, as the sim's series) and the
 torque acting after the answer; emulator.json has the counters.
@@ -86,8 +88,8 @@ def main(argv: list[str] | None = None) -> int:
                            [p.dq0 for p in sc.joint_plant], limit, sc.sensors, period, sc.run.seed)
     answers = Answers(n, c.torque_lsb)
     rows: list[list[float]] = []
-    info = {"timing": args.timing, "samples_sent": 0, "stale": 0, "watchdog_trips": 0, "late_sends": 0,
-            "max_send_late_us": 0.0}
+    info = {"timing": args.timing, "samples_sent": 0, "stale": 0, "watchdog_trips": 0, "world_pauses": 0,
+            "world_paused_s": 0.0, "max_send_late_us": 0.0}
     print("ready", flush=True)
     while not stop.flag:  # the Enable
         msg = bus.recv(0.05)
@@ -96,6 +98,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.timing == "lockstep":
         _lockstep(bus, drive, answers, n_ticks, rows, info, stop)
     else:
+        from hil_contracts.rt import setup_realtime
+
+        info["realtime_setup"] = setup_realtime()
         _realtime(bus, drive, answers, sc, period, rows, info, stop)
     info.update(answers.counts)
     write_log(args.out, "emulator", rows, 1 + 3 * n, info)
@@ -146,6 +151,7 @@ def _realtime(bus, drive, answers, sc, period, rows, info, stop) -> None:
     last_answer = None
     tripped = False
     duration = sc.run.duration_s
+    pause_after = min(period / 4, 0.0005)
     while not stop.flag and t_m <= duration:
         t_send = t0 + t_m + delay_up
         while True:  # answers until the next send is due
@@ -168,9 +174,12 @@ def _realtime(bus, drive, answers, sc, period, rows, info, stop) -> None:
                 plant.schedule_torque(max(t_arr + delay_down, plant.t), tau if enabled else [0.0] * len(tau))
         while time.monotonic() < t_send:
             pass
-        late = (time.monotonic() - t_send) * 1e6
-        info["max_send_late_us"] = max(info["max_send_late_us"], late)
-        info["late_sends"] += late > 250.0
+        late = time.monotonic() - t_send
+        info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
+        if late > pause_after:  # the emulator (or the host) was away: the world pauses, it does not jump
+            t0 += late
+            info["world_pauses"] += 1
+            info["world_paused_s"] += late
         if last_answer is not None and not tripped and time.monotonic() - last_answer > WATCHDOG_S:
             tripped = True
             info["watchdog_trips"] += 1

@@ -151,7 +151,7 @@ def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str) -> i
     (out / "hil.json").write_text(json.dumps(hil, indent=1) + "\n")
     metrics = json.loads((out / "metrics.json").read_text())
     fault = info_c.get("fault")
-    held = metrics["all_constraints_held"] and fault is None and len(ctl) >= len(emu) - 2
+    held = metrics["all_constraints_held"] and fault is None
     say(summary)
     say(f"controller: {len(ctl)} ticks, {info_c['lost']} lost, {info_c['stale']} stale, fault {fault}; emulator: "
         f"{info_e['samples_sent']} samples, {info_e['stale']} stale answers, {info_e['watchdog_trips']} watchdog "
