@@ -89,3 +89,18 @@ def test_the_arm_in_lockstep_over_the_bus_is_bit_identical_to_the_sim(tmp_path, 
     assert hil["frame_groups"] == (n + 1) // 2 and hil["controller"]["lost"] == 0 and hil["controller"]["fault"] is None
     assert hil["controller"]["samples"] == 301 and hil["emulator"]["answers"] == 301
     assert json.loads((tmp_path / "metrics.json").read_text())["all_constraints_held"]
+
+
+@needs_netns
+def test_realtime_run_mechanics(tmp_path):
+    """The realtime path end to end (its verdict depends on the host: benchmarks/bench_arm_realtime.py)."""
+    r = bsm("run", "--no-fail", "--config", str(ARM / "puma560-3dof-1k.yaml"), "--bus", "udp-netns",
+            "--timing", "realtime", "--ctrl-hz", "500", "--duration", "0.5", "--out", str(tmp_path), "--no-plots",
+            "--quiet")
+    assert r.returncode == 0, r.stdout + r.stderr
+    hil = json.loads((tmp_path / "hil.json").read_text())
+    assert hil["timing"] == "realtime" and hil["frame_groups"] == 2
+    assert hil["emulator"]["samples_sent"] == hil["samples"] >= 250  # the whole 0.5 s of world time
+    assert hil["controller"]["samples"] + hil["controller"]["lost"] <= hil["emulator"]["samples_sent"]
+    assert hil["verdict"] in ("HELD", "NOT HELD")
+    assert (tmp_path / "metrics.json").exists() and (tmp_path / "timeseries.csv").exists()

@@ -148,10 +148,12 @@ def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str) -> i
            "tick_work_us": {"median": float(np.median(work)), "p99": float(np.percentile(work, 99)),
                             "max": float(work.max())},
            "controller": info_c, "emulator": info_e}
-    (out / "hil.json").write_text(json.dumps(hil, indent=1) + "\n")
     metrics = json.loads((out / "metrics.json").read_text())
     fault = info_c.get("fault")
-    held = metrics["all_constraints_held"] and fault is None
+    covered = len(emu) / sc.controller.rate_hz
+    held = metrics["all_constraints_held"] and fault is None and covered >= sc.run.duration_s
+    hil.update(verdict="HELD" if held else "NOT HELD", duration_covered_s=covered)
+    (out / "hil.json").write_text(json.dumps(hil, indent=1) + "\n")
     say(summary)
     say(f"controller: {len(ctl)} ticks, {info_c['lost']} lost, {info_c['stale']} stale, fault {fault}; emulator: "
         f"{info_e['samples_sent']} samples, {info_e['stale']} stale answers, {info_e['watchdog_trips']} watchdog "

@@ -1,0 +1,64 @@
+"""The N-joint arm realtime over the bus: M consecutive `bsm-hil run` of an arm scenario (default the 6-DOF
+config/arm/ur5-1k.yaml at --ctrl-hz 500, udp-netns, the bsm-hil arm profile: 3 frame groups each way, 41 % of
+1 Mbit/s) with cyclictest beside each run (benchmarks/bench_realtime_runs.py's settings). Prints per run the
+verdict, misses, world pauses, tick work and the worst margin per joint, then `N/M held`. Nothing asserted.
+
+Usage: python benchmarks/bench_arm_realtime.py [--runs 10] [--duration 20] [--ctrl-hz 500] [--config F]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_realtime_runs import read_cyclictest, start_cyclictest  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--ctrl-hz", type=float, default=500.0)
+    ap.add_argument("--config", default="config/arm/ur5-1k.yaml")
+    ap.add_argument("--out", default="/tmp/bench-arm-rt")
+    a = ap.parse_args()
+    out = Path(a.out)
+    print(f"{a.runs} x bsm-hil run --config {a.config} --ctrl-hz {a.ctrl_hz:g} --duration {a.duration:g} "
+          f"({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC, load {os.getloadavg()[0]:.2f})", flush=True)
+    held = 0
+    for i in range(a.runs):
+        run = out / f"run{i:02d}"
+        ct = start_cyclictest(a.duration + 3)
+        p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", a.config,
+                            "--ctrl-hz", str(a.ctrl_hz), "--duration", str(a.duration), "--timing", "realtime",
+                            "--bus", "udp-netns", "--out", str(run), "--no-plots", "--quiet"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=10 * a.duration + 120)
+        cyc = read_cyclictest(ct)
+        try:
+            hil = json.loads((run / "hil.json").read_text())
+            m = json.loads((run / "metrics.json").read_text())
+        except (OSError, ValueError):
+            print(f"run {i}: no hil.json (exit {p.returncode}): {(p.stderr or p.stdout).strip()[-300:]}")
+            continue
+        held += hil["verdict"] == "HELD"
+        c, e, w = hil["controller"], hil["emulator"], hil["tick_work_us"]
+        worst = [max(j["margin_delta1"], j["margin_delta2"], j["margin_s"]) for j in m["joints"]]
+        cyc_txt = cyc if isinstance(cyc, str) else f"cyclictest p99 {cyc['p99']:.0f} us max {cyc['max']:.0f} us"
+        print(f"run {i}: {hil['verdict']}, {hil['duration_covered_s']:.2f} s, fault {c['fault']}, misses "
+              f"{c['misses'] + c['lost']}, {e['world_pauses']} world pauses ({e['world_paused_s'] * 1e3:.1f} ms), "
+              f"tick work p50 {w['median']:.0f} max {w['max']:.0f} us; worst margin per joint "
+              + " ".join(f"{x:.2f}" for x in worst) + f"; {cyc_txt}", flush=True)
+    print(f"{held}/{a.runs} runs of {a.duration:g} s held every constraint")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
