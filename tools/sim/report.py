@@ -44,8 +44,10 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
     parts = []
     if plots and (why := plotting_missing()):
         parts.append(why)
-    elif plots and hasattr(primary, "joint_bounds"):
-        parts.append("figures: the paper's figures are drawn for the two-link arm only (docs/arm.md)")
+    elif plots and hasattr(primary, "joint_bounds"):  # an N-joint arm: one panel per joint
+        from tools.sim.plots_arm import write_arm_plots
+
+        files += [p.name for p in write_arm_plots(out, primary)]
     elif plots:
         from tools.sim.plots import write_plots
 
