@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.timing == "realtime":
         from hil_contracts.rt import setup_realtime
 
-        info_rt = setup_realtime()
+        info_rt = setup_realtime(80, args.cpu)
     c, n = sc.controller, sc.n
     period = 1.0 / c.rate_hz
     rad_per_count = 2.0 * math.pi / sc.sensors.encoder_cpr

@@ -43,6 +43,8 @@ def node_args(prog: str, argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--duration", type=float)
     ap.add_argument("--law")
     ap.add_argument("--ctrl-hz", type=float)
+    ap.add_argument("--cpu", type=int, help="realtime: pin the loop to this CPU (both nodes on one: a host stall "
+                    "then stops both, and the world pauses with the controller)")
     return ap.parse_args(argv)
 
 

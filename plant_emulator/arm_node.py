@@ -100,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         from hil_contracts.rt import setup_realtime
 
-        info["realtime_setup"] = setup_realtime()
+        prio = 70 if args.cpu is not None else 80  # below the controller when both share its CPU
+        info["realtime_setup"] = setup_realtime(prio, args.cpu)
         _realtime(bus, drive, answers, sc, period, rows, info, stop)
     info.update(answers.counts)
     write_log(args.out, "emulator", rows, 1 + 3 * n, info)

@@ -46,7 +46,8 @@ def refusal(sc: Any, timing: str) -> str | None:
 def _start(module: str, args: Any, sc: Any, out: Path, bus: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", module, "--config", str(sc.source), "--bus", bus, "--timing", args.timing,
            "--out", str(out), "--seed", str(sc.run.seed), "--duration", repr(sc.run.duration_s),
-           "--law", sc.controller.law, "--ctrl-hz", repr(sc.controller.rate_hz)]
+           "--law", sc.controller.law, "--ctrl-hz", repr(sc.controller.rate_hz),
+           *(["--cpu", str(args.cpu)] if getattr(args, "cpu", None) is not None else [])]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
     line = p.stdout.readline() if p.stdout else ""
     if line.strip() != "ready":
