@@ -9,6 +9,15 @@ stay bit-identical); the groups have ids of their own:
     EncoderGroup g   0x120 + g   Counts_a int24, Counts_b int24, SampleCounter u8, CRC   (emulator -> controller)
     TorqueGroup g    0x130 + g   Torque_a int16, Torque_b int16, Counter u8, EncoderEcho u8, Flags u8, CRC
 
+Or CAN FD (`--can-fd`), one frame each way, all joints in it (python-can's udp_multicast carries FD, and
+SocketCAN with an FD interface):
+
+    EncoderFD        0x128       Counts int24 x N, SampleCounter u8, zero padding, CRC (last byte)
+    TorqueFD         0x138       Torque int16 x N, Counter u8, EncoderEcho u8, Flags u8, zero padding, CRC
+
+padded to the next FD length (8, 12, 16, 20, 24, 32, 48, 64), CRC-8/SAE-J1850 over the id (2 bytes LE) and
+every byte before the CRC.
+
 Every group of a sample carries the same SampleCounter, every group of an answer the same EncoderEcho: a
 sample (an answer) is complete when all its groups have arrived. The torque's LSB is the scenario's
 controller.torque_lsb (the law already rounds to it, so the bus is exact): int16 carries
@@ -21,7 +30,7 @@ from __future__ import annotations
 
 import struct
 
-from can_dbc.codec import FLAG_ENABLED, FRAME_LEN, crc8
+from can_dbc.codec import FLAG_ENABLED, FRAME_LEN, crc8, crc8_sae_j1850
 
 ENCODER_GROUP_BASE = 0x120
 TORQUE_GROUP_BASE = 0x130
@@ -35,8 +44,8 @@ _ENC = struct.Struct("<IHB")
 _ENC_UNPACK = struct.Struct("<Q")
 _TQ = struct.Struct("<hhBBB")
 
-__all__ = ["FLAG_ENABLED", "groups", "encoder_ids", "torque_ids", "torque_range_problem", "encode_samples",
-           "decode_sample_group", "encode_torques", "decode_torque_group", "bus_load"]
+__all__ = ["GROUPS", "FD", "layout", "FLAG_ENABLED", "groups", "encoder_ids", "torque_ids", "torque_range_problem",
+           "encode_samples", "decode_sample_group", "encode_torques", "decode_torque_group", "bus_load"]
 
 
 def groups(n_joints: int) -> int:
@@ -118,3 +127,130 @@ def decode_torque_group(fid: int, data: bytes | bytearray,
 def bus_load(n_joints: int, rate_hz: float, bitrate: float = 1e6) -> float:
     """Fraction of a bitrate that the groups take each way together at rate_hz (worst-case stuffing)."""
     return 2 * groups(n_joints) * BITS_PER_FRAME * rate_hz / bitrate
+
+
+# --- CAN FD: one frame each way ------------------------------------------------------------------
+FD_ENCODER_ID = 0x128
+FD_TORQUE_ID = 0x138
+FD_LENGTHS = (8, 12, 16, 20, 24, 32, 48, 64)
+FD_BITRATE_DATA = 5e6  # the data phase's bitrate assumed for the load (1 Mbit/s arbitration)
+
+
+def _fd_len(payload: int) -> int:
+    for n in FD_LENGTHS:
+        if n >= payload + 1:
+            return n
+    raise ValueError(f"{payload} bytes do not fit one CAN FD frame")
+
+
+def _fd_crc(fid: int, body: bytes | bytearray) -> int:
+    return crc8_sae_j1850(fid.to_bytes(2, "little") + bytes(body))
+
+
+def _fd_frame(fid: int, body: bytes) -> bytes:
+    body = body + bytes(_fd_len(len(body)) - 1 - len(body))
+    return body + bytes((_fd_crc(fid, body),))
+
+
+def _fd_ok(fid: int, data: bytes | bytearray, n_bytes: int) -> bool:
+    return len(data) == _fd_len(n_bytes) and _fd_crc(fid, data[:-1]) == data[-1]
+
+
+class _Layout:
+    """The two layouts behind one interface: each decode gives (part, values, counter[, echo, flags])."""
+
+    fd = False
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+
+class _Groups(_Layout):
+    def parts(self) -> int:
+        return groups(self.n)
+
+    def encoder_ids(self) -> tuple[int, ...]:
+        return encoder_ids(self.n)
+
+    def torque_ids(self) -> tuple[int, ...]:
+        return torque_ids(self.n)
+
+    def encode_samples(self, counts: list[int], c: int) -> list[tuple[int, bytes]]:
+        return encode_samples(counts, c)
+
+    def decode_sample(self, fid: int, data: bytes | bytearray) -> tuple[int, list[int], int] | None:
+        d = decode_sample_group(fid, data)
+        return None if d is None else (d[0], [d[1], d[2]], d[3])
+
+    def encode_torques(self, tau: list[float], lsb: float, c: int, echo: int, flags: int) -> list[tuple[int, bytes]]:
+        return encode_torques(tau, lsb, c, echo, flags)
+
+    def decode_torque(self, fid: int, data: bytes | bytearray, lsb: float) -> tuple[int, list[float], int, int,
+                                                                                      int] | None:
+        d = decode_torque_group(fid, data, lsb)
+        return None if d is None else (d[0], [d[1], d[2]], d[3], d[4], d[5])
+
+    def bus_load(self, rate_hz: float) -> float:
+        return bus_load(self.n, rate_hz)
+
+
+class _Fd(_Layout):
+    fd = True
+
+    def parts(self) -> int:
+        return 1
+
+    def encoder_ids(self) -> tuple[int, ...]:
+        return (FD_ENCODER_ID,)
+
+    def torque_ids(self) -> tuple[int, ...]:
+        return (FD_TORQUE_ID,)
+
+    def encode_samples(self, counts: list[int], c: int) -> list[tuple[int, bytes]]:
+        body = bytearray()
+        for j, x in enumerate(counts):
+            if not -COUNTS_LIMIT <= x < COUNTS_LIMIT:
+                raise ValueError(f"encoder joint {j + 1}: counts {x} outside int24")
+            body += (x & 0xFFFFFF).to_bytes(3, "little")
+        body.append(c & 0xFF)
+        return [(FD_ENCODER_ID, _fd_frame(FD_ENCODER_ID, bytes(body)))]
+
+    def decode_sample(self, fid: int, data: bytes | bytearray) -> tuple[int, list[int], int] | None:
+        n = self.n
+        if not _fd_ok(fid, data, 3 * n + 1):
+            return None
+        vals = [((int.from_bytes(data[3 * j: 3 * j + 3], "little")) ^ 0x800000) - 0x800000 for j in range(n)]
+        return 0, vals, data[3 * n]
+
+    def encode_torques(self, tau: list[float], lsb: float, c: int, echo: int, flags: int) -> list[tuple[int, bytes]]:
+        raws = []
+        for x in tau:
+            r = x / lsb
+            raws.append(RAW_MAX if r >= RAW_MAX else -RAW_MAX if r <= -RAW_MAX else round(r))
+        body = struct.pack(f"<{len(raws)}hBBB", *raws, c & 0xFF, echo & 0xFF, flags)
+        return [(FD_TORQUE_ID, _fd_frame(FD_TORQUE_ID, body))]
+
+    def decode_torque(self, fid: int, data: bytes | bytearray, lsb: float) -> tuple[int, list[float], int, int,
+                                                                                      int] | None:
+        n = self.n
+        if not _fd_ok(fid, data, 2 * n + 3):
+            return None
+        *raws, c, echo, flags = struct.unpack_from(f"<{n}hBBB", data)
+        return 0, [r * lsb for r in raws], c, echo, flags
+
+    def bus_load(self, rate_hz: float, bitrate: float = 1e6) -> float:
+        """Both frames per period: ~30 bits of arbitration and ~12 of ACK/EOF/IFS at the nominal rate, the
+        DLC, data, CRC-21 and its fixed stuff bits (+ ~10 % stuffing) at FD_BITRATE_DATA."""
+        t = 0.0
+        for payload in (3 * self.n + 1, 2 * self.n + 3):
+            data_bits = 1.1 * (8 * _fd_len(payload) + 4 + 28)
+            t += 42 / bitrate + data_bits / FD_BITRATE_DATA
+        return t * rate_hz
+
+
+GROUPS, FD = "groups", "fd"
+
+
+def layout(n_joints: int, kind: str = GROUPS) -> _Layout:
+    """The arm profile's frames for n joints: per joint group (CAN 2.0) or one CAN FD frame each way."""
+    return _Fd(n_joints) if kind == FD else _Groups(n_joints)

@@ -83,8 +83,9 @@ def parse_bus_spec(spec: str) -> BusSpec:
     raise BusSpecError(f"--bus: unknown bus {spec!r} (auto, socketcan:CHANNEL, udp-netns, virtual, env)")
 
 
-def open_bus(spec: BusSpec | str, receive_own_messages: bool = False) -> can.BusABC:
-    """Open the bus; every failure is a one-line BusSpecError."""
+def open_bus(spec: BusSpec | str, receive_own_messages: bool = False, fd: bool = False) -> can.BusABC:
+    """Open the bus; every failure is a one-line BusSpecError. fd: SocketCAN in CAN FD mode (udp_multicast
+    carries FD frames always)."""
     if isinstance(spec, str):
         spec = parse_bus_spec(spec)
     try:
@@ -93,7 +94,7 @@ def open_bus(spec: BusSpec | str, receive_own_messages: bool = False) -> can.Bus
             if not ok:
                 raise BusSpecError(f"socketcan:{spec.channel}: not available here ({why})")
             return can.Bus(interface="socketcan", channel=spec.channel,
-                           receive_own_messages=receive_own_messages)
+                           receive_own_messages=receive_own_messages, **({"fd": True} if fd else {}))
         if spec.kind == "udp-netns":
             if not in_private_netns():
                 raise BusSpecError("udp-netns: refusing to send multicast from this network namespace; "

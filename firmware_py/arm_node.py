@@ -21,36 +21,36 @@ from can_dbc import arm_frames
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
-from hil_contracts.arm_bus import Stop, is_enable, node_args, scenario_and_bus, write_log
+from hil_contracts.arm_bus import Stop, frames, is_enable, node_args, scenario_and_bus, send_all, write_log
 
 MAX_AGE_S = 0.002
 MAX_MISSED = 2
 
 
 class Samples:
-    """Encoder groups collected per sample counter until one sample is complete."""
+    """Encoder parts (groups, or the one FD frame) collected per sample counter until one sample is complete."""
 
-    def __init__(self, n: int) -> None:
-        self.n, self.g = n, arm_frames.groups(n)
-        self.ids = frozenset(arm_frames.encoder_ids(n))
-        self.parts: dict[int, dict[int, tuple[int, int]]] = {}
+    def __init__(self, n: int, lay) -> None:  # noqa: ANN001 - an arm_frames layout
+        self.n, self.lay, self.g = n, lay, lay.parts()
+        self.ids = frozenset(lay.encoder_ids())
+        self.parts: dict[int, dict[int, list[int]]] = {}
         self.first_rx: dict[int, float] = {}
         self.counts = {"encoder_ok": 0, "encoder_bad": 0, "unknown_id": 0, "samples": 0}
 
     def take(self, msg: can.Message) -> tuple[int, list[int], float] | None:
-        """(sample counter, counts, oldest group's receive time) once a sample is complete, else None."""
+        """(sample counter, counts, oldest part's receive time) once a sample is complete, else None."""
         fid = msg.arbitration_id
         if fid not in self.ids:
             self.counts["unknown_id"] += 1
             return None
-        d = arm_frames.decode_sample_group(fid, bytes(msg.data))
+        d = self.lay.decode_sample(fid, bytes(msg.data))
         if d is None:
             self.counts["encoder_bad"] += 1
             return None
         self.counts["encoder_ok"] += 1
-        g, a, b, c = d
+        g, vals, c = d
         part = self.parts.setdefault(c, {})
-        part[g] = (a, b)
+        part[g] = vals
         rx = self.first_rx.setdefault(c, msg.timestamp)
         if len(part) < self.g:
             return None
@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     rad_per_count = 2.0 * math.pi / sc.sensors.encoder_cpr
     ctrl = ControllerN(c, sc.joints, make_model("urdf", sc.nominal_spec()))
     rec, lsb = ctrl.rec, c.torque_lsb
-    samples = Samples(n)
+    lay = frames(args, n)
+    samples = Samples(n, lay)
     rows: list[float] = []
     info = {"timing": args.timing, "realtime_setup": info_rt, "stale": 0, "lost": 0, "misses": 0, "fault": None,
             "torque_sent": 0}
@@ -123,8 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         if rec.fault and not faulted:
             faulted, info["fault"] = True, f"NONFINITE at tick {k}"
             tau = [0.0] * n
-        for fid, data in arm_frames.encode_torques(tau, lsb, tx, cnt, 0 if faulted else arm_frames.FLAG_ENABLED):
-            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        send_all(bus, lay.encode_torques(tau, lsb, tx, cnt, 0 if faulted else arm_frames.FLAG_ENABLED), lay.fd)
         tx += 1
         info["torque_sent"] += 1
         rows += [float(k), *rec.q_ref, *rec.dq_hat, *rec.s, *tau, float(faulted),

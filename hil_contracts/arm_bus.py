@@ -43,6 +43,7 @@ def node_args(prog: str, argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--duration", type=float)
     ap.add_argument("--law")
     ap.add_argument("--ctrl-hz", type=float)
+    ap.add_argument("--can-fd", action="store_true", help="one CAN FD frame each way (can_dbc.arm_frames)")
     ap.add_argument("--cpu", type=int, help="realtime: pin the loop to this CPU (both nodes on one: a host stall "
                     "then stops both, and the world pauses with the controller)")
     return ap.parse_args(argv)
@@ -59,11 +60,24 @@ def scenario_and_bus(args: argparse.Namespace) -> tuple[Any, Any]:
                                                      ctrl_hz=args.ctrl_hz)
         if not isinstance(sc, ArmScenario):
             raise ConfigError(f"{args.config}: not an N-joint scenario (joints:, model:)")
-        bus = open_bus(args.bus)
+        bus = open_bus(args.bus, fd=args.can_fd)
     except (ConfigError, BusSpecError) as e:
         print(f"{sys.argv[0]}: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     return sc, bus
+
+
+def frames(args: argparse.Namespace, n: int) -> Any:
+    from can_dbc import arm_frames
+
+    return arm_frames.layout(n, arm_frames.FD if args.can_fd else arm_frames.GROUPS)
+
+
+def send_all(bus: Any, out: list[tuple[int, bytes]], fd: bool) -> None:
+    import can
+
+    for fid, data in out:
+        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd))
 
 
 def is_enable(msg: Any) -> bool:

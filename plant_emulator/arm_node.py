@@ -23,7 +23,7 @@ import time
 from can_dbc import arm_frames
 from firmware_py.core.arm import make_model
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
-from hil_contracts.arm_bus import Stop, is_enable, node_args, scenario_and_bus, write_log
+from hil_contracts.arm_bus import Stop, frames, is_enable, node_args, scenario_and_bus, send_all, write_log
 from plant_emulator.plant_n import EmulatedDriveN
 
 WATCHDOG_S = 0.020
@@ -31,44 +31,36 @@ SPIN_S = 60e-6  # wake this long before a send and spin the rest (a timer wake-u
 
 
 class Answers:
-    """Torque groups collected per echo until every group of one answer is in."""
+    """Torque parts (groups, or the one FD frame) collected per echo until every part of one answer is in."""
 
-    def __init__(self, n: int, lsb: float) -> None:
-        self.n, self.lsb, self.g = n, lsb, arm_frames.groups(n)
-        self.ids = frozenset(arm_frames.torque_ids(n))
-        self.parts: dict[int, dict[int, tuple[float, float, int]]] = {}
+    def __init__(self, n: int, lsb: float, lay) -> None:  # noqa: ANN001 - an arm_frames layout
+        self.n, self.lsb, self.lay, self.g = n, lsb, lay, lay.parts()
+        self.ids = frozenset(lay.torque_ids())
+        self.parts: dict[int, dict[int, tuple[list[float], int]]] = {}
         self.counts = {"torque_ok": 0, "torque_bad": 0, "unknown_id": 0, "answers": 0, "not_enabled": 0}
 
-    def take(self, msg) -> tuple[int, list[float], bool] | None:
+    def take(self, msg) -> tuple[int, list[float], bool] | None:  # noqa: ANN001
         """(echo, torques, enabled) once an answer is complete, else None."""
         fid = msg.arbitration_id
         if fid not in self.ids:
             self.counts["unknown_id"] += 1
             return None
-        d = arm_frames.decode_torque_group(fid, bytes(msg.data), self.lsb)
+        d = self.lay.decode_torque(fid, bytes(msg.data), self.lsb)
         if d is None:
             self.counts["torque_bad"] += 1
             return None
         self.counts["torque_ok"] += 1
-        g, a, b, _, echo, flags = d
+        g, vals, _, echo, flags = d
         part = self.parts.setdefault(echo, {})
-        part[g] = (a, b, flags)
+        part[g] = (vals, flags)
         if len(part) < self.g:
             return None
-        del self.parts[echo]
-        for e in [e for e in self.parts if (echo - e) & 0xFF < 128]:  # older partial answers are dead
+        for e in [e for e in self.parts if (echo - e) & 0xFF < 128]:  # this one and older partial answers
             del self.parts[e]
-        tau = [x for gi in range(self.g) for x in part[gi][:2]][: self.n]
-        enabled = all(part[gi][2] & arm_frames.FLAG_ENABLED for gi in range(self.g))
+        tau = [x for gi in range(self.g) for x in part[gi][0]][: self.n]
+        enabled = all(part[gi][1] & arm_frames.FLAG_ENABLED for gi in range(self.g))
         self.counts["answers"] += 1
         return echo, tau, enabled
-
-
-def _send(bus, frames) -> None:
-    import can
-
-    for fid, data in frames:
-        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
             for pl in sc.joint_plant]
     drive = EmulatedDriveN(true, dist, sc.plant.rate_hz, [p.q0 for p in sc.joint_plant],
                            [p.dq0 for p in sc.joint_plant], limit, sc.sensors, period, sc.run.seed)
-    answers = Answers(n, c.torque_lsb)
+    lay = frames(args, n)
+    answers = Answers(n, c.torque_lsb, lay)
     rows: list[list[float]] = []
     info = {"timing": args.timing, "samples_sent": 0, "stale": 0, "watchdog_trips": 0, "world_pauses": 0,
             "world_paused_s": 0.0, "max_send_late_us": 0.0}
@@ -115,7 +108,7 @@ def _lockstep(bus, drive, answers, n_ticks, rows, info, stop) -> None:
     k = 0
     counts, _ = drive.encoder_for_tick(0)
     row = [0.0, *plant.q.tolist(), *plant.dq.tolist()]
-    _send(bus, arm_frames.encode_samples(counts, 0))
+    send_all(bus, answers.lay.encode_samples(counts, 0), answers.lay.fd)
     info["samples_sent"] += 1
     while not stop.flag:
         msg = bus.recv(0.1)
@@ -138,7 +131,7 @@ def _lockstep(bus, drive, answers, n_ticks, rows, info, stop) -> None:
             return
         counts, _ = drive.encoder_for_tick(k)
         row = [k * drive.period, *plant.q.tolist(), *plant.dq.tolist()]
-        _send(bus, arm_frames.encode_samples(counts, k))
+        send_all(bus, answers.lay.encode_samples(counts, k), answers.lay.fd)
         info["samples_sent"] += 1
 
 
@@ -190,7 +183,7 @@ def _realtime(bus, drive, answers, sc, period, rows, info, stop) -> None:
             counts = [enc.to_counts(float(x)) for x in plant.q]
         else:
             counts = q0
-        _send(bus, arm_frames.encode_samples(counts, m))
+        send_all(bus, answers.lay.encode_samples(counts, m), answers.lay.fd)
         info["samples_sent"] += 1
         rows.append([max(t_m, 0.0), *plant.q.tolist(), *plant.dq.tolist(), *plant.tau.tolist()])
         m += 1

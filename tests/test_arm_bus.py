@@ -69,16 +69,41 @@ def test_run_refuses_a_scenario_whose_torques_do_not_fit_the_bus(tmp_path):
     assert r.stderr.strip().splitlines()[-1].startswith("bsm-hil: joints.shoulder_pan.torque_limit: 150 N m")
 
 
+def test_the_can_fd_layout_round_trips_and_rejects_a_wrong_length_or_crc():
+    lay = arm_frames.layout(6, arm_frames.FD)
+    counts = [8388607, -8388608, 3, -4, 0, 77]
+    ((fid, data),) = lay.encode_samples(counts, 513)
+    assert fid == 0x128 and len(data) == 20  # 6 x 3 + counter + CRC -> the FD length 20
+    assert lay.decode_sample(fid, data) == (0, counts, 513 & 0xFF)
+    assert lay.decode_sample(fid, data[:-1] + bytes([data[-1] ^ 1])) is None
+    assert lay.decode_sample(fid, data + bytes(4)) is None
+    assert lay.decode_sample(0x138, data) is None
+    ((tid, tdata),) = lay.encode_torques([150.0, -0.005, 1.0, 2.0, -28.0, 0.0], 0.005, 1, 2, arm_frames.FLAG_ENABLED)
+    assert tid == 0x138 and len(tdata) == 16
+    assert lay.decode_torque(tid, tdata, 0.005) == (0, [30000 * 0.005, -1 * 0.005, 200 * 0.005, 400 * 0.005,
+                                                        -5600 * 0.005, 0.0], 1, 2, arm_frames.FLAG_ENABLED)
+    assert lay.bus_load(1000.0) < arm_frames.layout(6).bus_load(1000.0) / 4
+
+
+def test_realtime_refuses_a_rate_the_groups_do_not_fit_and_names_the_ways_out(tmp_path):
+    r = bsm("run", "--config", str(ARM / "ur5-1k.yaml"), "--timing", "realtime", "--bus", "udp-netns",
+            "--out", str(tmp_path))
+    assert r.returncode == 2
+    line = r.stderr.strip().splitlines()[-1]
+    assert "81% of a 1 Mbit/s bus" in line and "lower the rate, or --can-fd" in line
+
+
 @needs_netns
-@pytest.mark.parametrize("name,n", [("ur5-1k", 6), ("puma560-3dof-1k", 3)])
-def test_the_arm_in_lockstep_over_the_bus_is_bit_identical_to_the_sim(tmp_path, name, n):
-    """The 6-DOF arm, and a 3-DOF one whose last group carries one joint."""
+@pytest.mark.parametrize("name,n,fd", [("ur5-1k", 6, False), ("puma560-3dof-1k", 3, False), ("ur5-1k", 6, True)])
+def test_the_arm_in_lockstep_over_the_bus_is_bit_identical_to_the_sim(tmp_path, name, n, fd):
+    """The 6-DOF arm, a 3-DOF one whose last group carries one joint, and the 6-DOF arm over CAN FD."""
     from hil_contracts.scenario import load_scenario
     from tools.hil.arm_run import series
     from tools.sim.simulator_n import simulate_arm
 
     r = bsm("run", "--config", str(ARM / f"{name}.yaml"), "--bus", "udp-netns", "--timing", "lockstep",
-            "--duration", "0.3", "--seed", "3", "--out", str(tmp_path), "--no-plots", "--quiet")
+            "--duration", "0.3", "--seed", "3", "--out", str(tmp_path), "--no-plots", "--quiet",
+            *(["--can-fd"] if fd else []))
     assert r.returncode == 0, r.stdout + r.stderr
     over_bus = series(n, np.load(tmp_path / "controller" / "controller.npy"),
                       np.load(tmp_path / "emulator" / "emulator.npy"))
@@ -86,7 +111,8 @@ def test_the_arm_in_lockstep_over_the_bus_is_bit_identical_to_the_sim(tmp_path, 
     assert over_bus.shape == in_process.shape == (301, 1 + 6 * n)
     assert np.array_equal(over_bus, in_process)  # bit for bit, every column, every tick
     hil = json.loads((tmp_path / "hil.json").read_text())
-    assert hil["frame_groups"] == (n + 1) // 2 and hil["controller"]["lost"] == 0 and hil["controller"]["fault"] is None
+    assert hil["frame_groups"] == (1 if fd else (n + 1) // 2)
+    assert hil["controller"]["lost"] == 0 and hil["controller"]["fault"] is None
     assert hil["controller"]["samples"] == 301 and hil["emulator"]["answers"] == 301
     assert json.loads((tmp_path / "metrics.json").read_text())["all_constraints_held"]
 

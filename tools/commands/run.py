@@ -36,6 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--inject", action="append", metavar="SPEC",
                    help="fault injection, repeatable: e.g. drop-burst@0.8:n=3, corrupt@0.8, pause-controller@0.8:ms=50 "
                         "(docs/safety.md)")
+    r.add_argument("--can-fd", action="store_true",
+                   help="an N-joint arm: one CAN FD frame each way instead of frames per joint group (docs/arm.md)")
     r.add_argument("--no-record", dest="record", action="store_false",
                    help="do not record the run to OUT/run.mcap (the recorder is on by default)")
     add_live_arguments(r)

@@ -27,7 +27,11 @@ from can_dbc.transport import BusSpecError, open_bus, parse_bus_spec, send_only
 ROOT = Path(__file__).resolve().parent.parent.parent
 
 
-def refusal(sc: Any, timing: str) -> str | None:
+def _layout(args: Any, sc: Any) -> Any:
+    return arm_frames.layout(sc.n, arm_frames.FD if getattr(args, "can_fd", False) else arm_frames.GROUPS)
+
+
+def refusal(sc: Any, timing: str, lay: Any = None) -> str | None:
     """One line why this scenario cannot go over the bsm-hil arm profile, else None."""
     profile = getattr(getattr(sc, "bus", None), "profile", "bsm-hil")
     if profile != "bsm-hil":
@@ -36,10 +40,11 @@ def refusal(sc: Any, timing: str) -> str | None:
     why = arm_frames.torque_range_problem([j.name for j in sc.joints], [j.torque_limit for j in sc.joints],
                                           sc.controller.torque_lsb)
     if why is None and timing == "realtime":
-        load = arm_frames.bus_load(sc.n, sc.controller.rate_hz)
+        lay = lay or arm_frames.layout(sc.n)
+        load = lay.bus_load(sc.controller.rate_hz)
         if load > 0.8:
             why = (f"controller.rate_hz: {sc.n} joints at {sc.controller.rate_hz:g} Hz take {load:.0%} of a "
-                   "1 Mbit/s bus with the bsm-hil groups (over 80 %); lower the rate")
+                   "1 Mbit/s bus with the bsm-hil groups (over 80 %); lower the rate, or --can-fd")
     return why
 
 
@@ -47,7 +52,8 @@ def _start(module: str, args: Any, sc: Any, out: Path, bus: str) -> subprocess.P
     cmd = [sys.executable, "-m", module, "--config", str(sc.source), "--bus", bus, "--timing", args.timing,
            "--out", str(out), "--seed", str(sc.run.seed), "--duration", repr(sc.run.duration_s),
            "--law", sc.controller.law, "--ctrl-hz", repr(sc.controller.rate_hz),
-           *(["--cpu", str(args.cpu)] if getattr(args, "cpu", None) is not None else [])]
+           *(["--cpu", str(args.cpu)] if getattr(args, "cpu", None) is not None else []),
+           *(["--can-fd"] if getattr(args, "can_fd", False) else [])]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
     line = p.stdout.readline() if p.stdout else ""
     if line.strip() != "ready":
@@ -66,7 +72,8 @@ def run_arm(args: Any, sc: Any) -> int:
         print("bsm-hil: an N-joint arm runs against the emulator without injections here (docs/arm.md)",
               file=sys.stderr)
         return 2
-    if (why := refusal(sc, args.timing)) is not None:
+    lay = _layout(args, sc)
+    if (why := refusal(sc, args.timing, lay)) is not None:
         print(f"bsm-hil: {why}", file=sys.stderr)
         return 2
     if spec.kind == "udp-netns":
@@ -80,8 +87,9 @@ def run_arm(args: Any, sc: Any) -> int:
     say = (lambda *a: None) if args.quiet else print
     duration = sc.run.duration_s
     say(f"bsm-hil run: {sc.name}, {sc.n} joints, law {sc.controller.law}, {sc.controller.rate_hz:g} Hz, "
-        f"{args.timing}, bus {spec} (bsm-hil arm profile, {arm_frames.groups(sc.n)} frame groups each way, "
-        f"{arm_frames.bus_load(sc.n, sc.controller.rate_hz):.0%} of 1 Mbit/s), {duration:g} s")
+        f"{args.timing}, bus {spec} (bsm-hil arm profile, "
+        + ("one CAN FD frame" if lay.fd else f"{lay.parts()} frame groups") + " each way, "
+        f"{lay.bus_load(sc.controller.rate_hz):.0%} of 1 Mbit/s), {duration:g} s")
     try:
         bus = open_bus(spec)
         send_only(bus)
@@ -116,7 +124,7 @@ def run_arm(args: Any, sc: Any) -> int:
             except subprocess.TimeoutExpired:
                 p.kill()
         bus.shutdown()
-    return _report(args, sc, out, wall, say, str(spec))
+    return _report(args, sc, out, wall, say, str(spec), lay)
 
 
 def _enable() -> Any:
@@ -126,7 +134,7 @@ def _enable() -> Any:
                        is_extended_id=False)
 
 
-def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str) -> int:
+def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay: Any) -> int:
     from tools.sim.report import write_sim_outputs
     from tools.sim.simulator_n import SimResultN
 
@@ -142,9 +150,9 @@ def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str) -> i
                      int(ctl[:, 4 * sc.n + 1].max()) if len(ctl) else 0, wall)
     summary = write_sim_outputs(out, {sc.controller.law: res}, plots=not args.no_plots)
     work = ctl[:, -1] if len(ctl) else np.zeros(1)
-    hil = {"bus": bus, "profile": "bsm-hil (N-joint groups)", "timing": args.timing, "joints": sc.n,
-           "frame_groups": arm_frames.groups(sc.n),
-           "bus_load_1mbit": arm_frames.bus_load(sc.n, sc.controller.rate_hz), "wall_s": wall,
+    hil = {"bus": bus, "profile": "bsm-hil (N-joint, " + ("CAN FD)" if lay.fd else "groups)"),
+           "timing": args.timing, "joints": sc.n, "frame_groups": lay.parts(),
+           "bus_load_1mbit": lay.bus_load(sc.controller.rate_hz), "wall_s": wall,
            "ticks": int(len(ctl)), "samples": int(len(emu)),
            "tick_work_us": {"median": float(np.median(work)), "p99": float(np.percentile(work, 99)),
                             "max": float(work.max())},
