@@ -3,7 +3,8 @@ config/arm/ur5-1k.yaml at --ctrl-hz 500, udp-netns, the bsm-hil arm profile: 3 f
 1 Mbit/s) with cyclictest beside each run (benchmarks/bench_realtime_runs.py's settings). Prints per run the
 verdict, misses, world pauses, tick work and the worst margin per joint, then `N/M held`. Nothing asserted.
 
-Usage: python benchmarks/bench_arm_realtime.py [--runs 10] [--duration 20] [--ctrl-hz 500] [--config F]
+Usage: python benchmarks/bench_arm_realtime.py [--runs 10] [--duration 20] [--ctrl-hz 500] [--can-fd] [--config F]
+       (--ctrl-hz 0 --can-fd: the scenario's 1 kHz over CAN FD)
 """
 
 from __future__ import annotations
@@ -26,19 +27,22 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--ctrl-hz", type=float, default=500.0)
+    ap.add_argument("--ctrl-hz", type=float, default=500.0, help="0: the scenario's own rate")
+    ap.add_argument("--can-fd", action="store_true", help="one CAN FD frame each way (the scenario's 1 kHz fits)")
     ap.add_argument("--config", default="config/arm/ur5-1k.yaml")
     ap.add_argument("--out", default="/tmp/bench-arm-rt")
     a = ap.parse_args()
     out = Path(a.out)
-    print(f"{a.runs} x bsm-hil run --config {a.config} --ctrl-hz {a.ctrl_hz:g} --duration {a.duration:g} "
+    print(f"{a.runs} x bsm-hil run --config {a.config} --ctrl-hz {a.ctrl_hz:g}{' --can-fd' * a.can_fd} "
+          f"--duration {a.duration:g} "
           f"({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC, load {os.getloadavg()[0]:.2f})", flush=True)
     held = 0
     for i in range(a.runs):
         run = out / f"run{i:02d}"
         ct = start_cyclictest(a.duration + 3)
         p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", a.config,
-                            "--ctrl-hz", str(a.ctrl_hz), "--duration", str(a.duration), "--timing", "realtime",
+                            *(["--ctrl-hz", str(a.ctrl_hz)] if a.ctrl_hz else []),
+                            *(["--can-fd"] if a.can_fd else []), "--duration", str(a.duration), "--timing", "realtime",
                             "--bus", "udp-netns", "--out", str(run), "--no-plots", "--quiet"], cwd=ROOT,
                            capture_output=True, text=True, timeout=10 * a.duration + 120)
         cyc = read_cyclictest(ct)
