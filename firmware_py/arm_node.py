@@ -21,7 +21,17 @@ from can_dbc import arm_frames
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
-from hil_contracts.arm_bus import Stop, frames, is_enable, node_args, scenario_and_bus, send_all, write_log
+from hil_contracts.arm_bus import (
+    OPERATOR_IDS,
+    Stop,
+    frames,
+    is_enable,
+    node_args,
+    operator_stop,
+    scenario_and_bus,
+    send_all,
+    write_log,
+)
 
 MAX_AGE_S = 0.002
 MAX_MISSED = 2
@@ -79,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     samples = Samples(n, lay)
     rows: list[float] = []
     info = {"timing": args.timing, "realtime_setup": info_rt, "stale": 0, "lost": 0, "misses": 0, "fault": None,
-            "torque_sent": 0}
+            "operator_stop": None, "torque_sent": 0}
     print("ready", flush=True)
     enabled = False
     k, last_c, missed_run, faulted, started, tx = -1, -1, 0, False, False, 0
@@ -90,6 +100,11 @@ def main(argv: list[str] | None = None) -> int:
             continue
         if not enabled:
             enabled = is_enable(msg)
+            continue
+        if msg.arbitration_id in OPERATOR_IDS:
+            why = operator_stop(msg)
+            if why is not None and not faulted:  # zero torque, enabled flag clear, until the run ends (no fault:
+                faulted, info["operator_stop"] = True, f"{why} at tick {k}"  # the launcher's stop is a Disable)
             continue
         got = samples.take(msg)
         if got is None:

@@ -87,6 +87,22 @@ def is_enable(msg: Any) -> bool:
     return code == codec.FrameError.OK and val is not None and val[0] == codec.REQUEST_ENABLE
 
 
+OPERATOR_IDS = (codec.ENABLE_ID, codec.ESTOP_ID)
+
+
+def operator_stop(msg: Any) -> str | None:
+    """"ESTOP" or "DISABLED" for a valid E-stop frame or Disable request (the operator's: zero torque from
+    then on), else None."""
+    fid, data = msg.arbitration_id, bytes(msg.data)
+    if fid == codec.ESTOP_ID:
+        return "ESTOP" if codec.decode_estop_checked(data)[0] == codec.FrameError.OK else None
+    if fid == codec.ENABLE_ID:
+        code, val = codec.decode_enable_checked(data)
+        ok = code == codec.FrameError.OK and val is not None and val[0] == codec.REQUEST_DISABLE
+        return "DISABLED" if ok else None
+    return None
+
+
 def write_log(out: str, name: str, rows: list[list[float]], width: int, info: dict[str, Any]) -> None:
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True)

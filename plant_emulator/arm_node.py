@@ -23,7 +23,17 @@ import time
 from can_dbc import arm_frames
 from firmware_py.core.arm import make_model
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
-from hil_contracts.arm_bus import Stop, frames, is_enable, node_args, scenario_and_bus, send_all, write_log
+from hil_contracts.arm_bus import (
+    OPERATOR_IDS,
+    Stop,
+    frames,
+    is_enable,
+    node_args,
+    operator_stop,
+    scenario_and_bus,
+    send_all,
+    write_log,
+)
 from plant_emulator.plant_n import EmulatedDriveN
 
 WATCHDOG_S = 0.020
@@ -114,6 +124,9 @@ def _lockstep(bus, drive, answers, n_ticks, rows, info, stop) -> None:
         msg = bus.recv(0.1)
         if msg is None:
             continue
+        if msg.arbitration_id in OPERATOR_IDS and operator_stop(msg):  # the run ends here
+            info["operator_stop"] = operator_stop(msg)
+            return
         got = answers.take(msg)
         if got is None:
             continue
@@ -154,6 +167,11 @@ def _realtime(bus, drive, answers, sc, period, rows, info, stop) -> None:
             if msg is None:
                 if wait <= 0:
                     break
+                continue
+            if msg.arbitration_id in OPERATOR_IDS and operator_stop(msg):  # E-stop / Disable: torque off, latched
+                tripped = True
+                info["operator_stop"] = operator_stop(msg)
+                plant.torque_off()
                 continue
             got = answers.take(msg)
             if got is None:

@@ -130,3 +130,19 @@ def test_realtime_run_mechanics(tmp_path):
     assert hil["controller"]["samples"] + hil["controller"]["lost"] <= hil["emulator"]["samples_sent"]
     assert hil["verdict"] in ("HELD", "NOT HELD")
     assert (tmp_path / "metrics.json").exists() and (tmp_path / "timeseries.csv").exists()
+
+
+def test_operator_stop_frames_are_recognised_and_a_corrupt_one_is_not():
+    import can
+
+    from hil_contracts.arm_bus import operator_stop
+
+    def m(fid: int, data: bytes) -> can.Message:
+        return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+    estop = codec.encode_estop(codec.Source.OPERATOR, 0, 3)
+    assert operator_stop(m(codec.ESTOP_ID, estop)) == "ESTOP"
+    assert operator_stop(m(codec.ESTOP_ID, estop[:7] + bytes([estop[7] ^ 0xFF]))) is None
+    assert operator_stop(m(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_DISABLE, 1))) == "DISABLED"
+    assert operator_stop(m(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 1))) is None
+    assert operator_stop(m(0x120, estop)) is None

@@ -102,12 +102,18 @@ def run_arm(args: Any, sc: Any) -> int:
         procs.append(_start("plant_emulator.arm_node", args, sc, out / "emulator", str(spec)))
         time.sleep(0.05)
         t0 = time.monotonic()
-        bus.send(_enable())
+        bus.send(_operator(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0)))
         span = duration + 10.0 if args.timing == "realtime" else max(60.0, 40 * duration + 30)
-        try:
-            procs[1].wait(timeout=span)
-        except subprocess.TimeoutExpired:
-            say(f"bsm-hil run: the emulator did not finish in {span:g} s; stopping")
+        while procs[1].poll() is None:  # the emulator ends by itself once the world covered the duration
+            if procs[0].poll() is not None:  # the controller died: E-stop first (the drives zero their torque)
+                bus.send(_operator(codec.ESTOP_ID, codec.encode_estop(codec.Source.OPERATOR, 0, 0)))
+                print(f"bsm-hil: the controller exited ({procs[0].returncode}) during the run; E-stop sent",
+                      file=sys.stderr)
+                break
+            if time.monotonic() - t0 > span:
+                say(f"bsm-hil run: the emulator did not finish in {span:g} s; stopping")
+                break
+            time.sleep(0.02)
         wall = time.monotonic() - t0
     except KeyboardInterrupt:
         wall = float("nan")
@@ -115,6 +121,11 @@ def run_arm(args: Any, sc: Any) -> int:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 1
     finally:
+        try:
+            bus.send(_operator(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_DISABLE, 1)))  # zero torque first
+            time.sleep(0.05)
+        except Exception:  # noqa: BLE001 - a bus that failed must not keep the children running
+            pass
         for p in procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
@@ -127,11 +138,10 @@ def run_arm(args: Any, sc: Any) -> int:
     return _report(args, sc, out, wall, say, str(spec), lay)
 
 
-def _enable() -> Any:
+def _operator(fid: int, data: bytes) -> Any:
     import can
 
-    return can.Message(arbitration_id=codec.ENABLE_ID, data=codec.encode_enable(codec.REQUEST_ENABLE, 0),
-                       is_extended_id=False)
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
 
 
 def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay: Any) -> int:
