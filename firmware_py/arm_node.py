@@ -8,6 +8,10 @@ stale: a sample older than MAX_AGE_S at the tick (realtime, from its frames' ker
 a lost or stale sample is a miss (the observer coasts, nothing is sent); more than MAX_MISSED in a row, or a
 non-finite torque: FAULT, zero torque with the enabled flag clear, until the run ends. Logged per tick
 (controller.npy): k, q*, q'-hat, s, tau per joint, the fault flag and the tick's work.
+
+--dry-run (before torque on a real bench): the bus is firmware_py.profiles.ListenOnlyBus, which never transmits;
+the law runs from the first complete sample (no Enable needed) for --duration, and the torque it would send is
+logged (controller.npy; controller.json "dry_run" counts the frames not sent).
 """
 
 from __future__ import annotations
@@ -74,6 +78,10 @@ class Samples:
 def main(argv: list[str] | None = None) -> int:
     args = node_args("firmware_py.arm_node", argv)
     sc, bus = scenario_and_bus(args)
+    if args.dry_run:  # a real drive's bus: receive as usual, never transmit (counts what it would have sent)
+        from firmware_py.profiles import ListenOnlyBus
+
+        bus = ListenOnlyBus(bus)
     stop = Stop()
     info_rt: list[str] = []
     if args.timing == "realtime":
@@ -91,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     info = {"timing": args.timing, "realtime_setup": info_rt, "stale": 0, "lost": 0, "misses": 0, "fault": None,
             "operator_stop": None, "torque_sent": 0}
     print("ready", flush=True)
-    enabled = False
+    enabled = args.dry_run  # a dry run needs no Enable: it runs the law from the first complete sample
+    n_ticks = int(round(sc.run.duration_s * c.rate_hz)) + 1 if args.dry_run else None
     k, last_c, missed_run, faulted, started, tx = -1, -1, 0, False, False, 0
     realtime = args.timing == "realtime"
     while not stop.flag:
@@ -144,7 +153,11 @@ def main(argv: list[str] | None = None) -> int:
         info["torque_sent"] += 1
         rows += [float(k), *rec.q_ref, *rec.dq_hat, *rec.s, *tau, float(faulted),
                  (time.perf_counter() - t_work) * 1e6]
+        if n_ticks is not None and info["torque_sent"] >= n_ticks:  # a dry run ends after its duration of ticks
+            break
     info.update(samples.counts)
+    if args.dry_run:
+        info["dry_run"] = {"frames_not_sent": bus.would_send, "last": {hex(i): d.hex() for i, d in bus.last.items()}}
     write_log(args.out, "controller", rows, 4 * n + 3, info)
     bus.shutdown()
     return 0

@@ -43,6 +43,8 @@ def node_args(prog: str, argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--duration", type=float)
     ap.add_argument("--law")
     ap.add_argument("--ctrl-hz", type=float)
+    ap.add_argument("--dry-run", action="store_true", help="controller: listen, run the law, send nothing "
+                    "(the torque it would send is logged; docs/arm.md)")
     ap.add_argument("--can-fd", action="store_true", help="one CAN FD frame each way (can_dbc.arm_frames)")
     ap.add_argument("--cpu", type=int, help="realtime: pin the loop to this CPU (both nodes on one: a host stall "
                     "then stops both, and the world pauses with the controller)")

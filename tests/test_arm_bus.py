@@ -146,3 +146,46 @@ def test_operator_stop_frames_are_recognised_and_a_corrupt_one_is_not():
     assert operator_stop(m(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_DISABLE, 1))) == "DISABLED"
     assert operator_stop(m(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 1))) is None
     assert operator_stop(m(0x120, estop)) is None
+
+
+_DRY_RUN_DRIVE = """
+import json, subprocess, sys, time
+import can
+from can_dbc import arm_frames
+from can_dbc.transport import open_bus
+out, cfg = sys.argv[1], sys.argv[2]
+p = subprocess.Popen([sys.executable, "-m", "firmware_py.arm_node", "--config", cfg, "--bus", "udp-netns",
+                      "--timing", "lockstep", "--out", out, "--dry-run", "--duration", "0.05"],
+                     stdout=subprocess.PIPE, text=True)
+assert p.stdout.readline().strip() == "ready"
+bus = open_bus("udp-netns")
+lay = arm_frames.layout(3)
+heard = 0
+for m in range(300):  # a drive that only sends samples: no Enable
+    for fid, data in lay.encode_samples([20 * m, -5 * m, 10], m):
+        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+    t = time.monotonic() + 0.003
+    while time.monotonic() < t:
+        msg = bus.recv(0.001)
+        heard += msg is not None and msg.arbitration_id in lay.torque_ids()
+    if p.poll() is not None:
+        break
+p.wait(timeout=30)
+print(json.dumps({"heard": heard, "rc": p.returncode}))
+"""
+
+
+@needs_netns
+def test_a_dry_run_runs_the_law_without_an_enable_and_never_transmits(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "tools.hil.netns", sys.executable, "-c", _DRY_RUN_DRIVE,
+                        str(tmp_path), str(ARM / "puma560-3dof-1k.yaml")], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got == {"heard": 0, "rc": 0}  # no torque frame on the bus, and it ended by itself after --duration
+    ctl = np.load(tmp_path / "controller.npy")
+    info = json.loads((tmp_path / "controller.json").read_text())
+    assert ctl.shape == (51, 4 * 3 + 3)
+    tau = ctl[:, 1 + 9: 1 + 12]
+    assert np.all(np.isfinite(tau)) and np.any(tau != 0.0)  # the torque it would have sent, logged
+    assert info["dry_run"]["frames_not_sent"] == 51 * 2 and info["fault"] is None
