@@ -68,9 +68,12 @@ def run_arm(args: Any, sc: Any) -> int:
     except BusSpecError as e:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 2
-    if getattr(args, "drive", "emulated") == "external" or getattr(args, "inject", None) or sc.run.inject:
-        print("bsm-hil: an N-joint arm runs against the emulator without injections here (docs/arm.md)",
-              file=sys.stderr)
+    not_here = [flag for flag, on in (("--drive external", getattr(args, "drive", "emulated") == "external"),
+                                      ("--inject", bool(getattr(args, "inject", None) or sc.run.inject)),
+                                      ("--live", bool(getattr(args, "live", False)))) if on]
+    if not_here:
+        print(f"bsm-hil: {not_here[0]}: not available for an N-joint arm yet (the emulator, no injections, no live "
+              "view; docs/arm.md)", file=sys.stderr)
         return 2
     lay = _layout(args, sc)
     if (why := refusal(sc, args.timing, lay)) is not None:
