@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_py.core.reference import Reference
+from firmware_py.core.params import ReferenceParams
 from tools.sim.simulator import COLUMNS, SimResult
 
 
@@ -26,15 +26,27 @@ def _r(x: float) -> float:
 TRUE_VELOCITY = re.compile(r"dq\d+$")  # the true-velocity columns (NaN from a real drive)
 
 
+def sinusoid_velocity(amp, omega, phase, t: np.ndarray) -> np.ndarray:
+    """q*'(t) = A w cos(w t + phi) per joint (columns), vectorised: Reference.at(t)[2:4] (or an N-joint
+    scenario's per-joint reference) on every tick in one numpy pass instead of 200 000 calls (the same formula;
+    numpy's cos may differ from math.cos in the last bit, below the 12 digits the metrics keep)."""
+    t = np.asarray(t, dtype=float)
+    if not len(amp):
+        return np.zeros((len(t), 0))
+    return np.column_stack([a * w * np.cos(w * t + ph) for a, w, ph in zip(amp, omega, phase, strict=True)])
+
+
+def reference_velocity(p: ReferenceParams, t: np.ndarray) -> np.ndarray:
+    """The two-link scenario's q*'(t), one column per joint."""
+    return sinusoid_velocity(p.amp[:2], p.omega[:2], p.phase[:2], t)
+
+
 def joint_bounds(res: SimResult) -> tuple[int, Any, Any, Any, Any, np.ndarray]:
     """(joints, rho, Kb1, Kb2, Ks, q*' per tick): the two-link scenario's pairs, or an N-joint result's own."""
     if hasattr(res, "joint_bounds"):  # tools.sim.simulator_n.SimResultN
         return res.joint_bounds()
     c = res.scenario.controller
-    ref = Reference(c.reference)
-    t = res.column("t")
-    ref_v = np.array([ref.at(x)[2:4] for x in t]) if len(t) else np.zeros((0, 2))
-    return 2, c.rho, c.kb1, c.kb2, c.ks, ref_v
+    return 2, c.rho, c.kb1, c.kb2, c.ks, reference_velocity(c.reference, res.column("t"))
 
 
 def compute_metrics(res: SimResult) -> dict[str, Any]:
