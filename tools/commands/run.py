@@ -36,6 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--inject", action="append", metavar="SPEC",
                    help="fault injection, repeatable: e.g. drop-burst@0.8:n=3, corrupt@0.8, pause-controller@0.8:ms=50 "
                         "(docs/safety.md)")
+    r.add_argument("--can-fd", action="store_true",
+                   help="an N-joint arm: one CAN FD frame each way instead of frames per joint group (docs/arm.md)")
     r.add_argument("--no-record", dest="record", action="store_false",
                    help="do not record the run to OUT/run.mcap (the recorder is on by default)")
     add_live_arguments(r)
@@ -46,6 +48,10 @@ def run(args: argparse.Namespace) -> int:
     if (rc := refuse("run", out_problem(args.out, "dir"))) is not None:  # before any process starts
         return rc
     sc = scenario(args)  # --seed, --duration (<= 3600 s), --ctrl-hz checked like the file; before --live's listener
+    if hasattr(sc, "joint_plant"):  # an N-joint arm (hil_contracts.arm_scenario): its own two processes
+        from tools.hil.arm_run import run_arm
+
+        return run_arm(args, sc)
     if (rc := live_refused("run", args)) is not None:
         return rc
     from tools.hil.launcher import run_hil

@@ -50,6 +50,15 @@ def verdict_table(metrics: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _arm_plots(out: Path, res: SimResult) -> list[str] | str:
+    """The N-joint figure's file names, or the one line saying matplotlib is missing."""
+    if why := plotting_missing():
+        return why
+    from tools.sim.plots_arm import write_arm_plots
+
+    return [p.name for p in write_arm_plots(out, res)]
+
+
 def _law_run(sc: Scenario, law: str) -> tuple[SimResult, Metrics]:
     res = simulate_scenario(sc.with_overrides(law=law))
     return res, compute_metrics(res)
@@ -83,9 +92,8 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
     parts, files = [], ["metrics.json", "timeseries.npz"] + (["timeseries.csv"] if csv else [])
     drawer: Forked | None = None
     mine: Collection[str] | None = None
-    if plots and hasattr(primary, "joint_bounds"):  # an N-joint result (tools.sim.simulator_n)
-        parts.append("figures: the paper's figures are drawn for the two-link arm only (docs/arm.md)")
-        plots = False
+    arm_plots = plots and hasattr(primary, "joint_bounds")  # an N-joint result: one panel per joint (plots_arm)
+    plots = plots and not arm_plots
     if plots and side_by_side:  # the child finds out whether matplotlib imports (its import is the slow part)
         from tools.sim.plots import FIGURES
 
@@ -102,6 +110,8 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
         if csv:
             write_timeseries(out / "timeseries.csv", primary)
         drawn = [_plots(out, results, mine)] if plots else []
+        if arm_plots:
+            drawn.append(_arm_plots(out, primary))
         if drawer is not None:
             drawn.append(drawer.result())
     finally:
