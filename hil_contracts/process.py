@@ -1,8 +1,10 @@
-"""What the controller and emulator processes share: arguments, signals, output files."""
+"""What the controller and emulator processes share: arguments, signals, output files (written whole or not at all)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import signal
 import sys
@@ -56,10 +58,35 @@ def on_stop_signals(obj: Any) -> None:
     die_with_parent()
 
 
+class LogWriteError(OSError):
+    """A process' own log could not be written (disk full, a read-only or vanished directory): main_guard prints
+    the one line and the process exits 1, after the final zero torque it has already sent."""
+
+
+def _npy_bytes(rows: np.ndarray) -> memoryview:
+    """The .npy file's bytes, written by one os-level write (np.save's own short write loses the errno: ENOSPC)."""
+    buf = io.BytesIO()
+    np.save(buf, rows)
+    return buf.getbuffer()
+
+
 def write_outputs(out: Path, name: str, rows: np.ndarray, columns: tuple[str, ...], info: dict) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    np.save(out / f"{name}.npy", rows)
-    (out / f"{name}.json").write_text(json.dumps({"columns": list(columns), **info}, indent=1) + "\n")
+    """NAME.json (small: counters, events, the verdict's inputs) first, then NAME.npy. Each is written whole or not
+    at all: on a failed write (ENOSPC, EDQUOT, EFBIG, EROFS) the partial file is removed, the other one is still
+    tried, and a LogWriteError names what is missing; never a traceback from a full disk."""
+    failed = []
+    for path, write in ((out / f"{name}.json",
+                         lambda p: p.write_text(json.dumps({"columns": list(columns), **info}, indent=1) + "\n")),
+                        (out / f"{name}.npy", lambda p: p.write_bytes(_npy_bytes(rows)))):
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            write(path)
+        except OSError as e:
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
+            failed.append(f"cannot write {path}: {e.strerror or e}" + (f" (errno {e.errno})" if e.errno else ""))
+    if failed:
+        raise LogWriteError("; ".join(failed))
 
 
 def main_guard(run) -> int:  # noqa: ANN001
@@ -69,6 +96,9 @@ def main_guard(run) -> int:  # noqa: ANN001
     except (ConfigError, BusSpecError) as e:
         print(f"{sys.argv[0]}: {e}", file=sys.stderr)
         return 2
+    except LogWriteError as e:
+        print(f"{Path(sys.argv[0]).parent.name or sys.argv[0]}: {e}", file=sys.stderr, flush=True)
+        return 1
 
 
 def open_process_bus(spec: str):  # noqa: ANN201

@@ -304,5 +304,86 @@ def test_disk_full_while_recording_one_line_kept_and_lost_and_the_file_is_readab
         line = one_line(err.strip())
         assert ("No space left" in line or "too large" in line) and "kept the first" in line and "lost" in line
         kept = int(line.split("kept the first ")[1].split()[0])
-        log = ml.read_run(out)
-        assert log.records == kept > 0 and log.truncated
+        log = ml.read_run(out)  # cut back to its last whole chunk; finished with its summary when that still fitted
+        assert log.records == kept > 0 and log.truncated != ("finished with its summary" in line)
+
+
+@contextlib.contextmanager
+def _tmpfs(tmp_path, size: str):
+    """A real tmpfs of `size` (root only); the test is skipped with the reason when it cannot be mounted."""
+    mnt = tmp_path / f"tmpfs-{size}"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)], capture_output=True,
+                       text=True) if os.geteuid() == 0 else None
+    if r is None or r.returncode != 0:
+        pytest.skip(f"cannot mount a {size} tmpfs: " + ("not root" if r is None else r.stderr.strip()))
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def _needs_netns():
+    from tools.hil.netns import probe
+
+    ok, why = probe()
+    if not ok:
+        pytest.skip(f"no private network namespace here: {why}")
+
+
+def test_disk_full_during_a_run_one_line_the_verdict_logs_kept_and_the_recording_finished(tmp_path):
+    """issue 23 #3: `bsm-hil run` on a 2 MB tmpfs. The recording stops short of the room kept for the logs the
+    verdict comes from; the run says in one line what run.mcap kept, exits 1 without a traceback, and every file
+    that fits is there: the processes' logs, hil.json with a verdict, run.mcap finished with its summary."""
+    import json
+
+    from tools import recording as ml
+
+    _needs_netns()
+    with _tmpfs(tmp_path, "2m") as mnt:
+        out = mnt / "o"
+        r = _bsm_run("--config", str(CONFIG / "digital-1k.yaml"), "--duration", "3", "--out", str(out), "--no-plots")
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert "Traceback" not in r.stdout + r.stderr
+        line = one_line(r.stderr.strip().splitlines()[-1])
+        assert "No space left" in line and "kept the first" in line and "lost" in line, r.stderr
+        kept = int(line.split("kept the first ")[1].split()[0])
+        for name in ("controller/controller.json", "controller/controller.npy", "emulator/emulator.json",
+                     "emulator/emulator.npy", "recorder.json"):
+            assert (out / name).stat().st_size > 0, name
+        hil = json.loads((out / "hil.json").read_text())
+        assert hil["verdict"] in ("HELD", "VIOLATED", "NOT JUDGED") and hil["recording"]["write_error"]
+        log = ml.read_run(out / "run.mcap")
+        assert log.records == kept > 0
+        assert log.truncated != ("finished with its summary" in line)
+        # what is not there is named in the line, never left half-written
+        for name in ("timeseries.csv", "metrics.json"):
+            assert (out / name).exists() or name in line
+
+
+def _bsm_run(*argv: str) -> subprocess.CompletedProcess:
+    """`bsm-hil run` as a user runs it (a subprocess: a realtime run re-executes itself in a network namespace)."""
+    return subprocess.run([sys.executable, "-m", "tools.cli", "run", *argv], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_a_run_whose_logs_would_not_fit_is_refused_before_it_starts(tmp_path):
+    _needs_netns()
+    with _tmpfs(tmp_path, "512k") as mnt:
+        r = _bsm_run("--config", str(CONFIG / "digital-1k.yaml"), "--duration", "5", "--out", str(mnt / "o"),
+                     "--no-plots")
+        err = r.stderr.strip()
+        assert r.returncode == 2 and "free" in one_line(err) and "--out" in err
+        assert not (mnt / "o" / "controller").exists()
+
+
+def test_a_process_log_is_written_whole_or_not_at_all_on_a_full_disk(tmp_path):
+    import numpy as np
+
+    from hil_contracts.process import LogWriteError, write_outputs
+
+    with _tmpfs(tmp_path, "64k") as mnt:
+        with pytest.raises(LogWriteError, match=r"controller\.npy.*No space left"):
+            write_outputs(mnt / "c", "controller", np.zeros((4000, 8)), tuple("abcdefgh"), {"counters": {}})
+        assert (mnt / "c" / "controller.json").exists()   # the small file, from which the counters come, first
+        assert not (mnt / "c" / "controller.npy").exists()  # no half file

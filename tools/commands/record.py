@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="extra run metadata")
     p.add_argument("--stats", help="write the recorder's counters to this JSON file at the end")
     p.add_argument("--chunk-size", type=int, default=CHUNK_SIZE)
+    p.add_argument("--reserve-bytes", type=int, default=0, metavar="N",
+                   help="stop recording (as on a full disk) before the file system has less than N bytes free: the "
+                        "room for a run's other logs (`bsm-hil run` sets it)")
     p.add_argument("--rt-priority", type=int, default=10,
                    help="SCHED_FIFO priority of the recorder, below the controller's 80 (0: nice -10 instead)")
     p.add_argument("--quiet", action="store_true")

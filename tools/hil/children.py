@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -20,6 +22,7 @@ from can_dbc.transport import BusSpec
 from hil_contracts.scenario import Scenario
 from tools.hil.report import LAUNCHER_SENT
 from tools.progress import say
+from tools.recording.record_writer import STATS_LINE
 
 
 @dataclass
@@ -32,6 +35,7 @@ class Child:
     lines: list[str] = field(default_factory=list)
     ready: threading.Event = field(default_factory=threading.Event)
     world_done: threading.Event = field(default_factory=threading.Event)
+    stats: dict[str, Any] | None = None   # the recorder's statistics, when it could not write them (a full disk)
 
     def __post_init__(self) -> None:
         threading.Thread(target=self._read, daemon=True).start()
@@ -44,6 +48,10 @@ class Child:
                 continue
             if line == "WORLD_DONE":  # the emulator's world time reached the run's duration
                 self.world_done.set()
+                continue
+            if line.startswith(STATS_LINE):
+                with contextlib.suppress(ValueError):
+                    self.stats = json.loads(line[len(STATS_LINE):])
                 continue
             self.lines.append(line)
             if not self.quiet:
@@ -137,10 +145,13 @@ def telemetry_path(out: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix="bsm-hil-")) / "telemetry.sock"
 
 
-def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool) -> Child:
-    """The recorder first, so it hears every frame and has bound the telemetry socket before anyone sends."""
+def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool,
+                   reserve_bytes: int = 0) -> Child:
+    """The recorder first, so it hears every frame and has bound the telemetry socket before anyone sends.
+    `reserve_bytes`: the room it leaves on the disk for the logs written after it (tools/hil/diskspace.py)."""
     argv = ["--bus", str(spec), "--out", str(out / "run.mcap"), "--telemetry", str(sock), "--config", str(args.config),
-            "--stats", str(out / "recorder.json"), "--meta", f"timing={args.timing}", "--meta", "launcher=bsm-hil run"]
+            "--stats", str(out / "recorder.json"), "--meta", f"timing={args.timing}", "--meta", "launcher=bsm-hil run",
+            "--reserve-bytes", str(reserve_bytes)]
     profile = getattr(getattr(sc, "bus", None), "profile", "bsm-hil")
     if profile == "odrive-cansimple":  # decode that profile's frames (every frame is recorded raw either way)
         nodes = ",".join(str(n) for n in sc.bus.node_ids)

@@ -49,11 +49,18 @@ from tools.hil.report import (  # noqa: F401 - join_logs, measured_series: re-ex
     T_START,
     join_logs,
     measured_series,
+    recorder_stats,
     report,
+    write_whole,
 )
 from tools.progress import bar
 
 _stop = stop  # the name tests/test_odrive.py imports
+# every output of a run in OUT, removed at its start: a log this run fails to write is then missing, never an
+# earlier run's read as this one's
+PREVIOUS_OUTPUTS = ("injections.json", "recorder.json", "run.mcap", "hil.json", "metrics.json", "timeseries.csv",
+                    "controller/controller.json", "controller/controller.npy", "emulator/emulator.json",
+                    "emulator/emulator.npy")
 
 
 def run_hil(args: Any, sc: Scenario) -> int:
@@ -116,9 +123,13 @@ def _run_hil(args: Any, sc: Scenario) -> int:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "injections.json").unlink(missing_ok=True)
-    for stale in ("emulator/emulator.json", "emulator/emulator.npy"):
+    from tools.hil.diskspace import refusal, reserve_for_recorder
+
+    for stale in PREVIOUS_OUTPUTS:  # this run's outputs replace the earlier run's (never read as this run's)
         (out / stale).unlink(missing_ok=True)
+    if (why := refusal(out, sc, args.timing, external)) is not None:
+        print(f"bsm-hil: {why}", file=sys.stderr)
+        return 2
     quiet = args.quiet
     duration = sc.run.duration_s
     say = (lambda *a: None) if quiet else print
@@ -136,8 +147,7 @@ def _run_hil(args: Any, sc: Scenario) -> int:
     interrupted = False
     LAUNCHER_SENT.update(enable=0, estop=0)
     stop_on_signals()
-    for stale in ("recorder.json", "run.mcap"):  # this run's recording replaces any earlier one
-        (out / stale).unlink(missing_ok=True)
+    missing: dict[str, str] = {}  # outputs not written (a full disk), named in the run's last line
     recorder: Child | None = None
     injector: ProcessInjector | None = None
     tele: list[str] = []
@@ -145,7 +155,7 @@ def _run_hil(args: Any, sc: Scenario) -> int:
     try:
         if getattr(args, "record", True):
             sock = telemetry_path(out)
-            recorder = start_recorder(args, sc, spec, out, sock, quiet)
+            recorder = start_recorder(args, sc, spec, out, sock, quiet, reserve_for_recorder(sc, args.timing, external))
             keep_off(recorder, loop_cpu_for(args, clock))
             tele = ["--telemetry", str(sock)]
             if not recorder.wait_ready(20):
@@ -211,8 +221,8 @@ def _run_hil(args: Any, sc: Scenario) -> int:
         LAUNCHER_CPU["t_stop"] = time.monotonic()
         if injector is not None:
             injector.disarm()
-            (out / "injections.json").write_text(json.dumps({"injections": [i.text for i in injections],
-                                                              "events": injector.events}, indent=1) + "\n")
+            write_whole(out / "injections.json", json.dumps({"injections": [i.text for i in injections],
+                                                              "events": injector.events}, indent=1) + "\n", missing)
         stop(children, bus, estop=died is not None or interrupted,
               odrive_nodes=tuple(sc.bus.node_ids) if sc.bus.profile == "odrive-cansimple" else (),
               cia402_nodes=tuple(sc.bus.node_ids) if sc.bus.profile == "cia402" else ())
@@ -224,7 +234,7 @@ def _run_hil(args: Any, sc: Scenario) -> int:
         LAUNCHER_CPU["tree_s"] = cpu_seconds() + cpu_seconds(children=True)
     for c in children:
         if c.proc.returncode not in (0, None) and not quiet:
-            print(f"  {c.name} exited with {c.proc.returncode}: " + " | ".join(c.lines[-3:]))
+            print(f"  {c.name} exited with {c.proc.returncode}")  # (its lines, the reason among them, are above)
     if injector is not None and injector.killed & {"controller", "emulator"}:
         if not quiet:
             print(f"killed by injection: {', '.join(sorted(injector.killed))}; logs in {out} (no report)")
@@ -235,4 +245,5 @@ def _run_hil(args: Any, sc: Scenario) -> int:
             if c.name == died:
                 print("\n".join(f"  {died}: {x}" for x in c.lines[-10:]), file=sys.stderr)
         return 1
-    return report(out, sc, args, spec, interrupted, external)
+    return report(out, sc, args, spec, interrupted, external,
+                  recorder_stats(out, recorder.stats) if recorder is not None else None, missing=missing)

@@ -17,7 +17,10 @@ from firmware_py.runtime import TICK_COLUMNS
 from hil_contracts.scenario import Scenario
 from plant_emulator.process import TRUTH_COLUMNS
 from tools.analysis.stats import stats
+from tools.hil.diskspace import disk_full_line
 from tools.hil.stalls import find_stalls, stall_line, who_stalled, world_line
+from tools.sim.metrics import compute_metrics, settings
+from tools.sim.report import verdict_table, write_sim_outputs
 from tools.sim.simulator import COLUMNS, SimResult
 
 LAUNCHER_SENT: dict[str, int] = {"enable": 0, "estop": 0}  # frames this launcher put on the bus (for hil.json)
@@ -61,15 +64,13 @@ def measured_series(ctrl: np.ndarray) -> np.ndarray:
     return np.column_stack([cols[n] for n in COLUMNS]).reshape(-1, len(COLUMNS))
 
 
-def cpu_section(cinfo: dict, einfo: dict, out: Path) -> dict[str, Any]:
+def cpu_section(cinfo: dict, einfo: dict, recorder: dict[str, Any] | None) -> dict[str, Any]:
     """user+sys per process over the launcher's wall time (start-up included), and the whole tree's."""
     wall = LAUNCHER_CPU.get("tree_wall_s")
     per = {"controller": cinfo.get("cpu_s"), "emulator": einfo.get("cpu_s"),
            "launcher": LAUNCHER_CPU.get("supervise_s")}
-    rec = out / "recorder.json"
-    if rec.exists():
-        st = json.loads(rec.read_text())
-        per["recorder receive"], per["recorder writer"] = st.get("receive_cpu_s"), st.get("writer_cpu_s")
+    if recorder:
+        per["recorder receive"], per["recorder writer"] = recorder.get("receive_cpu_s"), recorder.get("writer_cpu_s")
     res: dict[str, Any] = {"per_process_s": per, "tree_s": LAUNCHER_CPU.get("tree_s"), "tree_wall_s": wall}
     if wall:
         res["tree_cores"] = LAUNCHER_CPU["tree_s"] / wall
@@ -87,21 +88,59 @@ def _percentiles(x: np.ndarray) -> dict[str, float]:
     return {k: s[k] for k in ("p50", "p90", "p99", "p99.9", "max")} if s["n"] else {}
 
 
+def _metrics_intact(path: Path) -> bool:
+    try:
+        json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def recorder_stats(out: Path, said: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The recorder's statistics: OUT/recorder.json, or (a full disk) what its process printed on stdout."""
+    try:
+        return json.loads((out / "recorder.json").read_text())
+    except (OSError, ValueError):
+        return said
+
+
 def _fault_reason(cinfo: dict) -> str:
     """The first FAULT's reason from the controller's events (one line: the event texts are one line each)."""
     return next((t.split(": ", 1)[-1] for _, t in cinfo.get("events", []) if "-> FAULT" in t), "")
 
 
-def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool, external: bool = False) -> int:
-    from tools.sim.report import write_sim_outputs
+def write_whole(path: Path, text: str, missing: dict[str, str]) -> None:
+    """A small output, whole or not at all (a full disk: the partial file removed, its name in `missing`)."""
+    try:
+        path.write_text(text)
+    except OSError as e:
+        path.unlink(missing_ok=True)
+        missing[path.name] = e.strerror or str(e)
 
-    ctrl, cinfo = _load(out / "controller", "controller")
-    if external:  # a real drive: its counters and truth are not ours to read
-        einfo = {"counters": {}, "events": [], "completed": None}
-        series = measured_series(ctrl)
-    else:
-        truth, einfo = _load(out / "emulator", "emulator")
-        series = join_logs(sc, ctrl, truth)
+
+def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool, external: bool = False,
+           recorder: dict[str, Any] | None = None, missing: dict[str, str] | None = None) -> int:
+    """hil.json and sim's outputs, the summary printed from memory (also when the disk is full: what could not be
+    written is named in one line at the end, exit 1). `recorder`: the recorder's statistics (recorder.json);
+    `missing`: the launcher's own outputs it could not write."""
+    missing = dict(missing or {})
+    try:
+        ctrl, cinfo = _load(out / "controller", "controller")
+        if external:  # a real drive: its counters and truth are not ours to read
+            einfo = {"counters": {}, "events": [], "completed": None}
+            series = measured_series(ctrl)
+        else:
+            truth, einfo = _load(out / "emulator", "emulator")
+            series = join_logs(sc, ctrl, truth)
+    except (OSError, ValueError) as e:  # a log the process could not write (it said why): no verdict from here
+        name = getattr(e, "filename", None) or str(e)
+        full = disk_full_line(out, recorder, {**missing, Path(name).name if name else "a log": "not written by its "
+                                                                                             "process"})
+        print(f"bsm-hil: cannot judge the run: {Path(name).name} is missing or unreadable"
+              + (f" ({e.strerror})" if getattr(e, "strerror", None) else "") + "; no report", file=sys.stderr)
+        if full:
+            print(full, file=sys.stderr)
+        return 1
     if len(series) == 0:
         why = _fault_reason(cinfo)
         print("bsm-hil: the controller never ran the law (no enabled ticks)"
@@ -112,8 +151,7 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool,
     work_us = ctrl[:, ci["work_ns"]] / 1e3
     cc, ec = cinfo["counters"], einfo["counters"]
     res = SimResult(sc, series, tuple(cinfo.get("barrier_hits", (0, 0))), 0, 0.0, ground_truth=not external)
-    summary = write_sim_outputs(out, {sc.controller.law: res}, plots=not args.no_plots)
-    metrics = json.loads((out / "metrics.json").read_text())
+    metrics = {"settings": settings(res), **compute_metrics(res)}  # in memory: the verdict never needs the disk
     hil = {
         "bus": str(spec), "timing": args.timing, "interrupted": interrupted,
         "ticks_with_law": int(len(series)),
@@ -154,17 +192,31 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool,
             if "sync_pause_list" in wc:  # cia402: the world waited for a late SYNC (the master's stall)
                 hil["world"]["sync_pause_list"] = wc["sync_pause_list"][:50]
         hil["controller_own_stalls"] = cinfo.get("own_stalls_total", 0)
-    hil["cpu"] = cpu_section(cinfo, einfo, out)
-    rec_stats = out / "recorder.json"
-    if rec_stats.exists():
-        st = json.loads(rec_stats.read_text())
+    hil["cpu"] = cpu_section(cinfo, einfo, recorder)
+    if recorder:
+        st = recorder
         hil["recording"] = {"file": "run.mcap", "frames": st.get("frames"), "frames_by_id": st.get("frames_by_id"),
                             "telemetry": st.get("telemetry"), "messages": st.get("messages"),
                             "queue_max": st.get("queue_max"), "bus_socket_drops": st.get("bus_socket_drops"),
                             "complete": "bus_socket_drops" in st,
                             "telemetry_dropped_by_senders": {"controller": cinfo.get("telemetry", {}).get("dropped"),
                                                              "emulator": einfo.get("telemetry", {}).get("dropped")}}
-    (out / "hil.json").write_text(json.dumps(hil, indent=1) + "\n")
+        if "write_error" in st:
+            hil["recording"]["write_error"] = st["write_error"]
+            hil["recording"]["messages_lost"] = st.get("messages_lost")
+    # the small files first (the recorder left room for them), then the rest as far as the disk allows
+    write_whole(out / "hil.json", json.dumps(hil, indent=1) + "\n", missing)
+    try:
+        summary = write_sim_outputs(out, {sc.controller.law: res}, plots=not args.no_plots)
+    except OSError as e:
+        for name in ("timeseries.csv", *(() if args.no_plots else ("figures",))):
+            missing[name] = e.strerror or str(e)
+        law = sc.controller.law
+        summary = (f"{sc.name} {law.upper()} at {sc.controller.rate_hz:g} Hz, seed {sc.run.seed}: constraints "
+                   f"{'HELD' if metrics['all_constraints_held'] else 'VIOLATED'}\n{verdict_table(metrics)}")
+        (out / "timeseries.csv").unlink(missing_ok=True)
+        if not _metrics_intact(out / "metrics.json"):
+            write_whole(out / "metrics.json", json.dumps(metrics, indent=2) + "\n", missing)
     if not args.quiet:
         text = summary.split("\nwrote")[0].replace(" sim 0.00 s wall", "")
         if not judged:  # a verdict covers only what was observed
@@ -202,9 +254,15 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool,
                   f"{c['tree_wall_s']:.2f} s); " + ", ".join(f"{k} {v:.3f}" for k, v in c["per_process_cores"].items())
                   + (f" (supervising {c['launcher_supervising_cores']:.3f}, start-up {c['launcher_startup_s']:.2f} s)"
                      if "launcher_supervising_cores" in c else ""))
-        print(f"wrote metrics.json, timeseries.csv, hil.json and figures to {out}")
+        if not missing:
+            print(f"wrote metrics.json, timeseries.csv, hil.json and figures to {out}")
+    full = disk_full_line(out, recorder, missing)
+    if full:  # the disk filled up: what was kept, in one line; the run's own verdict was printed above
+        print(full, file=sys.stderr)
     if interrupted:
         return 130
+    if full:
+        return 1
     if args.check and hil["verdict"] != "HELD":
         return 1
     faulted = hil.get("controller", {}).get("fault_bits") or []

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import os
 import resource
@@ -38,6 +39,7 @@ from tools.recording.pipe import (
     parse_nodes,
 )
 
+STATS_LINE = "STATS "          # the writer's statistics on stdout, when its --stats-out file cannot be written
 HOLD_BACK_NS = 3_000_000     # the writer sorts items this far back before writing them
 _LOOP_INDEX = tuple(CTRL_FIELDS.index(f) for f in ml.LOOP_FIELDS[1:])
 
@@ -83,14 +85,14 @@ class RecordWriter:
 
     def __init__(self, out: Path, decoder: ml.FrameDecoder, channel: str, chunk_size: int,
                  meta: dict[str, dict[str, str]], dbc: Path | None = None, live: Any = None,
-                 status_tty: str | None = None) -> None:
+                 status_tty: str | None = None, reserve_bytes: int = 0) -> None:
         library = f"bsm-hil recorder {versions()['bsm-hil']}; MCAP writer {ml.McapSink.__module__}.McapSink"
         if live is not None:  # the live view: the same messages, also to the Foxglove server (tools/recording/live.py)
             from tools.recording.live import LiveSink
 
-            self.sink: ml.McapSink = LiveSink(out, library, live, chunk_size=chunk_size)
+            self.sink: ml.McapSink = LiveSink(out, library, live, chunk_size=chunk_size, reserve_bytes=reserve_bytes)
         else:
-            self.sink = ml.McapSink(out, library=library, chunk_size=chunk_size)
+            self.sink = ml.McapSink(out, library=library, chunk_size=chunk_size, reserve_bytes=reserve_bytes)
         self.status = None
         if status_tty:
             from tools.recording.live import StatusLine
@@ -265,11 +267,13 @@ class RecordWriter:
         if self.sink.error is not None:  # disk full (or a file-size limit): what was kept is readable
             e = self.sink.error
             s["write_error"] = f"{e.strerror or e} (errno {e.errno})"
+            s["reserve_hit"] = self.sink.reserve_hit
         ru = resource.getrusage(resource.RUSAGE_SELF)
         s["writer_cpu_s"] = round(ru.ru_utime + ru.ru_stime, 3)
         self.sink.metadata("recorder_stats", {k: json.dumps(v) for k, v in s.items()})
         self.sink.metadata("clocks_end", {"realtime_minus_monotonic_ns_end": str(realtime_minus_monotonic_ns())})
         self.sink.finish()
+        s["summary_written"] = self.sink.summary_written
         return s
 
 
@@ -289,6 +293,7 @@ def writer_main(argv: list[str]) -> int:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8765)
     p.add_argument("--status-tty", help="write the status line to this terminal device")
+    p.add_argument("--reserve-bytes", type=int, default=0, help="leave this much free on the file system")
     args = p.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the receive process decides when to stop (END record);
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the whole process group
@@ -308,7 +313,7 @@ def writer_main(argv: list[str]) -> int:
         print(f"live view: ws://{args.host}:{live.port} (Foxglove: Open connection, Foxglove WebSocket; "
               f"layout docs/foxglove/bsm-hil-layout.json)", file=sys.stderr, flush=True)
     dbc = Path(args.dbc) if args.dbc else codec.DBC_PATH
-    kw = {"dbc": dbc, "live": live, "status_tty": args.status_tty}
+    kw = {"dbc": dbc, "live": live, "status_tty": args.status_tty, "reserve_bytes": args.reserve_bytes}
     fd = args.writer
     decoder = ml.FrameDecoder(args.dbc, args.encoder_cpr, parse_nodes(args.dbc_nodes))
     buf = bytearray()
@@ -355,7 +360,9 @@ def writer_main(argv: list[str]) -> int:
         live.stop()
     try:
         Path(args.stats_out).write_text(json.dumps(stats, indent=1) + "\n")
-    except OSError as e:
-        print(f"recorder: cannot write the statistics to {args.stats_out}: {e.strerror or e}", file=sys.stderr)
+    except OSError:  # a full disk: the statistics go to the receive process on stdout instead (Recorder.stop)
+        with contextlib.suppress(OSError):
+            Path(args.stats_out).unlink(missing_ok=True)
+        print(STATS_LINE + json.dumps(stats, separators=(",", ":")), flush=True)
     return 0
 

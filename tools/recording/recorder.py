@@ -76,7 +76,7 @@ from tools.recording.pipe import (
     pipe_frame_fields,
     pipe_record,
 )
-from tools.recording.record_writer import writer_main
+from tools.recording.record_writer import STATS_LINE, writer_main
 from tools.recording.rx_ns import FloatSource, ns_reader
 
 RX_BATCH_S = 0.002           # the receive thread gathers a batch this long between drains (senders hold ~8 ms)
@@ -93,7 +93,7 @@ class Recorder:
                  run_metadata: dict[str, dict[str, str]] | None = None, chunk_size: int = ml.CHUNK_SIZE,
                  bus_rcvbuf: int = BUS_RCVBUF, stats_path: str | Path | None = None,
                  dbc_nodes: tuple[int, ...] = (), live: tuple[str, int] | None = None,
-                 status_tty: str | None = None) -> None:
+                 status_tty: str | None = None, reserve_bytes: int = 0) -> None:
         self.out = Path(out)
         self.bus = bus
         self.channel = channel
@@ -133,6 +133,8 @@ class Recorder:
             argv += ["--live", "--host", live[0], "--port", str(live[1])]
         if status_tty:
             argv += ["--status-tty", status_tty]
+        if reserve_bytes:
+            argv += ["--reserve-bytes", str(reserve_bytes)]
         root = Path(__file__).resolve().parents[2]
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
         self.writer = subprocess.Popen(argv, pass_fds=(r,), cwd=root, env=env, stdout=subprocess.PIPE, text=True)
@@ -330,11 +332,14 @@ class Recorder:
         except subprocess.TimeoutExpired:
             self.writer.kill()
             self.writer.wait()
+        said = self.writer.stdout.read()  # (it has exited: EOF at once)
         self.writer.stdout.close()
         try:
             merged = json.loads(self.stats_path.read_text())
         except (OSError, ValueError):
-            merged = {**s, "writer_exit": self.writer.returncode}
+            line = next((x for x in said.splitlines() if x.startswith(STATS_LINE)), None)
+            merged = (json.loads(line[len(STATS_LINE):]) if line is not None
+                      else {**s, "writer_exit": self.writer.returncode})
         if self._own_stats:
             self.stats_path.unlink(missing_ok=True)
         return merged
@@ -423,7 +428,8 @@ def run_record(args: argparse.Namespace) -> int:
             rec = Recorder(out, bus, str(spec), telemetry_sock, dbc, cpr, meta, args.chunk_size,
                            stats_path=args.stats, dbc_nodes=parse_nodes(args.dbc_nodes),
                            live=(args.host, args.port) if getattr(args, "live", False) else None,
-                           status_tty=getattr(args, "status_tty", None))
+                           status_tty=getattr(args, "status_tty", None),
+                           reserve_bytes=getattr(args, "reserve_bytes", 0) or 0)
         except (RuntimeError, BrokenPipeError) as e:
             print(f"bsm-hil record: {args.out}: {e}", file=sys.stderr)
             return 2
@@ -445,11 +451,10 @@ def run_record(args: argparse.Namespace) -> int:
                 os.unlink(args.telemetry)
             except OSError:
                 pass
+    if args.stats and not Path(args.stats).exists():  # a full disk: the statistics to the launcher on stdout
+        print(STATS_LINE + json.dumps(stats, separators=(",", ":")), flush=True)
     if "write_error" in stats:  # disk full: the loop never waited for us; say what the file holds
-        kept = stats["messages"] - stats["messages_lost"]
-        print(f"bsm-hil record: {args.out}: {stats['write_error']}: kept the first {kept} messages (the file is "
-              f"readable up to its last complete chunk; `bsm-hil recover` finishes it), lost "
-              f"{stats['messages_lost']} messages after that", file=sys.stderr, flush=True)
+        print(f"bsm-hil record: {args.out}: {disk_full_line(stats)}", file=sys.stderr, flush=True)
         return 1
     if "telemetry" not in stats:  # the writer process died: its statistics never came
         print(f"bsm-hil record: {args.out}: the writer process ended with {stats.get('writer_exit')}; the file is "
@@ -461,6 +466,15 @@ def run_record(args: argparse.Namespace) -> int:
               f"({', '.join(f'{k} {v}' for k, v in tel.items()) or 'none'}), {stats['messages']} messages, "
               f"queue max {stats['queue_max']}, socket drops {stats['bus_socket_drops']}, to {args.out}", flush=True)
     return 0
+
+
+def disk_full_line(stats: dict[str, Any]) -> str:
+    """What a recording that met a full disk holds (the recorder's statistics), in one line."""
+    kept = stats["messages"] - stats["messages_lost"]
+    how = ("finished with its summary: readable as is" if stats.get("summary_written") else
+           "readable up to its last complete chunk; `bsm-hil recover` finishes it")
+    return (f"{stats['write_error']}: kept the first {kept} messages ({how}), lost {stats['messages_lost']} "
+            "messages after that")
 
 
 def main(argv: list[str] | None = None) -> int:

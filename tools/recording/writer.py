@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import struct
@@ -95,7 +96,7 @@ class McapSink:
     counted in `clamped`); the header's `library` is set."""
 
     def __init__(self, path: str | Path, library: str, chunk_size: int = CHUNK_SIZE,
-                 compression: str = "zstd") -> None:
+                 compression: str = "zstd", reserve_bytes: int = 0) -> None:
         if compression not in ("zstd", "lz4", "none"):
             raise ValueError(f"unknown compression {compression!r}")
         self.path = Path(path)
@@ -122,24 +123,33 @@ class McapSink:
         self.messages = 0
         self.chunks = 0
         self.finished = False
+        self.summary_written = False
         # a failed write (disk full: ENOSPC, EDQUOT; a file-size limit: EFBIG) ends the writing, not the
         # process: the file is cut back to its last complete record (readable, `bsm-hil recover` finishes it),
         # every later message is counted in `lost` and dropped
         self.error: OSError | None = None
         self.lost = 0
+        # `reserve_bytes`: the space this file leaves free on its file system (bsm-hil run: the controller's and the
+        # emulator's logs and the report, written after the recording). Checked before each chunk is written (one
+        # statvfs per chunk); a chunk that would eat into it ends the writing as a full disk does (ENOSPC), so the
+        # summary and the other logs still fit
+        self.reserve_bytes = reserve_bytes
+        self.reserve_hit = False
+        self._kept_end = 0   # log time of the last message in a written chunk (the statistics' end time)
         self._file.write(MAGIC)
         self._file.write(pack_record(OP_HEADER, pack_str(PROFILE) + pack_str(library)))
 
-    def _emit(self, *parts: bytes) -> bool:
-        """Write whole records, or nothing: on an OSError the file is cut back and `error` set."""
-        if self.error is not None:
+    def _emit(self, *parts: bytes, after_error: bool = False) -> bool:
+        """Write whole records, or nothing: on an OSError the file is cut back and `error` set. Once the writing has
+        ended on an error only the closing records are still tried (`after_error`: metadata, summary, footer)."""
+        if self.error is not None and not after_error:
             return False
         start = self._file.tell()
         try:
             for part in parts:
                 self._file.write(part)
         except OSError as e:
-            self.error = e
+            self.error = self.error or e
             try:
                 self._file.truncate(start)
             except OSError:
@@ -214,8 +224,6 @@ class McapSink:
             packed = lz4.frame.compress(data)
         else:
             packed = data
-        if self._first_time is None:
-            self._first_time = self._chunk_start
         start_offset = self._file.tell()
         body = (struct.pack("<QQQI", self._chunk_start, self._chunk_end, len(data), zlib.crc32(data))
                 + pack_str(self._compression) + U64.pack(len(packed)))
@@ -231,12 +239,17 @@ class McapSink:
             offsets.append(U16.pack(cid) + U64.pack(pos))
             parts.append(rec)
             pos += len(rec)
-        if not self._emit(head, packed, b"".join(parts)):
-            self.lost += sum(len(flat) for flat in self._index.values()) // 2
+        if self._would_eat_reserve(chunk_length + pos - index_start) or not self._emit(head, packed, b"".join(parts)):
+            for cid, flat in self._index.items():  # the statistics count what the file holds
+                self._counts[cid] -= len(flat) // 2
+                self.lost += len(flat) // 2
             self._chunk = []
             self._index = {}
             self._chunk_bytes = 0
             return
+        self._kept_end = self._chunk_end
+        if self._first_time is None:
+            self._first_time = self._chunk_start
         offs = b"".join(offsets)
         self._chunk_indexes.write(pack_record(0x08, struct.pack("<QQQQ", self._chunk_start, self._chunk_end,
                                                                 start_offset, chunk_length)
@@ -248,10 +261,25 @@ class McapSink:
         self._index = {}
         self._chunk_bytes = 0
 
+    def _would_eat_reserve(self, size: int) -> bool:
+        """True (and the writing ends, as on ENOSPC) when writing `size` bytes would leave less than the reserve."""
+        if not self.reserve_bytes or self.error is not None:
+            return False
+        try:
+            st = os.statvfs(self.path.parent)
+        except OSError:
+            return False
+        if st.f_bavail * st.f_frsize - size >= self.reserve_bytes:
+            return False
+        self.reserve_hit = True
+        self.error = OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} (stopped {self.reserve_bytes / 1e6:.1f} MB "
+                                           "short of full: the room kept for the run's other logs)")
+        return True
+
     def metadata(self, name: str, data: dict[str, str]) -> None:
         offset = self._file.tell()
         rec = pack_record(OP_METADATA, pack_str(name) + pack_str_map({k: str(v) for k, v in data.items()}))
-        if not self._emit(rec):
+        if not self._emit(rec, after_error=True):
             return
         self._metadata_indexes.append(pack_record(0x0D, U64.pack(offset) + U64.pack(len(rec)) + pack_str(name)))
 
@@ -278,17 +306,17 @@ class McapSink:
             return
         self.finished = True
         self._close_chunk()
-        if self.error is not None or not self._emit(pack_record(OP_DATA_END, U32.pack(0))):
-            self._chunk_indexes.close()
-            self._file.close()  # no summary: a file cut after its last complete chunk (readable, recoverable)
-            return
-        summary_start = self._file.tell()
+        # after a full disk too: the file was cut back to its last whole record, and DataEnd, the summary and the
+        # footer (a few kB, written as one) often still fit (the reserve makes sure of it); if they do not, the file
+        # ends after its last complete chunk (readable, `bsm-hil recover` finishes it)
+        data_end = pack_record(OP_DATA_END, U32.pack(0))
+        summary_start = self._file.tell() + len(data_end)
         groups: list[tuple[int, bytes]] = []
         counts = b"".join(U16.pack(c) + U64.pack(n) for c, n in self._counts.items())
-        stats = (U64.pack(self.messages) + U16.pack(len(self._schemas)) + U32.pack(len(self._channels))
+        stats = (U64.pack(self.kept) + U16.pack(len(self._schemas)) + U32.pack(len(self._channels))
                  + U32.pack(len(self._attachment_indexes)) + U32.pack(len(self._metadata_indexes))
                  + U32.pack(self.chunks)
-                 + U64.pack(self._first_time or 0) + U64.pack(self.last_log_time if self.messages else 0)
+                 + U64.pack(self._first_time or 0) + U64.pack(self._kept_end if self.kept else 0)
                  + U32.pack(len(counts)) + counts)
         self._chunk_indexes.seek(0)
         chunk_indexes = [self._chunk_indexes.read()] if self.chunks else []
@@ -307,7 +335,8 @@ class McapSink:
         summary += offsets
         footer_head = OPLEN.pack(OP_FOOTER, 20) + struct.pack("<QQ", summary_start, summary_offset_start)
         crc = zlib.crc32(footer_head, zlib.crc32(summary))
-        self._emit(bytes(summary) + footer_head + U32.pack(crc) + MAGIC)
+        self.summary_written = self._emit(data_end + bytes(summary) + footer_head + U32.pack(crc) + MAGIC,
+                                          after_error=True)
         self._file.close()
 
 
