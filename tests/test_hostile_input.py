@@ -387,3 +387,79 @@ def test_a_process_log_is_written_whole_or_not_at_all_on_a_full_disk(tmp_path):
             write_outputs(mnt / "c", "controller", np.zeros((4000, 8)), tuple("abcdefgh"), {"counters": {}})
         assert (mnt / "c" / "controller.json").exists()   # the small file, from which the counters come, first
         assert not (mnt / "c" / "controller.npy").exists()  # no half file
+
+
+# --- issue 23 #5: two runs at once ------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _holder(code: str, env: dict | None = None):
+    """Another process (another run's launcher, as far as the locks go) that runs `code`, prints READY and waits."""
+    p = subprocess.Popen([sys.executable, "-c", code + "\nprint('READY', flush=True)\nimport time; time.sleep(60)"],
+                         cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
+    try:
+        assert p.stdout.readline().strip() == "READY"
+        yield p
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_a_second_run_into_the_same_out_is_refused_in_one_line_and_a_dead_runs_lock_is_taken_over(tmp_path):
+    from tools.hil.locks import lock_out, release_all
+
+    _needs_netns()
+    out = tmp_path / "o"
+    out.mkdir()
+    with _holder(f"from pathlib import Path; from tools.hil.locks import lock_out; assert lock_out(Path({str(out)!r})) "
+                 "is None") as other:
+        r = _bsm_run("--config", str(CONFIG / "digital-1k.yaml"), "--duration", "1", "--out", str(out), "--no-plots")
+        err = r.stderr.strip()
+        assert r.returncode == 2 and f"another run (pid {other.pid}" in one_line(err), r.stdout + err
+        assert not (out / "controller").exists()
+    # the holder was killed: its flock went with it, and the next run takes the lock
+    assert lock_out(out) is None
+    release_all()
+
+
+def test_a_second_realtime_loop_gets_the_other_cpu_or_shares_one_with_a_warning(tmp_path, monkeypatch, capsys):
+    import argparse
+    import tempfile
+
+    from tools.hil.locks import release_all
+    from tools.hil.placement import place_loop
+
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("one CPU: nothing to place a second loop on")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # this test's own claims, not a real run's
+    args = argparse.Namespace(timing="realtime", cpu=None)
+    claim = "import sys; from tools.hil.locks import claim_cpu; assert claim_cpu([{}])[0] == {}"
+    with _holder(claim.format(cpus[-1], cpus[-1]), {"TMPDIR": str(tmp_path)}) as first:
+        p = place_loop(args, "world")
+        assert p.cpu == cpus[-2] and p.shared_with == []
+        release_all()
+        with _holder(claim.format(cpus[-2], cpus[-2]), {"TMPDIR": str(tmp_path)}):
+            p = place_loop(argparse.Namespace(timing="realtime", cpu=None), "world")
+            if len(cpus) == 2:  # every CPU holds another run's loop: shared, said on stderr and in hil.json
+                assert p.cpu == cpus[-1] and len(p.shared_with) == 1 and p.shared_with[0].startswith(f"{first.pid} ")
+                err = capsys.readouterr().err
+                assert "WARNING" in one_line(err.strip()) and f"CPU {cpus[-1]}" in err
+    release_all()
+
+
+def test_a_starved_controller_is_named_in_the_verdict():
+    from tools.hil.placement import scheduling
+    from tools.hil.report import _starved_note
+
+    def snaps(wait_ms):
+        a = {"on_cpu_ns": 0, "run_queue_wait_ns": 0, "involuntary_switches": 0}
+        b = {"on_cpu_ns": 10**9, "run_queue_wait_ns": int(wait_ms * 1e6), "involuntary_switches": 40}
+        return {"start": {"controller": a, "steal_ns": 0}, "end": {"controller": b, "steal_ns": 0}}
+
+    starved = scheduling(snaps(400.0), 5.0)["scheduling"]
+    quiet = scheduling(snaps(3.0), 5.0)["scheduling"]
+    assert starved["controller_starved"] and not quiet["controller_starved"]
+    note = _starved_note({"scheduling": starved, "loop_cpu": 1})
+    assert note.startswith("the controller was starved") and "400 ms" in note
+    assert _starved_note({"scheduling": quiet, "loop_cpu": 1}) == ""
+    shared = _starved_note({"scheduling": quiet, "loop_cpu": 1, "shared_with_runs": ["123 2026-12-22 05:00:00"]})
+    assert "another realtime run (pid 123" in shared

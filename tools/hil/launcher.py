@@ -42,7 +42,7 @@ from tools.hil.children import (  # noqa: F401 - stop: re-exported for callers
     terminate,
 )
 from tools.hil.injector import ProcessInjector
-from tools.hil.placement import keep_off, loop_cpu_for, resolve_clock
+from tools.hil.placement import keep_off, place_loop, resolve_clock, sched_snapshot, scheduling
 from tools.hil.report import (  # noqa: F401 - join_logs, measured_series: re-exported for callers
     LAUNCHER_CPU,
     LAUNCHER_SENT,
@@ -124,12 +124,17 @@ def _run_hil(args: Any, sc: Scenario) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     from tools.hil.diskspace import refusal, reserve_for_recorder
+    from tools.hil.locks import lock_out
 
+    if (why := lock_out(out)) is not None:  # one run per --out: before anything in it is touched
+        print(f"bsm-hil: {why}", file=sys.stderr)
+        return 2
     for stale in PREVIOUS_OUTPUTS:  # this run's outputs replace the earlier run's (never read as this run's)
         (out / stale).unlink(missing_ok=True)
     if (why := refusal(out, sc, args.timing, external)) is not None:
         print(f"bsm-hil: {why}", file=sys.stderr)
         return 2
+    placement = place_loop(args, clock)  # before any child starts: the loop's CPU, claimed for this run
     quiet = args.quiet
     duration = sc.run.duration_s
     say = (lambda *a: None) if quiet else print
@@ -147,6 +152,7 @@ def _run_hil(args: Any, sc: Scenario) -> int:
     interrupted = False
     LAUNCHER_SENT.update(enable=0, estop=0)
     stop_on_signals()
+    sched: dict[str, Any] = {}  # the scheduler's view of the loop's processes, at the Enable and at the stop
     missing: dict[str, str] = {}  # outputs not written (a full disk), named in the run's last line
     recorder: Child | None = None
     injector: ProcessInjector | None = None
@@ -156,12 +162,12 @@ def _run_hil(args: Any, sc: Scenario) -> int:
         if getattr(args, "record", True):
             sock = telemetry_path(out)
             recorder = start_recorder(args, sc, spec, out, sock, quiet, reserve_for_recorder(sc, args.timing, external))
-            keep_off(recorder, loop_cpu_for(args, clock))
+            keep_off(recorder, placement.cpu)
             tele = ["--telemetry", str(sock)]
             if not recorder.wait_ready(20):
                 died = "recorder"
         ctrl_args = child_args(args, spec, out / "controller", clock) + tele
-        loop_cpu = loop_cpu_for(args, clock)
+        loop_cpu = placement.cpu
         if loop_cpu is not None:
             ctrl_args += ["--cpu", str(loop_cpu)]
         if died is None:
@@ -185,6 +191,7 @@ def _run_hil(args: Any, sc: Scenario) -> int:
             injector.arm()
             t_run = time.monotonic()
             LAUNCHER_CPU["at_enable_s"], LAUNCHER_CPU["t_enable"] = cpu_seconds(), t_run
+            sched["start"] = sched_snapshot(children, loop_cpu)
             # realtime: the run ends when the emulator's world time has covered the duration (WORLD_DONE; on the
             # world clock that is later than the wall time by the world's pauses, bounded by 1.5 x + 5 s)
             span = ((1.5 * duration + 5.0 if clock == "world" else duration + 5.0) if args.timing == "realtime"
@@ -214,6 +221,8 @@ def _run_hil(args: Any, sc: Scenario) -> int:
         interrupted = True
     finally:
         ignore_stop_signals()
+        if "start" in sched:
+            sched["end"] = sched_snapshot(children, loop_cpu)
         if pb is not None:
             pb.close()
         LAUNCHER_CPU["supervise_s"] = cpu_seconds()
@@ -246,4 +255,6 @@ def _run_hil(args: Any, sc: Scenario) -> int:
                 print("\n".join(f"  {died}: {x}" for x in c.lines[-10:]), file=sys.stderr)
         return 1
     return report(out, sc, args, spec, interrupted, external,
-                  recorder_stats(out, recorder.stats) if recorder is not None else None, missing=missing)
+                  recorder_stats(out, recorder.stats) if recorder is not None else None,
+                  {**placement.as_dict(), **scheduling(sched, LAUNCHER_CPU.get("t_stop", 0) - t_run)}
+                  if "end" in sched else placement.as_dict(), missing)

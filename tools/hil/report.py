@@ -18,6 +18,7 @@ from hil_contracts.scenario import Scenario
 from plant_emulator.process import TRUTH_COLUMNS
 from tools.analysis.stats import stats
 from tools.hil.diskspace import disk_full_line
+from tools.hil.locks import describe
 from tools.hil.stalls import find_stalls, stall_line, who_stalled, world_line
 from tools.sim.metrics import compute_metrics, settings
 from tools.sim.report import verdict_table, write_sim_outputs
@@ -104,6 +105,22 @@ def recorder_stats(out: Path, said: dict[str, Any] | None) -> dict[str, Any] | N
         return said
 
 
+def _starved_note(hil: dict[str, Any]) -> str:
+    """'the controller was starved: ...' when it waited for its CPU long enough, or shared it with another run."""
+    s = hil.get("scheduling", {})
+    shared = hil.get("shared_with_runs") or []
+    if not s.get("controller_starved") and not shared:
+        return ""
+    wait = s.get("controller", {}).get("run_queue_wait_ms")
+    parts = []
+    if s.get("controller_starved"):
+        parts.append(f"waited {wait:.0f} ms of {s.get('run_s', 0):.1f} s runnable for CPU {hil.get('loop_cpu')} "
+                     f"({s['controller']['involuntary_switches']} involuntary switches)")
+    if shared:
+        parts.append(f"that CPU also ran the loop of another realtime run ({'; '.join(map(describe, shared))})")
+    return "the controller was starved: " + "; ".join(parts) + "; read the verdict as the host's, not the law's"
+
+
 def _fault_reason(cinfo: dict) -> str:
     """The first FAULT's reason from the controller's events (one line: the event texts are one line each)."""
     return next((t.split(": ", 1)[-1] for _, t in cinfo.get("events", []) if "-> FAULT" in t), "")
@@ -119,9 +136,11 @@ def write_whole(path: Path, text: str, missing: dict[str, str]) -> None:
 
 
 def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool, external: bool = False,
-           recorder: dict[str, Any] | None = None, missing: dict[str, str] | None = None) -> int:
+           recorder: dict[str, Any] | None = None, placement: dict[str, Any] | None = None,
+           missing: dict[str, str] | None = None) -> int:
     """hil.json and sim's outputs, the summary printed from memory (also when the disk is full: what could not be
     written is named in one line at the end, exit 1). `recorder`: the recorder's statistics (recorder.json);
+    `placement`: the loop's CPU, the other runs sharing it and the scheduler's view (tools/hil/placement.py);
     `missing`: the launcher's own outputs it could not write."""
     missing = dict(missing or {})
     try:
@@ -181,6 +200,10 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool,
     held = metrics["all_constraints_held"]
     hil["duration_covered_s"] = covered
     hil["verdict"] = ("HELD" if held else "VIOLATED") if judged else "NOT JUDGED"
+    hil.update(placement or {})
+    starved = _starved_note(hil)
+    if starved and (hil["verdict"] != "HELD" or cinfo["fault_bits"]):  # a verdict read against what the host did
+        hil["verdict_note"] = starved
     if args.timing == "realtime":  # lockstep is immune to host stalls by construction
         hil["host_stalls"] = find_stalls(ctrl, period, ec, cinfo["final_state"], world=cinfo.get("clock") == "world")
         hil["clock"] = cinfo.get("clock", "wall")
@@ -248,6 +271,8 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool,
             if not judged:
                 print(f"NOTE: the law ran for {covered:.2f} s of {sc.run.duration_s:g} s; "
                       "the verdicts above cover only that part")
+        if "verdict_note" in hil:
+            print(f"NOTE: {hil['verdict_note']}")
         c = hil["cpu"]
         if c.get("tree_cores") is not None:
             print(f"CPU [cores]: whole tree {c['tree_cores']:.3f} (user+sys {c['tree_s']:.2f} s over "
@@ -269,6 +294,8 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool,
     if (hil["verdict"] == "VIOLATED" or faulted) and not getattr(args, "no_fail", False):
         why = ("constraints VIOLATED" if hil["verdict"] == "VIOLATED"
                else f"controller FAULT {faulted}: {_fault_reason(cinfo)}")
+        if "verdict_note" in hil:
+            why += f", {hil['verdict_note']}"
         print(f"bsm-hil: exit 1: {why} (--no-fail exits 0 for a run that did not hold)", file=sys.stderr)
         return 1
     return 0
