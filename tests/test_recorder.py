@@ -427,3 +427,35 @@ def codec_db(path: Path):  # noqa: ANN201 - a cantools database
     import cantools
 
     return cantools.database.load_file(str(path))
+
+
+def test_the_writers_fast_paths_write_what_the_slow_ones_wrote():
+    """The recorder's writer formats numbers with orjson and decodes ODrive frames with compiled decoders
+    (benchmarks/bench_record_writer.py): the messages parse to the values json.dumps and cantools give, NaN and
+    inf as null, integer fields as integers, a short frame marked invalid."""
+    import random
+
+    from tools.recording.format import _INT_FIELDS
+
+    rng = random.Random(3)
+    fmt = ml.NumericFormatter(ml.STATE_FIELDS)
+    for special in (None, math.nan, math.inf, -math.inf):
+        vals = [float(rng.randrange(1000)) for _ in ml.STATE_FIELDS]
+        vals[5] = rng.uniform(-1, 1) * 1e-7
+        if special is not None:
+            vals[3] = vals[9] = special
+        got = json.loads(fmt(tuple(vals)))
+        for f, v in zip(ml.STATE_FIELDS, vals, strict=True):
+            want = None if not math.isfinite(v) else int(v) if f in _INT_FIELDS else v
+            assert got[f] == want and type(got[f]) is type(want), (f, got[f], v)
+    dec = ml.FrameDecoder(codec.DBC_PATH.with_name("odrive_cansimple.dbc"), None, (2, 3))
+    assert dec._fast  # every CANSimple message is compiled
+    for fid in dec.names:
+        for n in (8, 8, 8, 2):
+            data = rng.randbytes(n)
+            fast = json.loads(dec.decode(fid, data, 7))
+            compiled, dec._fast = dec._fast, {}
+            slow = json.loads(dec.decode(fid, data, 7))
+            dec._fast = compiled
+            assert fast.keys() == slow.keys() and all(
+                fast[k] == slow[k] and type(fast[k]) is type(slow[k]) for k in slow), (fid, data, fast, slow)

@@ -16,6 +16,8 @@ import struct
 from collections.abc import Iterable
 from typing import Any
 
+import orjson
+
 from can_dbc import codec
 from hil_contracts.records import CTRL_LOOP, CTRL_TICK, TRUTH
 
@@ -177,9 +179,8 @@ def channel_metadata(topic: str, schema: dict[str, Any], source: str | None = No
 
 
 # --- fast JSON formatting ------------------------------------------------------------------------
-def _json_template(fields: tuple[str, ...]) -> str:
-    """'{"a":%d,"b":%r,...}': ints as %d, floats as %r (repr, valid JSON for finite values)."""
-    return "{" + ",".join(f'"{f}":%d' if f in _INT_FIELDS else f'"{f}":%r' for f in fields) + "}"
+_INF = math.inf
+_dumps = orjson.dumps
 
 
 def finite_or_none(v: float) -> float | None:
@@ -187,22 +188,31 @@ def finite_or_none(v: float) -> float | None:
 
 
 class NumericFormatter:
-    """Formats a tuple of numbers in a fixed field order as JSON (about 3x faster than json.dumps).
+    """Formats a tuple of numbers in a fixed field order as JSON, the recorder's hot path (three per tick).
 
-    NaN and inf are written as null; the slow path is only taken when the sum is not finite."""
+    orjson writes the numbers (shortest round-trip text, as repr; NaN and inf as null) in one C call, and one
+    bytes template puts the field names between them: 4-5x faster than the %r template it replaced, which was
+    ~60 % of the writer's CPU (benchmarks/bench_record_writer.py). Integer fields are written as integers. A value
+    orjson refuses (an integer field beyond 64 bits) takes the json.dumps path."""
 
-    __slots__ = ("fields", "_tpl")
+    __slots__ = ("fields", "_tpl", "_ints")
 
     def __init__(self, fields: tuple[str, ...]) -> None:
         self.fields = fields
-        self._tpl = _json_template(fields)
+        self._tpl = ("{" + ",".join(f'"{f}":%s' for f in fields) + "}").encode()
+        self._ints = tuple(i for i, f in enumerate(fields) if f in _INT_FIELDS)
 
     def __call__(self, values: tuple[float, ...]) -> bytes:
-        if math.isfinite(sum(values)):
-            return (self._tpl % values).encode()
-        return json.dumps({f: (finite_or_none(v) if isinstance(v, float) else v)
-                           for f, v in zip(self.fields, values, strict=True)},
-                          separators=(",", ":"), allow_nan=False).encode()
+        vals = list(values)
+        for i in self._ints:
+            x = vals[i]
+            vals[i] = int(x) if -_INF < x < _INF else None
+        try:
+            return self._tpl % tuple(_dumps(vals)[1:-1].split(b","))
+        except (TypeError, orjson.JSONEncodeError):
+            return json.dumps({f: (finite_or_none(v) if isinstance(v, float) else v)
+                               for f, v in zip(self.fields, vals, strict=True)},
+                              separators=(",", ":"), allow_nan=False).encode()
 
 
 _BYTE_STR = tuple(str(i) for i in range(256))
@@ -228,16 +238,28 @@ def json_bool(v: bool) -> str:
     return "true" if v else "false"
 
 
+_RAW_MIDDLE: dict[tuple, str] = {}  # the constant part of /can/rx messages, per (channel, id, name, flags, dlc, len)
+
+
 def raw_frame_json(seq: int, t_rx_ns: int, mono_ns: int, channel: str, fid: int, name: str, is_extended: bool,
                    is_rtr: bool, is_error: bool, is_fd: bool, brs: bool, esi: bool, dlc: int, data: bytes) -> bytes:
     """One /can/rx message (the field order of RAW_FIELDS; `channel` and `name` must be JSON-safe).
 
-    `dlc` is the DLC code: python-can's `dlc` for classic frames (an RTR frame has no data but a DLC)."""
+    `dlc` is the DLC code: python-can's `dlc` for classic frames (an RTR frame has no data but a DLC). The fields
+    that repeat from frame to frame are formatted once per kind of frame (a bounded cache: a flood of random ids
+    only clears it)."""
     n = len(data)
-    return (f'{{"seq":{seq},"t_rx_ns":{t_rx_ns},"mono_ns":{mono_ns},"channel":"{channel}","id":{fid},'
-            f'"name":"{name}","is_extended":{json_bool(is_extended)},"is_rtr":{json_bool(is_rtr)},"is_error":{json_bool(is_error)},'
-            f'"is_fd":{json_bool(is_fd)},"brs":{json_bool(brs)},"esi":{json_bool(esi)},"dlc":{dlc},"len":{n},'
-            f'"data":"{_B64(data).decode()}","bytes":[{",".join([_BYTE_STR[b] for b in data])}]}}').encode()
+    key = (channel, fid, name, is_extended, is_rtr, is_error, is_fd, brs, esi, dlc, n)
+    mid = _RAW_MIDDLE.get(key)
+    if mid is None:
+        if len(_RAW_MIDDLE) >= 4096:
+            _RAW_MIDDLE.clear()
+        mid = _RAW_MIDDLE[key] = (
+            f',"channel":"{channel}","id":{fid},"name":"{name}","is_extended":{json_bool(is_extended)},'
+            f'"is_rtr":{json_bool(is_rtr)},"is_error":{json_bool(is_error)},"is_fd":{json_bool(is_fd)},'
+            f'"brs":{json_bool(brs)},"esi":{json_bool(esi)},"dlc":{dlc},"len":{n},"data":"')
+    return (f'{{"seq":{seq},"t_rx_ns":{t_rx_ns},"mono_ns":{mono_ns}{mid}{_B64(data).decode()}","bytes":'
+            f'[{",".join([_BYTE_STR[b] for b in data])}]}}').encode()
 
 
 def json_safe(s: str) -> str:

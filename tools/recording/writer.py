@@ -47,6 +47,8 @@ from tools.recording.format import (
     raw_frame_json,
 )
 
+ZSTD_LEVEL = 1
+
 
 class UnbufferedFile:
     """A write-only file with no user-space buffer: a chunk is on disk (page cache) once written, so
@@ -124,6 +126,7 @@ class McapSink:
         self.chunks = 0
         self.finished = False
         self.summary_written = False
+        self._zstd = None
         # a failed write (disk full: ENOSPC, EDQUOT; a file-size limit: EFBIG) ends the writing, not the
         # process: the file is cut back to its last complete record (readable, `bsm-hil recover` finishes it),
         # every later message is counted in `lost` and dropped
@@ -183,6 +186,8 @@ class McapSink:
 
     def write(self, channel_id: int, log_time: int, data: bytes, publish_time: int | None = None,
               sequence: int = 0) -> None:
+        """One message: a struct.pack and three list operations (the hot path: ~8k-12k calls a second in a run;
+        the per-channel counts are added when the chunk is written)."""
         if self.error is not None:
             self.messages += 1
             self.lost += 1
@@ -192,22 +197,21 @@ class McapSink:
             self.clamped += 1
         else:
             self.last_log_time = log_time
-        if not self._chunk:
+        chunk = self._chunk
+        if not chunk:
             self._chunk_start = log_time
-        head = MSG_HEAD.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF, log_time,
-                              log_time if publish_time is None else publish_time)
         idx = self._index.get(channel_id)
         if idx is None:
             idx = self._index[channel_id] = []
-        idx.append(log_time)
-        idx.append(self._chunk_bytes)
-        self._chunk.append(head)
-        self._chunk.append(data)
-        self._chunk_bytes += 31 + len(data)
+        size = self._chunk_bytes
+        idx += (log_time, size)
+        chunk += (MSG_HEAD.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF, log_time,
+                                log_time if publish_time is None else publish_time), data)
+        size += 31 + len(data)
+        self._chunk_bytes = size
         self._chunk_end = log_time
-        self._counts[channel_id] += 1
         self.messages += 1
-        if self._chunk_bytes >= self._chunk_size:
+        if size >= self._chunk_size:
             self._close_chunk()
 
     def _close_chunk(self) -> None:
@@ -215,9 +219,13 @@ class McapSink:
             return
         data = b"".join(self._chunk)
         if self._compression == "zstd":
-            import zstandard
+            if self._zstd is None:
+                import zstandard
 
-            packed = zstandard.ZstdCompressor().compress(data)
+                # level 1, one compressor for the file: measured on a run's 256 kB chunks 0.84 ms a chunk at a
+                # ratio of 5.4, against 1.9 ms and 4.9 for a new default (level 3) compressor per chunk
+                self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+            packed = self._zstd.compress(data)
         elif self._compression == "lz4":
             import lz4.frame
 
@@ -240,14 +248,15 @@ class McapSink:
             parts.append(rec)
             pos += len(rec)
         if self._would_eat_reserve(chunk_length + pos - index_start) or not self._emit(head, packed, b"".join(parts)):
-            for cid, flat in self._index.items():  # the statistics count what the file holds
-                self._counts[cid] -= len(flat) // 2
+            for flat in self._index.values():  # the statistics count what the file holds
                 self.lost += len(flat) // 2
             self._chunk = []
             self._index = {}
             self._chunk_bytes = 0
             return
         self._kept_end = self._chunk_end
+        for cid, flat in self._index.items():
+            self._counts[cid] += len(flat) // 2
         if self._first_time is None:
             self._first_time = self._chunk_start
         offs = b"".join(offsets)
