@@ -7,10 +7,16 @@ thread per CPU (below the loop's 80 / 70, above everything else), 1 ms interval.
 coverage, controller final state, world pauses / real-time factor / who stalled, CPU of the whole process tree
 (user+sys / wall) and per process, and the latency chain (tools/analysis on run.mcap); then
 `N/M ran the whole 20 s and held every constraint`, the CPU figure and the pooled latency percentiles.
+Also per run: the CPU of the `bsm-hil run` command itself (user+sys of it and all its children, from the
+kernel's rusage, over its wall time, start-up and report included: issue 22's measure).
+
+`--hog` runs a CPU hog beside every run, as a user's laptop does: one busy process at normal priority
+(SCHED_OTHER, nice 0, free to run on any CPU: not pinned), started before the first run and stopped after the
+last; the share of a CPU it got is printed. The run's loop is at SCHED_FIFO on its own CPU and preempts it.
 No timed assertion: this prints what the host did.
 
 Usage: python benchmarks/bench_realtime_runs.py [--runs 10] [--duration 20] [--clock auto|world|wall]
-       [--out /tmp/bench-rt] [--config config/digital-1k.yaml]   (root; rt-tests for cyclictest)
+       [--out /tmp/bench-rt] [--config config/digital-1k.yaml] [--hog]   (root; rt-tests for cyclictest)
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -60,6 +67,36 @@ def read_cyclictest(p: subprocess.Popen | str) -> dict[str, float] | str:
     return {"p50": pct(50), "p99": pct(99), "p99.9": pct(99.9), "max": float(worst), "samples": int(c[-1])}
 
 
+HOG = "while True:\n    pass\n"
+
+
+def _normal_and_unpinned() -> None:
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))  # every CPU, whatever this benchmark was started with
+    except OSError:
+        pass
+
+
+def start_hog() -> subprocess.Popen:
+    """One busy process at normal priority, on whichever CPU the scheduler gives it (its own session: the runs'
+    signals never reach it)."""
+    return subprocess.Popen([sys.executable, "-c", HOG], start_new_session=True,
+                            preexec_fn=_normal_and_unpinned)
+
+
+def stop_hog(p: subprocess.Popen, t0: float) -> str:
+    """'hog: N % of one CPU over the session'."""
+    try:
+        ticks = [int(x) for x in Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()[11:13]]
+        share = sum(ticks) / os.sysconf("SC_CLK_TCK") / (time.time() - t0)
+    except (OSError, ValueError, IndexError):
+        share = float("nan")
+    p.kill()
+    p.wait()
+    return f"CPU hog beside the runs (SCHED_OTHER, not pinned): {100 * share:.0f} % of one CPU over the session"
+
+
 def chain(run: Path) -> dict[str, dict[str, float]]:
     an = run / "analysis"
     subprocess.run([sys.executable, "-m", "tools.cli", "analyze", str(run / "run.mcap"), "--out", str(an)],
@@ -79,22 +116,28 @@ def main() -> int:
     ap.add_argument("--config", default="config/digital-1k.yaml")
     ap.add_argument("--clock", default="auto", choices=("auto", "world", "wall"))
     ap.add_argument("--out", default="/tmp/bench-rt")
+    ap.add_argument("--hog", action="store_true", help="a busy process at normal priority beside every run")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     t0 = time.time()
     print(f"{a.runs} x bsm-hil run --config {a.config} --duration {a.duration:g} --clock {a.clock} "
-          f"({time.strftime('%Y-%m-%d %H:%M', time.gmtime(t0))} UTC, load {os.getloadavg()[0]:.2f})", flush=True)
+          f"({time.strftime('%Y-%m-%d %H:%M', time.gmtime(t0))} UTC, load {os.getloadavg()[0]:.2f})"
+          + (", a CPU hog beside" if a.hog else ""), flush=True)
+    hog = start_hog() if a.hog else None
     ok = 0
     rows = []
     pooled: dict[str, list[float]] = {}
     for i in range(a.runs):
         run = out / f"run{i:02d}"
         ct = start_cyclictest(a.duration + 3)
+        ru0, w0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic()
         p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", a.config, "--duration",
                             str(a.duration), "--out", str(run), "--no-plots", "--clock", a.clock], cwd=ROOT,
                            capture_output=True, text=True, timeout=10 * a.duration + 120, env=env)
+        ru1, wall = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic() - w0
+        cmd_cores = (ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime) / wall
         cyc = read_cyclictest(ct)
         try:
             hil = json.loads((run / "hil.json").read_text())
@@ -120,12 +163,15 @@ def main() -> int:
                  f"{1e3 * w.get('longest_pause_s', 0):.1f} ms; emulator alone {s.get('emulator_alone', {}).get('n')},"
                  f" controller alone {s.get('controller_alone', {}).get('n')}, both {s.get('both', {}).get('n')}); "
                  if w else "") +
-              f"CPU {cpu.get('tree_cores', float('nan')):.3f} cores; sample->applied p50 {lat.get('p50', 0):.0f} "
+              f"CPU {cpu.get('tree_cores', float('nan')):.3f} cores (the command {cmd_cores:.3f}); "
+              f"sample->applied p50 {lat.get('p50', 0):.0f} "
               f"p99 {lat.get('p99', 0):.0f} us; {cyc_txt}", flush=True)
         rows.append({"run": i, "ok": good, "verdict": hil.get("verdict"), "covered_s": hil.get("duration_covered_s"),
                      "final_state": hil["controller"]["final_state"], "world": {k: v for k, v in w.items()
                                                                                 if k != "pause_list"},
-                     "cpu": cpu, "chain_us": st, "cyclictest_us": cyc})
+                     "cpu": cpu, "command_cores": cmd_cores, "chain_us": st, "cyclictest_us": cyc})
+    if hog is not None:
+        print(stop_hog(hog, t0))
     (out / "bench.json").write_text(json.dumps(rows, indent=1) + "\n")
     print(f"{ok}/{a.runs} ran the whole {a.duration:g} s and held every constraint")
     cores = [r["cpu"]["tree_cores"] for r in rows if r.get("cpu", {}).get("tree_cores")]
@@ -136,6 +182,9 @@ def main() -> int:
                 per.setdefault(k, []).append(v)
         print(f"CPU (user+sys of the whole process tree / wall): mean {np.mean(cores):.3f} cores, max "
               f"{np.max(cores):.3f}; per process (mean): " + ", ".join(f"{k} {np.mean(v):.3f}" for k, v in per.items()))
+        cmd = [r["command_cores"] for r in rows if "command_cores" in r]
+        print(f"CPU of the command (user+sys of bsm-hil run and its children / its wall time): mean "
+              f"{np.mean(cmd):.3f}, max {np.max(cmd):.3f} cores")
     for k, v in pooled.items():
         print(f"latency {k}: p99 per run median {np.median(v):.0f} us, worst {np.max(v):.0f} us")
     cycs = [r["cyclictest_us"] for r in rows if isinstance(r.get("cyclictest_us"), dict)]
