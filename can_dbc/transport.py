@@ -20,9 +20,9 @@ from pathlib import Path
 
 import can
 
+from can_dbc.netns_id import HOST_NETNS_ENV, NETNS_ENV, current_netns, in_private_netns  # noqa: F401
+
 DEFAULT_UDP_GROUP = "239.74.163.2"  # IPv4 multicast, routed to lo inside the private namespace
-NETNS_ENV = "BSM_HIL_PRIVATE_NETNS"   # set by tools.hil.netns to the namespace it created
-HOST_NETNS_ENV = "BSM_HIL_HOST_NETNS"  # the namespace the launcher started in
 
 
 class BusSpecError(ValueError):
@@ -36,19 +36,6 @@ class BusSpec:
 
     def __str__(self) -> str:
         return f"{self.kind}:{self.channel}" if self.channel else self.kind
-
-
-def current_netns() -> str:
-    try:
-        return os.readlink("/proc/self/ns/net")
-    except OSError:
-        return ""
-
-
-def in_private_netns() -> bool:
-    """True only inside a namespace that tools.hil.netns created (never the host's own)."""
-    mine, marked, host = current_netns(), os.environ.get(NETNS_ENV, ""), os.environ.get(HOST_NETNS_ENV, "")
-    return bool(mine) and mine == marked and mine != host
 
 
 def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:

@@ -14,7 +14,7 @@ import shutil
 import subprocess
 import sys
 
-from can_dbc.transport import HOST_NETNS_ENV, NETNS_ENV, current_netns
+from can_dbc.netns_id import HOST_NETNS_ENV, NETNS_ENV, current_netns
 
 SETUP = (
     ["ip", "link", "set", "lo", "up"],
@@ -62,7 +62,7 @@ def reexec_in_private_netns(argv: list[str]) -> None:
 def ensure_private_netns(module: str, argv: list[str], prog: str) -> int | None:
     """For a tool that must run inside a private namespace: None when it already does; else re-executes
     `python -m MODULE ARGV` inside a fresh one (never returns), or 2 after one line on stderr if none can be made."""
-    from can_dbc.transport import in_private_netns
+    from can_dbc.netns_id import in_private_netns
 
     if in_private_netns():
         return None
