@@ -20,8 +20,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 MODULES = {"controller": "firmware_py", "emulator": "plant_emulator", "recorder": "tools.recording.recorder",
-           # the recorder is two processes: receiver and writer (--writer)
-           "recorder-writer": "tools.recording.recorder"}
+           # the recorder is two processes: receiver and writer (python -m tools.recording.record_writer --writer)
+           "recorder-writer": "tools.recording.record_writer"}
 
 
 def _children(pid: int) -> list[int]:

@@ -1,6 +1,6 @@
 """The recorder's writer process: the pipe's records in time order, formatted as the run's topics
 and written with McapSink (started by tools.recording.recorder.Recorder as
-`python -m tools.recording.recorder --writer`)."""
+`python -m tools.recording.record_writer --writer`; `python -m tools.recording.recorder --writer` still works)."""
 
 from __future__ import annotations
 
@@ -279,8 +279,8 @@ class RecordWriter:
 
 
 def writer_main(argv: list[str]) -> int:
-    """`python -m tools.recording.recorder --writer FD ...`: the writer process (started by Recorder)."""
-    p = argparse.ArgumentParser(prog="tools.recording.recorder --writer")
+    """`python -m tools.recording.record_writer --writer FD ...`: the writer process (started by Recorder)."""
+    p = argparse.ArgumentParser(prog="tools.recording.record_writer --writer")
     p.add_argument("--writer", type=int, required=True, help="read end of the pipe")
     p.add_argument("--out", required=True)
     p.add_argument("--chunk-size", type=int, default=ml.CHUNK_SIZE)
@@ -366,3 +366,7 @@ def writer_main(argv: list[str]) -> int:
         print(STATS_LINE + json.dumps(stats, separators=(",", ":")), flush=True)
     return 0
 
+
+
+if __name__ == "__main__":  # the recorder starts its writer as `python -m tools.recording.record_writer`: only
+    sys.exit(writer_main(sys.argv[1:]))  # what writing needs is imported (not the receive side's modules)

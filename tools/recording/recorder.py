@@ -121,7 +121,7 @@ class Recorder:
             fcntl.fcntl(self._w, F_SETPIPE_SZ, PIPE_SIZE)
         except OSError:
             pass
-        argv = [sys.executable, "-m", "tools.recording.recorder", "--writer", str(r), "--out", str(self.out),
+        argv = [sys.executable, "-m", "tools.recording.record_writer", "--writer", str(r), "--out", str(self.out),
                 "--chunk-size", str(chunk_size), "--channel", channel, "--stats-out", str(self.stats_path)]
         if dbc is not None:
             argv += ["--dbc", str(dbc)]
