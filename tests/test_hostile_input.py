@@ -252,13 +252,13 @@ def test_seed_duration_rate_go_through_the_scenario_checks(tmp_path, cmd, argv):
 # --- 7: disk full while recording -----------------------------------------------------------------------------
 @contextlib.contextmanager
 def _small_disk(tmp_path):
-    """A 2 MB tmpfs (root), else a 2 MB RLIMIT_FSIZE on the recorder (EFBIG instead of ENOSPC)."""
+    """A 1 MB tmpfs (root), else a 1 MB RLIMIT_FSIZE on the recorder (EFBIG instead of ENOSPC)."""
     mnt = tmp_path / "mnt"
     mnt.mkdir()
-    mounted = os.geteuid() == 0 and subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)],
+    mounted = os.geteuid() == 0 and subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
                                                     capture_output=True).returncode == 0
     try:
-        yield mnt, (None if mounted else 2 << 20)
+        yield mnt, (None if mounted else 1 << 20)
     finally:
         if mounted:
             subprocess.run(["umount", "-l", str(mnt)], check=False)
@@ -284,12 +284,12 @@ def test_disk_full_while_recording_one_line_kept_and_lost_and_the_file_is_readab
         try:
             assert p.stdout.readline().strip() == "READY"
             s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            rng = random.Random(0)
+            rng = random.Random(0)  # 2000 datagrams of random doubles, more than a chunk's worth: none repeats in one
+            pool = [struct.pack("<36d", *(rng.random() for _ in range(36))) for _ in range(2000)]
             t0, i = time.monotonic(), 0
-            while time.monotonic() - t0 < 3.5:  # random doubles: ~3 MB of chunks, past the 2 MB
+            while time.monotonic() - t0 < 3.5:  # ~0.5 kB of JSON each that compresses ~2x: MBs, past the 1 MB
                 try:
-                    s.sendto(struct.pack("<cxxxI", b"C", i) + struct.pack("<36d", *(rng.random() for _ in range(36))),
-                             tel)
+                    s.sendto(struct.pack("<cxxxI", b"C", i) + pool[i % 2000], tel)
                 except OSError:
                     time.sleep(0.001)
                 i += 1

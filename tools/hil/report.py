@@ -159,7 +159,7 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool,
               + (f" ({e.strerror})" if getattr(e, "strerror", None) else "") + "; no report", file=sys.stderr)
         if full:
             print(full, file=sys.stderr)
-        return 1
+        return 130 if interrupted else 1  # a signal during the start-up: the process it stopped wrote nothing
     if len(series) == 0:
         why = _fault_reason(cinfo)
         print("bsm-hil: the controller never ran the law (no enabled ticks)"
