@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import socket
 import struct
 import subprocess
 import sys
@@ -15,46 +14,29 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import ROOT
+from tests.helpers import ROOT, free_port, ws_connect
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]  # the protocol's name before and since SDK 0.x
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _connect(port: int, deadline: float):  # noqa: ANN202 - websocket.WebSocket
-    websocket = pytest.importorskip("websocket")
-    while True:
-        try:
-            ws = websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, timeout=10)
-            ws.settimeout(2)
-            return ws
-        except (OSError, websocket.WebSocketException):
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.1)
-
-
 @pytest.mark.integration
 def test_live_view_streams_a_realtime_run_to_a_foxglove_client(tmp_path):
-    """A 2 s realtime run with --live on a free loopback port: a real client of the Foxglove WebSocket protocol
-    reads the advertise message, subscribes to /ctrl/state and receives its messages, as JSON of its schema."""
+    """A 5 s realtime run with --live on a free loopback port: a real client of the Foxglove WebSocket protocol
+    reads the advertise message, subscribes to /ctrl/state and receives its messages, as JSON of its schema.
+    (5 s, not 2: on a loaded host the viewer connected 4-11 s after the start, and once its connection ended
+    after 7 messages, most likely with the run.)"""
     pytest.importorskip("foxglove")
     websocket = pytest.importorskip("websocket")
-    port = _free_port()
+    port = free_port()
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", str(ROOT / "config" / "digital-1k.yaml"),
-           "--duration", "2", "--out", str(out), "--no-plots", "--quiet", "--live", "--port", str(port)]
+           "--duration", "5", "--out", str(out), "--no-plots", "--quiet", "--live", "--port", str(port)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     got: list[bytes] = []
     channels: dict[str, dict] = {}
     try:
         deadline = time.monotonic() + 30
-        ws = _connect(port, deadline)
+        ws = ws_connect(port, deadline, SUBPROTOCOLS)
         assert ws.getsubprotocol() in SUBPROTOCOLS
         sub = None
         while time.monotonic() < deadline and len(got) < 200:
@@ -138,19 +120,24 @@ def test_layout_is_generated_and_names_recorded_fields():
     assert '"topicToRender": "/events"' in text
 
 
-def test_status_line_on_a_terminal():
+@pytest.mark.parametrize("clock,figure", [(None, "lateness p99 1 µs"), ("wall", "lateness p99 1 µs"),
+                                          ("world", "arrival->law p99 120 µs")])
+def test_status_line_on_a_terminal(clock, figure):
+    """The figure of promptness: wake-up lateness, or on the world clock (where it is 0 by construction) the
+    sample's age at the law's start; a tick without a sample (age -1 or inf) counts in neither."""
     from can_dbc import codec
     from hil_contracts.telemetry import CTRL_FIELDS
     from tools.recording.live import StatusLine
 
     master, slave = os.openpty()
+    meta = {"kb1": "[0.1, 0.1]", "kb2": "[1.0, 1.0]", "ks": "[2.0, 2.0]", **({"clock": clock} if clock else {})}
     try:
-        st = StatusLine(os.ttyname(slave), {"kb1": "[0.1, 0.1]", "kb2": "[1.0, 1.0]", "ks": "[2.0, 2.0]"},
-                        period_s=0.0)
+        st = StatusLine(os.ttyname(slave), meta, period_s=0.0)
         row = dict.fromkeys(CTRL_FIELDS, 0.0)
         for k in range(100):
             row.update(t=k / 1000, state=float(codec.STATE_ENABLED), sample_index=float(k if k != 50 else 49),
-                       lateness_ns=float(3000 if k == 99 else 1000), dq2_hat=0.5, s1=-1.0)
+                       lateness_ns=float(3000 if k == 99 else 1000), dq2_hat=0.5, s1=-1.0,
+                       rx_age_s={98: -1.0, 99: float("inf")}.get(k, 120.5e-6))
             st.ctrl(tuple(row[f] for f in CTRL_FIELDS))
         st.maybe_show()
         st.close()
@@ -158,7 +145,7 @@ def test_status_line_on_a_terminal():
     finally:
         os.close(master)
         os.close(slave)
-    assert out.startswith("\r") and "ENABLED" in out and "0.50 of its bound" in out and "p99 1 µs" in out
+    assert out.startswith("\r") and "ENABLED" in out and "0.50 of its bound" in out and figure in out, out
     assert "\x1b" not in out
 
 

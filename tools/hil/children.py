@@ -145,13 +145,14 @@ def telemetry_path(out: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix="bsm-hil-")) / "telemetry.sock"
 
 
-def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool,
-                   reserve_bytes: int = 0) -> Child:
+def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path, quiet: bool, *,
+                   clock: str = "wall", reserve_bytes: int = 0) -> Child:
     """The recorder first, so it hears every frame and has bound the telemetry socket before anyone sends.
+    `clock` (keyword): the run's clock, in the recording's metadata (the report's measure of the loop differs).
     `reserve_bytes`: the room it leaves on the disk for the logs written after it (tools/hil/diskspace.py)."""
     argv = ["--bus", str(spec), "--out", str(out / "run.mcap"), "--telemetry", str(sock), "--config", str(args.config),
             "--stats", str(out / "recorder.json"), "--meta", f"timing={args.timing}", "--meta", "launcher=bsm-hil run",
-            "--reserve-bytes", str(reserve_bytes)]
+            "--meta", f"clock={clock}", "--reserve-bytes", str(reserve_bytes)]
     profile = getattr(getattr(sc, "bus", None), "profile", "bsm-hil")
     if profile == "odrive-cansimple":  # decode that profile's frames (every frame is recorded raw either way)
         nodes = ",".join(str(n) for n in sc.bus.node_ids)

@@ -161,7 +161,8 @@ def _run_hil(args: Any, sc: Scenario) -> int:
     try:
         if getattr(args, "record", True):
             sock = telemetry_path(out)
-            recorder = start_recorder(args, sc, spec, out, sock, quiet, reserve_for_recorder(sc, args.timing, external))
+            recorder = start_recorder(args, sc, spec, out, sock, quiet, clock=clock,
+                                      reserve_bytes=reserve_for_recorder(sc, args.timing, external))
             keep_off(recorder, placement.cpu)
             tele = ["--telemetry", str(sock)]
             if not recorder.wait_ready(20):

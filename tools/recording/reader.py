@@ -122,6 +122,35 @@ class RunLog:
         return self.tables.get(topic) or Table(topic, {"log_time": np.zeros(0, dtype=np.int64)})
 
 
+DECOMPRESSED_FLOOR = 64 * 1024 * 1024  # the default total cap of a small file: one chunk of the largest size
+DECOMPRESSED_RATIO = 64                # ... or this many times the file's size (our recordings: 4-5.3x)
+
+
+class DecompressionLimit(ValueError):
+    """The chunks decompress to more than the reader's total cap: a decompression bomb, refused (not a cut)."""
+
+
+def decompressed_cap(file_size: int, limit: int | None = None) -> int:
+    """The total a file's chunks may decompress to: `limit` when given (analyze --max-decompressed), else the
+    larger of DECOMPRESSED_FLOOR and DECOMPRESSED_RATIO x the file's size. Each chunk is also capped alone
+    (MAX_CHUNK_BYTES); this bounds their sum, so that 50 chunks of 60 MiB in a 300 kB file are not 3 GB."""
+    return limit if limit is not None else max(DECOMPRESSED_FLOOR, DECOMPRESSED_RATIO * file_size)
+
+
+def parse_size(text: str) -> int:
+    """'4G', '512M', '100000000' -> bytes (binary units); ValueError with the reason."""
+    t = str(text).strip().upper().removesuffix("B").removesuffix("I")
+    mult = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}.get(t[-1:], 1)
+    num = t[:-1] if mult > 1 else t
+    try:
+        n = int(float(num) * mult)
+    except ValueError:
+        raise ValueError(f"{text!r}: expected a size in bytes, e.g. 4G, 512M or 100000000") from None
+    if n < 1:
+        raise ValueError(f"{text!r}: must be at least 1 byte")
+    return n
+
+
 def _decompress(compression: str, data: Any, size: int) -> bytes:
     """At most `size` bytes out (the chunk's declared size, already checked against MAX_CHUNK_BYTES)."""
     if compression == "zstd":
@@ -286,22 +315,34 @@ class _Walker:
     chunk): with them the messages are located with numpy and only the gaps between them (schema and
     channel records) are walked in Python; without them (a cut file) the chunk is walked record by record."""
 
-    def __init__(self, path: str | Path, log: RunLog, wanted: set[str] | None) -> None:
+    def __init__(self, path: str | Path, log: RunLog, wanted: set[str] | None, cap: int | None = None,
+                 span: tuple[int, int | None] = (0, None), chunks_before: int = 0,
+                 decompressed_before: int = 0) -> None:
         self.log = log
+        self.cap_arg = cap              # total decompressed bytes allowed (None: decompressed_cap's default)
+        self.cap = 0
+        self.decompressed = decompressed_before  # declared uncompressed sizes of the chunks so far
+        self.chunks = chunks_before
         self.wanted = wanted
         self.collectors: dict[int, _Collector] = {}
         self.schemas: dict[int, str] = {}
         self.channel_counts: dict[int, int] = {}
         self.path = path
+        # the top-level records from span[0] (a record's start; 0: the file's) up to span[1] (a chunk's start;
+        # None: the file's end), for tools.recording.parallel: the whole file is read when span is (0, None)
+        self.span = span
+        self.defined_in_chunk = 0       # schema/channel records inside chunks (foreign writers)
+        self._in_chunk = False
         self._pending: tuple[bytes, list[tuple[int, np.ndarray]]] | None = None
 
-    def run(self) -> None:
+    def run(self, tables: bool = True) -> None:
         with open(self.path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             if size < len(MAGIC):
                 self.log.truncated = True
                 self.log.stop_reason = f"{size} bytes, shorter than the MCAP magic"
                 return
+            self.cap = decompressed_cap(size, self.cap_arg)
             mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
             try:
                 self._top(mm, size)
@@ -312,14 +353,30 @@ class _Walker:
             ch = self.log.channels.get(cid)
             topic = ch.topic if ch else f"<channel {cid}>"
             self.log.counts[topic] = self.log.counts.get(topic, 0) + n
-        for c in self.collectors.values():
-            self.log.tables[c.topic] = c.table()
+        if tables:
+            for c in self.collectors.values():
+                self.log.tables[c.topic] = c.table()
+
+    def _damaged(self, pos: int, e: Exception) -> None:
+        if isinstance(e, DecompressionLimit) or (isinstance(e, ValueError) and "unsupported" in str(e)):
+            raise e
+        self._pending = None
+        self.log.truncated = True  # a corrupt record: keep what came before
+        self.log.stop_reason = f"a damaged record at byte {pos} ({' '.join(str(e).split())[:120]})"
 
     def _top(self, mm: mmap.mmap, size: int) -> None:
-        if mm[:8] != MAGIC:
-            raise ValueError(f"{self.path}: not an MCAP file (bad magic)")
-        pos = 8
+        pos, stop = self.span
+        if pos == 0:
+            if mm[:8] != MAGIC:
+                raise ValueError(f"{self.path}: not an MCAP file (bad magic)")
+            pos = 8
         while True:
+            if stop is not None and pos >= stop:  # the next span's first chunk: as the whole file's walk meets it
+                try:
+                    self._flush()
+                except (ValueError, struct.error, zlib.error) as e:
+                    self._damaged(pos, e)
+                return
             if pos + 9 > size:
                 self.log.truncated = True
                 self.log.stop_reason = f"cut at byte {pos} (no footer)"
@@ -365,11 +422,7 @@ class _Walker:
                     self.log.finished = True  # the summary section follows: nothing new in it
                     return
             except (ValueError, struct.error, zlib.error) as e:
-                if isinstance(e, ValueError) and "unsupported" in str(e):
-                    raise
-                self._pending = None
-                self.log.truncated = True  # a corrupt record: keep what came before
-                self.log.stop_reason = f"a damaged record at byte {pos} ({' '.join(str(e).split())[:120]})"
+                self._damaged(pos, e)
                 return
             pos = end
 
@@ -378,6 +431,15 @@ class _Walker:
         if usize > MAX_CHUNK_BYTES:  # before anything is decompressed: a declared size is a hostile allocation
             raise zlib.error(f"a chunk declares {usize} bytes uncompressed, over the reader's limit of "
                              f"{MAX_CHUNK_BYTES} (tools.recording.format.MAX_CHUNK_BYTES)")
+        self.chunks += 1
+        self.decompressed += usize
+        if self.decompressed > self.cap:  # the sum, before this chunk is decompressed
+            why = ("--max-decompressed" if self.cap_arg is not None else
+                   f"{DECOMPRESSED_RATIO}x the file's size, at least {DECOMPRESSED_FLOOR >> 20} MiB")
+            raise DecompressionLimit(
+                f"chunk {self.chunks} (at byte {body - 9}) would bring what the chunks decompress to "
+                f"{self.decompressed} bytes, over the cap of {self.cap} ({why}): a decompression bomb? Raise the cap "
+                "with --max-decompressed SIZE if the file is genuine")
         compression, p = _string(mm, body + CHUNK_HEAD.size)
         (n,) = U64.unpack_from(mm, p)
         try:  # a copy of the compressed bytes (no view of mm survives an exception)
@@ -394,7 +456,11 @@ class _Walker:
         if self._pending is not None:
             data, index = self._pending
             self._pending = None
-            self._records(data, index)
+            self._in_chunk = True
+            try:
+                self._records(data, index)
+            finally:
+                self._in_chunk = False
 
     def _walk(self, buf: bytes, pos: int, stop: int, offs: list[int] | None) -> None:
         """Records in buf[pos:stop]: schemas and channels are registered, message offsets collected."""
@@ -408,8 +474,10 @@ class _Walker:
             elif op == OP_SCHEMA:
                 (sid,) = U16.unpack_from(buf, pos + 9)
                 self.schemas[sid], _ = _string(buf, pos + 11)
+                self.defined_in_chunk += self._in_chunk
             elif op == OP_CHANNEL:
                 self._channel(buf, pos + 9)
+                self.defined_in_chunk += self._in_chunk
             pos += 9 + ln
 
     def _records(self, buf: bytes, index: list[tuple[int, np.ndarray]] | None = None) -> None:
@@ -460,10 +528,11 @@ class _Walker:
         self.log.channels[cid] = ChannelInfo(cid, topic, self.schemas.get(sid, ""), enc, meta)
 
 
-def read_run(path: str | Path, topics: Iterable[str] | None = None) -> RunLog:
+def read_run(path: str | Path, topics: Iterable[str] | None = None, max_decompressed: int | None = None) -> RunLog:
     """Read an MCAP file into columns, only `topics` (all when None). Never raises for a truncated file:
-    `truncated` is set and everything up to the last complete record is returned."""
+    `truncated` is set and everything up to the last complete record is returned. Raises DecompressionLimit when
+    the chunks would decompress to more than decompressed_cap(file size, max_decompressed) in all."""
     log = RunLog(str(path))
-    _Walker(path, log, None if topics is None else set(topics)).run()
+    _Walker(path, log, None if topics is None else set(topics), max_decompressed).run()
     return log
 

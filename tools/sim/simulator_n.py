@@ -22,6 +22,7 @@ from firmware_py.core.controller_n import ControllerN
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
 from hil_contracts.arm_scenario import ArmScenario
 from plant_emulator.plant_n import EmulatedDriveN
+from tools.sim.metrics import sinusoid_velocity
 
 
 def columns(n: int) -> tuple[str, ...]:
@@ -50,8 +51,8 @@ class SimResultN:
         """(n, rho, Kb1, Kb2, Ks, q*' per tick) for tools.sim.metrics."""
         js = self.scenario.joints
         t = self.column("t")
-        ref_v = np.array([[jp.ref_amp * jp.ref_omega * np.cos(jp.ref_omega * x + jp.ref_phase) for jp in js]
-                          for x in t]) if len(t) else np.zeros((0, len(js)))
+        ref_v = sinusoid_velocity([jp.ref_amp for jp in js], [jp.ref_omega for jp in js],
+                                  [jp.ref_phase for jp in js], t) if len(t) else np.zeros((0, len(js)))
         return (len(js), [jp.rho for jp in js], [jp.kb1 for jp in js], [jp.kb2 for jp in js],
                 [jp.ks for jp in js], ref_v)
 
