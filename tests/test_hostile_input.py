@@ -252,13 +252,13 @@ def test_seed_duration_rate_go_through_the_scenario_checks(tmp_path, cmd, argv):
 # --- 7: disk full while recording -----------------------------------------------------------------------------
 @contextlib.contextmanager
 def _small_disk(tmp_path):
-    """A 2 MB tmpfs (root), else a 2 MB RLIMIT_FSIZE on the recorder (EFBIG instead of ENOSPC)."""
+    """A 1 MB tmpfs (root), else a 1 MB RLIMIT_FSIZE on the recorder (EFBIG instead of ENOSPC)."""
     mnt = tmp_path / "mnt"
     mnt.mkdir()
-    mounted = os.geteuid() == 0 and subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)],
+    mounted = os.geteuid() == 0 and subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
                                                     capture_output=True).returncode == 0
     try:
-        yield mnt, (None if mounted else 2 << 20)
+        yield mnt, (None if mounted else 1 << 20)
     finally:
         if mounted:
             subprocess.run(["umount", "-l", str(mnt)], check=False)
@@ -284,12 +284,12 @@ def test_disk_full_while_recording_one_line_kept_and_lost_and_the_file_is_readab
         try:
             assert p.stdout.readline().strip() == "READY"
             s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            rng = random.Random(0)
+            rng = random.Random(0)  # 2000 datagrams of random doubles, more than a chunk's worth: none repeats in one
+            pool = [struct.pack("<36d", *(rng.random() for _ in range(36))) for _ in range(2000)]
             t0, i = time.monotonic(), 0
-            while time.monotonic() - t0 < 3.5:  # random doubles: ~3 MB of chunks, past the 2 MB
+            while time.monotonic() - t0 < 3.5:  # ~0.5 kB of JSON each that compresses ~2x: MBs, past the 1 MB
                 try:
-                    s.sendto(struct.pack("<cxxxI", b"C", i) + struct.pack("<36d", *(rng.random() for _ in range(36))),
-                             tel)
+                    s.sendto(struct.pack("<cxxxI", b"C", i) + pool[i % 2000], tel)
                 except OSError:
                     time.sleep(0.001)
                 i += 1
@@ -304,5 +304,162 @@ def test_disk_full_while_recording_one_line_kept_and_lost_and_the_file_is_readab
         line = one_line(err.strip())
         assert ("No space left" in line or "too large" in line) and "kept the first" in line and "lost" in line
         kept = int(line.split("kept the first ")[1].split()[0])
-        log = ml.read_run(out)
-        assert log.records == kept > 0 and log.truncated
+        log = ml.read_run(out)  # cut back to its last whole chunk; finished with its summary when that still fitted
+        assert log.records == kept > 0 and log.truncated != ("finished with its summary" in line)
+
+
+@contextlib.contextmanager
+def _tmpfs(tmp_path, size: str):
+    """A real tmpfs of `size` (root only); the test is skipped with the reason when it cannot be mounted."""
+    mnt = tmp_path / f"tmpfs-{size}"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)], capture_output=True,
+                       text=True) if os.geteuid() == 0 else None
+    if r is None or r.returncode != 0:
+        pytest.skip(f"cannot mount a {size} tmpfs: " + ("not root" if r is None else r.stderr.strip()))
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def _needs_netns():
+    from tools.hil.netns import probe
+
+    ok, why = probe()
+    if not ok:
+        pytest.skip(f"no private network namespace here: {why}")
+
+
+def test_disk_full_during_a_run_one_line_the_verdict_logs_kept_and_the_recording_finished(tmp_path):
+    """issue 23 #3: `bsm-hil run` on a 2 MB tmpfs. The recording stops short of the room kept for the logs the
+    verdict comes from; the run says in one line what run.mcap kept, exits 1 without a traceback, and every file
+    that fits is there: the processes' logs, hil.json with a verdict, run.mcap finished with its summary."""
+    import json
+
+    from tools import recording as ml
+
+    _needs_netns()
+    with _tmpfs(tmp_path, "2m") as mnt:
+        out = mnt / "o"
+        r = _bsm_run("--config", str(CONFIG / "digital-1k.yaml"), "--duration", "3", "--out", str(out), "--no-plots")
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert "Traceback" not in r.stdout + r.stderr
+        line = one_line(r.stderr.strip().splitlines()[-1])
+        assert "No space left" in line and "kept the first" in line and "lost" in line, r.stderr
+        kept = int(line.split("kept the first ")[1].split()[0])
+        for name in ("controller/controller.json", "controller/controller.npy", "emulator/emulator.json",
+                     "emulator/emulator.npy", "recorder.json"):
+            assert (out / name).stat().st_size > 0, name
+        hil = json.loads((out / "hil.json").read_text())
+        assert hil["verdict"] in ("HELD", "VIOLATED", "NOT JUDGED") and hil["recording"]["write_error"]
+        log = ml.read_run(out / "run.mcap")
+        assert log.records == kept > 0
+        assert log.truncated != ("finished with its summary" in line)
+        # what is not there is named in the line, never left half-written
+        for name in ("timeseries.csv", "metrics.json"):
+            assert (out / name).exists() or name in line
+
+
+def _bsm_run(*argv: str) -> subprocess.CompletedProcess:
+    """`bsm-hil run` as a user runs it (a subprocess: a realtime run re-executes itself in a network namespace)."""
+    return subprocess.run([sys.executable, "-m", "tools.cli", "run", *argv], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_a_run_whose_logs_would_not_fit_is_refused_before_it_starts(tmp_path):
+    _needs_netns()
+    with _tmpfs(tmp_path, "512k") as mnt:
+        r = _bsm_run("--config", str(CONFIG / "digital-1k.yaml"), "--duration", "5", "--out", str(mnt / "o"),
+                     "--no-plots")
+        err = r.stderr.strip()
+        assert r.returncode == 2 and "free" in one_line(err) and "--out" in err
+        assert not (mnt / "o" / "controller").exists()
+
+
+def test_a_process_log_is_written_whole_or_not_at_all_on_a_full_disk(tmp_path):
+    import numpy as np
+
+    from hil_contracts.process import LogWriteError, write_outputs
+
+    with _tmpfs(tmp_path, "64k") as mnt:
+        with pytest.raises(LogWriteError, match=r"controller\.npy.*No space left"):
+            write_outputs(mnt / "c", "controller", np.zeros((4000, 8)), tuple("abcdefgh"), {"counters": {}})
+        assert (mnt / "c" / "controller.json").exists()   # the small file, from which the counters come, first
+        assert not (mnt / "c" / "controller.npy").exists()  # no half file
+
+
+# --- issue 23 #5: two runs at once ------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _holder(code: str, env: dict | None = None):
+    """Another process (another run's launcher, as far as the locks go) that runs `code`, prints READY and waits."""
+    p = subprocess.Popen([sys.executable, "-c", code + "\nprint('READY', flush=True)\nimport time; time.sleep(60)"],
+                         cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
+    try:
+        assert p.stdout.readline().strip() == "READY"
+        yield p
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_a_second_run_into_the_same_out_is_refused_in_one_line_and_a_dead_runs_lock_is_taken_over(tmp_path):
+    from tools.hil.locks import lock_out, release_all
+
+    _needs_netns()
+    out = tmp_path / "o"
+    out.mkdir()
+    with _holder(f"from pathlib import Path; from tools.hil.locks import lock_out; assert lock_out(Path({str(out)!r})) "
+                 "is None") as other:
+        r = _bsm_run("--config", str(CONFIG / "digital-1k.yaml"), "--duration", "1", "--out", str(out), "--no-plots")
+        err = r.stderr.strip()
+        assert r.returncode == 2 and f"another run (pid {other.pid}" in one_line(err), r.stdout + err
+        assert not (out / "controller").exists()
+    # the holder was killed: its flock went with it, and the next run takes the lock
+    assert lock_out(out) is None
+    release_all()
+
+
+def test_a_second_realtime_loop_gets_the_other_cpu_or_shares_one_with_a_warning(tmp_path, monkeypatch, capsys):
+    import argparse
+    import tempfile
+
+    from tools.hil.locks import release_all
+    from tools.hil.placement import place_loop
+
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("one CPU: nothing to place a second loop on")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # this test's own claims, not a real run's
+    args = argparse.Namespace(timing="realtime", cpu=None)
+    claim = "import sys; from tools.hil.locks import claim_cpu; assert claim_cpu([{}])[0] == {}"
+    with _holder(claim.format(cpus[-1], cpus[-1]), {"TMPDIR": str(tmp_path)}) as first:
+        p = place_loop(args, "world")
+        assert p.cpu == cpus[-2] and p.shared_with == []
+        release_all()
+        with _holder(claim.format(cpus[-2], cpus[-2]), {"TMPDIR": str(tmp_path)}):
+            p = place_loop(argparse.Namespace(timing="realtime", cpu=None), "world")
+            if len(cpus) == 2:  # every CPU holds another run's loop: shared, said on stderr and in hil.json
+                assert p.cpu == cpus[-1] and len(p.shared_with) == 1 and p.shared_with[0].startswith(f"{first.pid} ")
+                err = capsys.readouterr().err
+                assert "WARNING" in one_line(err.strip()) and f"CPU {cpus[-1]}" in err
+    release_all()
+
+
+def test_a_starved_controller_is_named_in_the_verdict():
+    from tools.hil.placement import scheduling
+    from tools.hil.report import _starved_note
+
+    def snaps(wait_ms):
+        a = {"on_cpu_ns": 0, "run_queue_wait_ns": 0, "involuntary_switches": 0}
+        b = {"on_cpu_ns": 10**9, "run_queue_wait_ns": int(wait_ms * 1e6), "involuntary_switches": 40}
+        return {"start": {"controller": a, "steal_ns": 0}, "end": {"controller": b, "steal_ns": 0}}
+
+    starved = scheduling(snaps(400.0), 5.0)["scheduling"]
+    quiet = scheduling(snaps(3.0), 5.0)["scheduling"]
+    assert starved["controller_starved"] and not quiet["controller_starved"]
+    note = _starved_note({"scheduling": starved, "loop_cpu": 1})
+    assert note.startswith("the controller was starved") and "400 ms" in note
+    assert _starved_note({"scheduling": quiet, "loop_cpu": 1}) == ""
+    shared = _starved_note({"scheduling": quiet, "loop_cpu": 1, "shared_with_runs": ["123 2026-12-22 05:00:00"]})
+    assert "another realtime run (pid 123" in shared
