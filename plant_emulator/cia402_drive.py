@@ -19,7 +19,6 @@ RPDO1 from both nodes advances the plant one period.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import can
 
@@ -27,10 +26,7 @@ from can_dbc import cia402 as co
 from can_dbc import codec
 from plant_emulator.cia402_inject import Cia402Injector
 from plant_emulator.cia402_node import Cia402Node
-from plant_emulator.drive_profiles import NONE, OFF, SYNC, TORQUE, paired_torques, start_state
-
-if TYPE_CHECKING:
-    from plant_emulator.process import EmulatorProcess
+from plant_emulator.drive_host import NONE, OFF, SYNC, TORQUE, DriveHost, paired_torques, start_state
 
 
 class Cia402Drive:
@@ -38,10 +34,10 @@ class Cia402Drive:
     samples_on_sync = True      # realtime: a sample is taken on each SYNC (frame() -> SYNC), not on a schedule
     lockstep_status_every = 100
 
-    def __init__(self, emu: EmulatorProcess) -> None:
-        sc, b = emu.sc, emu.sc.bus
-        self.emu, self.c = emu, emu.c
-        self.nodes = tuple(Cia402Node(n, emu.send, b.sync_loss_cycles, emu.event) for n in b.node_ids)
+    def __init__(self, host: DriveHost) -> None:
+        sc, b = host.sc, host.sc.bus
+        self.host, self.c = host, host.c
+        self.nodes = tuple(Cia402Node(n, host.send, b.sync_loss_cycles, host.event) for n in b.node_ids)
         self.incr_per_count = tuple(b.direction[j] * b.gear_ratio[j] * b.encoder_increments / sc.sensors.encoder_cpr
                                     for j in range(2))
         self.joint_per_permille = tuple(b.direction[j] * b.gear_ratio[j] / 1000.0 for j in range(2))
@@ -120,7 +116,7 @@ class Cia402Drive:
         if j >= 0 and now_on[j]:
             self.tau = self.joint_torques()
             self.start_ok = self.tau != (0.0, 0.0)
-            self.ref_instant = self.emu.last_sent_world
+            self.ref_instant = self.host.last_sent_world
             if j == 1 or not now_on[1]:
                 self.c.torque_ok += 1
             self.watchdog = codec.WATCHDOG_OK
@@ -178,11 +174,11 @@ class Cia402Drive:
             self.answer_sync()
         armed = all(self.enabled())  # lockstep pairs the two nodes' RPDO1s: both must be enabled
         if armed:
-            self.emu.event("every node OPERATION ENABLED in CST: lockstep starts")
+            self.host.event("every node OPERATION ENABLED in CST: lockstep starts")
         return armed
 
     def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, float] | None:
-        j = self.handle(msg, k * self.emu.period)
+        j = self.handle(msg, k * self.host.period)
         if j == -2:
             self.answer_sync()
         return paired_torques(self, j)
@@ -191,8 +187,8 @@ class Cia402Drive:
         return False
 
     def set_injections(self, specs: list) -> None:
-        self.injector = Cia402Injector(specs, self.nodes, self.emu.event)
-        self.emu.drive_injector = self.injector  # started with the plant, like the other emulator injections
+        self.injector = Cia402Injector(specs, self.nodes, self.host.event)
+        self.host.drive_injector = self.injector  # started with the plant, like the other emulator injections
 
     @property
     def injected(self) -> dict[str, int]:

@@ -29,47 +29,15 @@ from __future__ import annotations
 
 import math
 import time
-from typing import TYPE_CHECKING
 
 import can
 
 from can_dbc import codec
 from can_dbc.counter_window import OUT_OF_WINDOW, REPEAT, CounterWindow
+from plant_emulator.drive_host import NONE, OFF, SYNC, TORQUE, DriveHost, paired_torques, start_state
 from plant_emulator.injection import flip_bit
 
-if TYPE_CHECKING:
-    from plant_emulator.process import EmulatorProcess
-
-NONE, TORQUE, OFF, SYNC = 0, 1, 2, 3
-
-
-def pair_complete(got: list[bool], j: int, c) -> bool:  # noqa: ANN001 - EmuCounters
-    """Lockstep with one frame per axis: axis j's command is in; True (and counted) once both are."""
-    if got[j]:
-        c.torque_repeat += 1  # a second torque for this axis before the other's: newest wins
-    got[j] = True
-    if not (got[0] and got[1]):
-        return False
-    got[0] = got[1] = False
-    c.torque_ok += 1
-    return True
-
-
-def start_state(prof) -> None:  # noqa: ANN001 - a two-axis profile
-    """The surface's state at start-up for a profile without a sample echo (ODrive, CiA 402)."""
-    prof.watchdog = codec.WATCHDOG_WAITING
-    prof.tau = (0.0, 0.0)
-    prof.start_ok = False
-    prof.ref_instant = 0.0
-    prof.applied_index = -1  # no echo on these buses
-    prof._got = [False, False]
-
-
-def paired_torques(prof, j: int) -> tuple[float, float] | None:  # noqa: ANN001 - a two-axis profile
-    """Lockstep: the joint torques once axis j's command completes the pair (j < 0: not a torque command)."""
-    if j < 0:
-        return None
-    return prof.joint_torques() if pair_complete(prof._got, j, prof.c) else None
+__all__ = ["NONE", "OFF", "SYNC", "TORQUE", "BsmHilDrive", "paired_torques", "start_state"]
 
 
 STALE_SAMPLES = 2  # a torque answering a sample this many periods older than the newest sent is not applied
@@ -83,8 +51,8 @@ class BsmHilDrive:
     RX_IDS = (codec.TORQUE_ID, codec.ENABLE_ID, codec.ESTOP_ID)
     lockstep_status_every = 10
 
-    def __init__(self, emu: EmulatorProcess, watchdog_s: float, status_every_s: float) -> None:
-        self.emu, self.c = emu, emu.c
+    def __init__(self, host: DriveHost, watchdog_s: float, status_every_s: float) -> None:
+        self.host, self.c = host, host.c
         self.watchdog_s = watchdog_s
         self.status_every_s = status_every_s
         self.watchdog = codec.WATCHDOG_WAITING
@@ -135,7 +103,7 @@ class BsmHilDrive:
             if codec.decode_estop(msg.data) is not None and not self.estopped:
                 self.estopped = True
                 c.estop += 1
-                self.emu.event("e-stop: torque zeroed")
+                self.host.event("e-stop: torque zeroed")
             return None
         if fid == codec.ENABLE_ID:
             if codec.decode_enable(msg.data) is not None:
@@ -149,7 +117,7 @@ class BsmHilDrive:
 
     def classify_received(self, msg: can.Message, now: float) -> tuple[float, float, int, int] | None:
         """classify(), after the torque-direction injections (realtime): the last valid command, or None."""
-        ti = self.emu.torque_injector
+        ti = self.host.torque_injector
         if ti is None or msg.arbitration_id != codec.TORQUE_ID or msg.is_extended_id or msg.is_error_frame:
             return self.classify(msg)
         cmd = None
@@ -162,32 +130,32 @@ class BsmHilDrive:
 
     def frame(self, msg: can.Message, w: float, now: float) -> int:
         cmd = self.classify_received(msg, now)
-        emu = self.emu
+        host = self.host
         if self.estopped:
             return OFF
-        if cmd is None or (not emu.started and cmd[3] < 0):
+        if cmd is None or (not host.started and cmd[3] < 0):
             return NONE  # (the plant waits for the first enabled command)
         tau1, tau2, counter, echo = cmd
         enabled_cmd = echo >= 0
-        if enabled_cmd and emu.started and emu.m_last - emu.unwrap(echo) >= STALE_SAMPLES:
+        if enabled_cmd and host.started and host.m_last - host.unwrap(echo) >= STALE_SAMPLES:
             # the drive knows its world: a command answering a sample two or more periods older than the newest it
             # sent is stale (held up on the way, or from a controller that fell behind); not applied, and it does
             # not feed the watchdog
             self.c.torque_stale += 1
             return NONE
         self.start_ok = enabled_cmd
-        self.ref_instant = emu.sample_world[echo] if enabled_cmd else w
-        self.applied_index = emu.unwrap(echo) if enabled_cmd else -1
+        self.ref_instant = host.sample_world[echo] if enabled_cmd else w
+        self.applied_index = host.unwrap(echo) if enabled_cmd else -1
         if self.watchdog == codec.WATCHDOG_TRIPPED:
             # latched like ODrive's axis error: torque stays zero until the controller shows it has seen its
             # fault (a not-enabled command) and re-enables; an enabled command that merely resumes (a controller
             # waking from a stall) does not clear it
             if not enabled_cmd:
-                emu.event("watchdog: cleared by a not-enabled command; waiting for re-enable")
+                host.event("watchdog: cleared by a not-enabled command; waiting for re-enable")
                 self.watchdog = codec.WATCHDOG_WAITING
             tau1 = tau2 = 0.0
         elif self.watchdog == codec.WATCHDOG_WAITING and enabled_cmd and self.last_valid is not None:
-            emu.event("watchdog: re-enabled")
+            host.event("watchdog: re-enabled")
             self.watchdog = codec.WATCHDOG_OK
         elif self.watchdog == codec.WATCHDOG_WAITING and self.last_valid is None:
             self.watchdog = codec.WATCHDOG_OK  # the very first command of the run
@@ -206,33 +174,33 @@ class BsmHilDrive:
                 and w - self.last_valid > self.watchdog_s):
             self.watchdog = codec.WATCHDOG_TRIPPED
             self.c.watchdog_trips += 1
-            self.emu.event(f"watchdog tripped: no command for {self.watchdog_s * 1e3:g} ms")
+            self.host.event(f"watchdog tripped: no command for {self.watchdog_s * 1e3:g} ms")
             return True
         return False
 
     # --- frames out ----------------------------------------------------------------------------
     def send_sample(self, c1: int, c2: int, index: int) -> None:
-        emu, c = self.emu, self.c
+        host, c = self.host, self.c
         lo, hi = codec.COUNTS_MIN, codec.COUNTS_MAX
         if not (lo <= c1 <= hi and lo <= c2 <= hi):  # the arm left the sensor's range: saturate, say so
             if not c.encoder_out_of_range:
-                emu.event(f"encoder counts ({c1}, {c2}) beyond int24: saturated")
+                host.event(f"encoder counts ({c1}, {c2}) beyond int24: saturated")
             c.encoder_out_of_range += 1
             c1, c2 = min(max(c1, lo), hi), min(max(c2, lo), hi)
-        if emu.injector is None:
-            emu.send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, index & 0xFF))
+        if host.injector is None:
+            host.send(codec.ENCODER_ID, codec.encode_encoder(c1, c2, index & 0xFF))
             c.encoder_sent += 1
             return
-        for f1, f2, idx, bit in emu.injector.frame(c1, c2, index, time.monotonic()):
+        for f1, f2, idx, bit in host.injector.frame(c1, c2, index, time.monotonic()):
             f1, f2 = min(max(f1, lo), hi), min(max(f2, lo), hi)
             data = codec.encode_encoder(f1, f2, idx & 0xFF)
-            emu.send(codec.ENCODER_ID, data if bit < 0 else flip_bit(data, bit))
+            host.send(codec.ENCODER_ID, data if bit < 0 else flip_bit(data, bit))
             c.encoder_sent += 1
 
     def send_status(self) -> None:
         c = self.c
         rejected = c.torque_bad_crc + c.torque_bad_length + c.torque_repeat + c.unknown_id
-        self.emu.send(codec.EMU_STATUS_ID, codec.encode_emu_status(self.watchdog, min(rejected, 0xFFFF),
+        self.host.send(codec.EMU_STATUS_ID, codec.encode_emu_status(self.watchdog, min(rejected, 0xFFFF),
                                                                    self.applied_counter, self._status_counter))
         self._status_counter = (self._status_counter + 1) & 0xFF
         c.status_sent += 1

@@ -10,17 +10,13 @@ from __future__ import annotations
 
 import math
 import time
-from typing import TYPE_CHECKING
 
 import can
 
 from can_dbc import codec
 from can_dbc import odrive as od
-from plant_emulator.drive_profiles import NONE, OFF, TORQUE, paired_torques, start_state
+from plant_emulator.drive_host import NONE, OFF, TORQUE, DriveHost, paired_torques, start_state
 from plant_emulator.odrive_axis import OdriveAxis
-
-if TYPE_CHECKING:
-    from plant_emulator.process import EmulatorProcess
 
 # odrive-cansimple: what the emulated axes answer to an RTR, and what they say about themselves
 RTR_ANSWERED = (od.GET_VERSION, od.HEARTBEAT, od.GET_ERROR, od.ADDRESS, od.GET_ENCODER_ESTIMATES, od.GET_TORQUES,
@@ -45,10 +41,10 @@ class OdriveDrive:
     the instant the newest sample sent by then describes.
     """
 
-    def __init__(self, emu: EmulatorProcess) -> None:
-        sc = emu.sc
+    def __init__(self, host: DriveHost) -> None:
+        sc = host.sc
         b = sc.bus
-        self.emu, self.c = emu, emu.c
+        self.host, self.c = host, host.c
         self.watchdog_s = b.watchdog_s
         self.status_every_s = 1.0 / b.heartbeat_hz
         self.lockstep_status_every = max(1, int(round(sc.controller.rate_hz / b.heartbeat_hz)))
@@ -94,7 +90,7 @@ class OdriveDrive:
         for ax in self.axes:
             text = ax.on_address(*a)
             if text is not None:
-                self.emu.event(text)
+                self.host.event(text)
                 changed = True
         self.c.axis_commands += 1
         if changed:
@@ -113,7 +109,7 @@ class OdriveDrive:
             if ax.cascade:
                 ax.control_torque(*self._last_motor[j], dt)
                 active = True
-        if not active or not (self.emu.started or any(ax.setpoint_seen for ax in self.axes)):
+        if not active or not (self.host.started or any(ax.setpoint_seen for ax in self.axes)):
             return False
         self.tau = self.joint_torques()
         return True
@@ -144,7 +140,7 @@ class OdriveDrive:
             for ax in self.axes:
                 text = ax.on_frame(od.CLEAR_ERRORS, bytes(msg.data), now)
                 if text is not None:
-                    self.emu.event(text + " (broadcast)")
+                    self.host.event(text + " (broadcast)")
             self.c.axis_commands += 1
             return -1
         if hit is None:
@@ -158,7 +154,7 @@ class OdriveDrive:
         before = (ax.state, ax.error)
         text = ax.on_frame(cmd, bytes(msg.data), now)
         if text is not None:
-            self.emu.event(text)
+            self.host.event(text)
         if ax.absolute_position_request is not None:
             # the estimate sent next reads the requested position here (the counts stay the plant's)
             ax.pos_offset = ax.absolute_position_request - self._last_counts[j] * self.rev_per_count[j]
@@ -177,7 +173,7 @@ class OdriveDrive:
         node, cmd = od.split_id(fid)
         if node == od.BROADCAST_NODE_ID and cmd == od.ADDRESS:
             for ax in self.axes:  # discovery: every drive answers with its node id and serial number
-                self.emu.send(od.arb_id(ax.node_id, od.ADDRESS), ax.address())
+                self.host.send(od.arb_id(ax.node_id, od.ADDRESS), ax.address())
             self.c.axis_commands += 1
             return
         hit = self._rtr_of.get(fid)
@@ -200,7 +196,7 @@ class OdriveDrive:
             data = od.encode_pair_f32(ax.torque_setpoint if ax.closed_loop else 0.0, ax.torque())
         else:  # GET_BUS_VOLTAGE_CURRENT: no electrical model, a fixed bus voltage and no current
             data = od.encode_pair_f32(EMULATED_BUS_VOLTAGE, 0.0)
-        self.emu.send(fid, data)
+        self.host.send(fid, data)
         self.c.axis_commands += 1
 
     def frame(self, msg: can.Message, w: float, now: float) -> int:  # noqa: ARG002
@@ -215,7 +211,7 @@ class OdriveDrive:
         if j >= 0 and self.axes[j].closed_loop:
             self.tau = self.joint_torques()
             self.start_ok = self.tau != (0.0, 0.0)
-            self.ref_instant = self.emu.last_sent_world
+            self.ref_instant = self.host.last_sent_world
             if j == 1 or not self.axes[1].closed_loop:
                 self.c.torque_ok += 1
             if self.watchdog != codec.WATCHDOG_OK and self.both_closed_loop():
@@ -241,7 +237,7 @@ class OdriveDrive:
         for ax in self.axes:
             text = ax.check_watchdog(w)
             if text is not None:
-                self.emu.event(text)
+                self.host.event(text)
                 self.c.watchdog_trips += 1
                 self.watchdog = codec.WATCHDOG_TRIPPED
                 tripped = True
@@ -251,9 +247,9 @@ class OdriveDrive:
         return tripped
 
     def send_sample(self, c1: int, c2: int, index: int) -> None:  # noqa: ARG002
-        p = self.emu.drive.plant
+        p = self.host.plant
         r, v = self.rev_per_count, self.rev_per_rad
-        send = self.emu.send
+        send = self.host.send
         a = self.axes
         self._last_counts[0], self._last_counts[1] = c1, c2
         m1 = self._last_motor[0] = (c1 * r[0] + a[0].pos_offset, p.da * v[0])
@@ -267,7 +263,7 @@ class OdriveDrive:
 
     def send_status(self) -> None:
         for j, ax in enumerate(self.axes):
-            self.emu.send(self._hb_ids[j], ax.heartbeat())
+            self.host.send(self._hb_ids[j], ax.heartbeat())
             self.c.heartbeat_sent += 1
         self.c.status_sent += 1
 
@@ -276,7 +272,7 @@ class OdriveDrive:
             self.handle(msg, time.monotonic())
         armed = self.both_closed_loop() and all(a.control_mode == od.CONTROL_MODE_TORQUE for a in self.axes)
         if armed:
-            self.emu.event("both axes in CLOSED_LOOP_CONTROL, torque control: lockstep starts")
+            self.host.event("both axes in CLOSED_LOOP_CONTROL, torque control: lockstep starts")
         return armed
 
     def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, float] | None:  # noqa: ARG002

@@ -19,7 +19,6 @@ and the instant the newest torque takes effect, so the latency chain is measured
 
 from __future__ import annotations
 
-import math
 import time
 from array import array
 
@@ -30,27 +29,19 @@ from hil_contracts.records import TRUTH_LOG
 from hil_contracts.scenario import Scenario
 from hil_contracts.telemetry import TelemetrySender
 from plant_emulator import drive_profiles as dp
+from plant_emulator.drive_host import DriveHost, EmuCounters
 from plant_emulator.emulator import EmulatedDrive
 from plant_emulator.injection import ENCODER_KINDS, TORQUE_KINDS, EncoderInjector, Injection, TorqueInjector
 from plant_emulator.odrive_drive import OdriveDrive
+from plant_emulator.realtime import run_realtime
 from plant_emulator.world_clock import WorldClock, wall_clock
 
 TRUTH_COLUMNS = TRUTH_LOG.names
 
 
-class EmuCounters:
-    __slots__ = ("torque_ok", "torque_bad_crc", "torque_bad_length", "torque_repeat", "torque_out_of_window",
-                 "torque_lost",
-                 "torque_disabled", "torque_wrong_echo", "unknown_id", "ignored", "encoder_sent", "status_sent",
-                 "watchdog_trips", "estop", "send_errors", "encoder_out_of_range",
-                 "samples_skipped", "heartbeat_sent", "axis_commands", "torque_stale", "samples_late")
-
-    def __init__(self) -> None:
-        for name in self.__slots__:
-            setattr(self, name, 0)
-
-    def as_dict(self) -> dict[str, int]:
-        return {name: getattr(self, name) for name in self.__slots__}
+def _host_attr(name: str) -> property:
+    """An attribute of the emulator that lives in its DriveHost (the profiles' view), under the old name."""
+    return property(lambda self: getattr(self.host, name), lambda self, v: setattr(self.host, name, v))
 
 
 class EmulatorProcess:
@@ -69,27 +60,32 @@ class EmulatorProcess:
         self.truth = array("d", [0.0]) * (max_rows * len(TRUTH_COLUMNS))  # pages written now, not on a tick
         self.rows = 0
         self.max_rows = max_rows
-        self.injector: EncoderInjector | None = None
-        self.torque_injector: TorqueInjector | None = None
-        self.drive_injector = None              # a profile's own (cia402: plant_emulator.cia402_inject)
+        # what a drive profile sees of all this (plant_emulator.drive_host): the plant, send, the event log, the
+        # counters and the sample timeline the loops keep
+        self.host = DriveHost(sc, self.period, self.drive.plant, self.c, self.send, self.event)
         self.world_clock = world_clock
         # a wake-up later than this past its event is a world pause (world clock): a quarter period, <= 0.5 ms
         self.pause_threshold_s = pause_threshold_s if pause_threshold_s is not None else min(5e-4, 0.25 * self.period)
         self.clock: WorldClock | None = None
         self.spin_s = 60e-6  # realtime: wake this early for a sample's send and spin the rest (timer latency)
-        self.started = False                    # the plant runs (realtime)
-        self.sample_world = [math.inf] * 256    # world instant of each u8 sample counter
-        self.last_sent_world = 0.0              # world instant of the newest sample sent
-        self.m_last = -1                        # newest sample index taken
         self.applied = (-1.0, 0.0)              # newest torque: (sample index it answers, monotonic ns of its effect)
         self.sample_late_max = 0.0              # SYNC-sampled profiles: the latest a sample went out past its due [s]
         if sc.bus.profile == "cia402":
             from plant_emulator.cia402_drive import Cia402Drive
 
-            self.profile = Cia402Drive(self)
+            self.profile = Cia402Drive(self.host)
         else:
-            self.profile = (OdriveDrive(self) if sc.bus.profile == "odrive-cansimple"
-                            else dp.BsmHilDrive(self, watchdog_s, status_every_s))
+            self.profile = (OdriveDrive(self.host) if sc.bus.profile == "odrive-cansimple"
+                            else dp.BsmHilDrive(self.host, watchdog_s, status_every_s))
+
+    # the sample timeline and the injectors live in the host (the profiles read them there)
+    started = _host_attr("started")
+    sample_world = _host_attr("sample_world")
+    last_sent_world = _host_attr("last_sent_world")
+    m_last = _host_attr("m_last")
+    injector = _host_attr("injector")
+    torque_injector = _host_attr("torque_injector")
+    drive_injector = _host_attr("drive_injector")
 
     @property
     def watchdog(self) -> int:
@@ -128,8 +124,7 @@ class EmulatorProcess:
             self.c.send_errors += 1
 
     def unwrap(self, echo: int) -> int:
-        """The newest sample index taken whose u8 counter is `echo`."""
-        return self.m_last - ((self.m_last - echo) & 0xFF)
+        return self.host.unwrap(echo)
 
     # --- truth log -------------------------------------------------------------------------
     def log_truth(self, index: int, t: float, c1: int, c2: int, instant_ns: int | None = None) -> None:
@@ -210,8 +205,6 @@ class EmulatorProcess:
         `duration_s` it ends by itself that long (world time) after its start, unless a run's launcher enabled
         the run (its Enable frame): the launcher then ends it once the world has covered the plant's duration
         (WORLD_DONE), as without."""
-        from plant_emulator.realtime import run_realtime
-
         t0 = time.monotonic()      # emulator clock origin (the bus is live from here)
         self.clock = WorldClock(t0, self.pause_threshold_s) if self.world_clock else wall_clock(t0)
         run_realtime(self, self.clock, duration_s)

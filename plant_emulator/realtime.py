@@ -33,20 +33,19 @@ from typing import TYPE_CHECKING
 
 from can_dbc.cia402 import SYNC_ID
 from can_dbc.codec import ENABLE_ID
-from plant_emulator.drive_profiles import OFF, SYNC, TORQUE
+from plant_emulator.drive_host import OFF, SYNC, TORQUE
 from plant_emulator.world_clock import WorldClock
 
 if TYPE_CHECKING:
     import can
 
-    from plant_emulator.process import EmulatorProcess
-
 
 IDLE_WAKE_S = 0.01  # longest sleep with no event scheduled
 
 
-def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | None = None) -> None:
-    drive, plant, prof = emu.drive, emu.drive.plant, emu.profile
+def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> None:  # noqa: ANN001
+    """The loop of `emu` (plant_emulator.process.EmulatorProcess: not imported, it imports this module)."""
+    drive, plant, prof, host = emu.drive, emu.drive.plant, emu.profile, emu.host
     s = emu.sc.sensors
     period, d_up, d_down = emu.period, s.delay_up_s, s.delay_down_s
     sched = drive.schedule
@@ -78,9 +77,9 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
     supervised = False                               # a run's launcher enabled the run: it ends it (WORLD_DONE)
 
     def start_plant(at: float, now: float, why: str) -> float:
-        emu.started = True
+        host.started = True
         emu.event(f"plant started on {why}")
-        for inj in (emu.injector, emu.torque_injector, emu.drive_injector):
+        for inj in (host.injector, host.torque_injector, host.drive_injector):
             if inj is not None:
                 inj.start(now)
         return at
@@ -101,7 +100,7 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
         if wake == math.inf:
             wake = world(now) + IDLE_WAKE_S  # nothing scheduled (no SYNC yet): wake to check the end and stop
         due_top = mono(wake)
-        if sync_world and emu.started:
+        if sync_world and host.started:
             wake = min(wake, world(now) + late_s)  # awake every T/4: an own stall is seen within a quarter period
             # stopped while working (after the last receive returned): late from that instant + T/4, not from the
             # next scheduled event (the SYNC watch's, up to 3 T ahead: that much of the stop was world time)
@@ -140,16 +139,16 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
             next_sample += n * period
         if w >= next_sample + d_up or (force and next_sample != math.inf):
             force = False
-            t_plant = next_sample - origin if emu.started else 0.0
+            t_plant = next_sample - origin if host.started else 0.0
             if prepared != m:
-                if emu.started:
+                if host.started:
                     plant.advance_to(max(t_plant, plant.t))
                 c1, c2 = enc.to_counts(plant.a), enc.to_counts(plant.b)
             else:
                 c1, c2 = pc1, pc2
-            emu.m_last = m
-            emu.sample_world[m & 0xFF] = next_sample
-            emu.last_sent_world = next_sample
+            host.m_last = m
+            host.sample_world[m & 0xFF] = next_sample
+            host.last_sent_world = next_sample
             prof.send_sample(c1, c2, m)  # the frame first, the bookkeeping after it
             emu.log_truth(m, t_plant, c1, c2, int(mono(next_sample) * 1e9))
             if on_sync and w - next_sample - d_up > late_s:
@@ -159,14 +158,14 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
                 emu.sample_late_max = max(emu.sample_late_max, w - next_sample - d_up)
             if control is not None and control(period):
                 # the drive closes its own loop on this sample (from its instant: no bus in between)
-                if not emu.started:
+                if not host.started:
                     origin = start_plant(next_sample, now, "the drive's own velocity/position control")
                     t_plant = 0.0
                 last_apply = max(t_plant, plant.t, last_apply)
                 plant.schedule_torque(last_apply, *prof.tau)
             m += 1
             next_sample = math.inf if on_sync else (m + 1) * period + sched.next_jitter()
-        if emu.started and not announced and w - origin >= world_end:
+        if host.started and not announced and w - origin >= world_end:
             announced = True
             print("WORLD_DONE", flush=True)  # the launcher ends the run: the world has covered its duration
         if (sync_world and msg is not None and next_sample != math.inf and msg.arbitration_id == SYNC_ID
@@ -180,18 +179,18 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
             arrival = max(w - (now - clock.arrival_mono(msg.timestamp, now)), paused_at)
             code = prof.frame(msg, w, now)
             if code == TORQUE:
-                if not emu.started and prof.start_ok:
+                if not host.started and prof.start_ok:
                     # t = 0 of the plant is the instant the controller's first sample describes (sampled + delay_up),
                     # as in the in-process sim: the first torque then acts after the real latency of the loop
                     origin = start_plant(min(w, prof.ref_instant + d_up), now, "the first enabled torque frame")
-                if emu.started:
+                if host.started:
                     if arrival + d_down > cycle_end:
                         arrival = cycle_end - d_down  # world clock: past the next SYNC's instant is not world time
                     t_apply = max(arrival - origin + d_down, plant.t, last_apply)  # torque times never decrease
                     last_apply = t_apply
                     plant.schedule_torque(t_apply, *prof.tau)
                     emu.applied = (float(prof.applied_index), mono(origin + t_apply) * 1e9)
-            elif code == OFF and emu.started:
+            elif code == OFF and host.started:
                 torque_off(w, origin)
             elif code == SYNC:
                 if sync_world:
@@ -214,13 +213,13 @@ def run_realtime(emu: EmulatorProcess, clock: WorldClock, duration_s: float | No
                 if next_sample != math.inf:
                     emu.c.samples_skipped += 1  # a SYNC before the last one's sample went out: the newest wins
                 next_sample = arrival + sched.next_jitter()
-        if emu.started and prepared != m and prof.applied_index >= emu.m_last >= 0:
+        if host.started and prepared != m and prof.applied_index >= host.m_last >= 0:
             # the answer to the newest sample is in, and the next cannot be answered before it is sent: every torque
             # acting before the next sampling instant is known, so the plant is integrated to it now, in idle time,
             # and the send itself is quick (ODrive has no echo: it integrates at the send)
             plant.advance_to(max(next_sample - origin, plant.t))
             pc1, pc2, prepared = enc.to_counts(plant.a), enc.to_counts(plant.b), m
-        if prof.check_watchdog(w, emu.started) and emu.started:
+        if prof.check_watchdog(w, host.started) and host.started:
             torque_off(w, origin)
         if w >= next_status:
             prof.send_status()

@@ -39,3 +39,35 @@ def test_one_odrive_axis_in_closed_loop_alone_drives_its_joint():
                           0.0, 0.0) == OFF
         g1 = sc.bus.direction[1] * sc.bus.gear_ratio[1]
         assert prof.torque_kept() == pytest.approx((0.0, 0.25 * g1))  # axis 0 off, axis 1 keeps its torque
+
+
+@pytest.mark.unit
+def test_a_drive_family_imports_nothing_above_it_and_plant_emulator_has_no_import_cycle():
+    """issue 22 item 8: a profile gets the narrow DriveHost (plant, send, event log, counters, sample timeline),
+    never the EmulatorProcess; no module of plant_emulator imports one that (indirectly) imports it back, counting
+    TYPE_CHECKING and function-level imports too."""
+    import ast
+    from pathlib import Path
+
+    pkg = Path(__file__).resolve().parents[1] / "plant_emulator"
+    graph: dict[str, set[str]] = {}
+    for f in pkg.glob("*.py"):
+        deps = set()
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module == "plant_emulator":
+                deps |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("plant_emulator."):
+                deps.add(node.module.split(".")[1])
+        graph[f.stem] = deps
+    for family in ("drive_profiles", "odrive_drive", "cia402_drive"):
+        assert not graph[family] & {"process", "realtime", "__main__"}, (family, graph[family])
+
+    def reach(m: str, seen: set[str]) -> set[str]:
+        for d in graph.get(m, ()):
+            if d not in seen:
+                seen.add(d)
+                reach(d, seen)
+        return seen
+
+    cycles = [m for m in graph if m in reach(m, set())]
+    assert cycles == [], {m: sorted(graph[m]) for m in cycles}

@@ -1,0 +1,91 @@
+"""What a drive profile may use of the emulator, and nothing more: the plant, the bus (send), the event log, the
+counters and the sample timeline the loop keeps (plant_emulator.process owns one `DriveHost`; the loops in
+process.py and realtime.py drive it).
+
+Why a narrow interface: a drive family (the project's bus, ODrive CAN Simple, CiA 402, the next one) is one module
+that imports this one and the bus codecs below it, never the process or the loops above it; it cannot reach into
+the loop's state, and the loop's imports do not come back round through the profiles. Also here: the surface's
+return codes and the helpers every two-axis profile shares (plant_emulator.drive_profiles describes the surface).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+from can_dbc import codec
+
+NONE, TORQUE, OFF, SYNC = 0, 1, 2, 3  # what a profile's frame() says the loop must do
+
+
+class EmuCounters:
+    __slots__ = ("torque_ok", "torque_bad_crc", "torque_bad_length", "torque_repeat", "torque_out_of_window",
+                 "torque_lost",
+                 "torque_disabled", "torque_wrong_echo", "unknown_id", "ignored", "encoder_sent", "status_sent",
+                 "watchdog_trips", "estop", "send_errors", "encoder_out_of_range",
+                 "samples_skipped", "heartbeat_sent", "axis_commands", "torque_stale", "samples_late")
+
+    def __init__(self) -> None:
+        for name in self.__slots__:
+            setattr(self, name, 0)
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in self.__slots__}
+
+
+class DriveHost:
+    """The profile's view of the emulator. The loop writes the timeline (`started`, `m_last`, `sample_world`,
+    `last_sent_world`); a profile reads it, sends frames, logs events and counts."""
+
+    __slots__ = ("sc", "period", "plant", "c", "send", "event", "started", "sample_world", "last_sent_world", "m_last",
+                 "injector", "torque_injector", "drive_injector")
+
+    def __init__(self, sc: Any, period: float, plant: Any, counters: EmuCounters,
+                 send: Callable[[int, bytes], None], event: Callable[[str], None]) -> None:
+        self.sc = sc                            # the scenario (hil_contracts.scenario.Scenario)
+        self.period = period                    # control period [s]
+        self.plant = plant                      # the arm (plant_emulator.plant.ArmPlant): read its state only
+        self.c = counters
+        self.send = send                        # send(fid, data): one standard data frame on the bus
+        self.event = event                      # event(text): the emulator's event log
+        self.started = False                    # the plant runs (realtime)
+        self.sample_world = [math.inf] * 256    # world instant of each u8 sample counter
+        self.last_sent_world = 0.0              # world instant of the newest sample sent
+        self.m_last = -1                        # newest sample index taken
+        self.injector = None                    # emulator-side injections (plant_emulator.injection), if armed
+        self.torque_injector = None
+        self.drive_injector = None              # a profile's own (cia402: plant_emulator.cia402_inject)
+
+    def unwrap(self, echo: int) -> int:
+        """The newest sample index taken whose u8 counter is `echo`."""
+        return self.m_last - ((self.m_last - echo) & 0xFF)
+
+
+def pair_complete(got: list[bool], j: int, c: EmuCounters) -> bool:
+    """Lockstep with one frame per axis: axis j's command is in; True (and counted) once both are."""
+    if got[j]:
+        c.torque_repeat += 1  # a second torque for this axis before the other's: newest wins
+    got[j] = True
+    if not (got[0] and got[1]):
+        return False
+    got[0] = got[1] = False
+    c.torque_ok += 1
+    return True
+
+
+def start_state(prof: Any) -> None:
+    """The surface's state at start-up for a profile without a sample echo (ODrive, CiA 402)."""
+    prof.watchdog = codec.WATCHDOG_WAITING
+    prof.tau = (0.0, 0.0)
+    prof.start_ok = False
+    prof.ref_instant = 0.0
+    prof.applied_index = -1  # no echo on these buses
+    prof._got = [False, False]
+
+
+def paired_torques(prof: Any, j: int) -> tuple[float, float] | None:
+    """Lockstep: the joint torques once axis j's command completes the pair (j < 0: not a torque command)."""
+    if j < 0:
+        return None
+    return prof.joint_torques() if pair_complete(prof._got, j, prof.c) else None
