@@ -25,6 +25,7 @@ from typing import Any
 from firmware_py.core.controller_n import JointParams
 from firmware_py.core.fields import ANY, ListOf, Real, Section, Text, param
 from firmware_py.core.params import ControllerParams, DigitalParams, ObserverParams
+from hil_contracts.arm_bus import arm_bus_schema, check_arm_bus, parse_arm_bus
 from hil_contracts.scenario import (
     _TOP,
     MAX_RATE_HZ,
@@ -87,7 +88,7 @@ class PlantNConfig:
 _PAIR_FIELDS = ("rho", "kb1", "kb2", "epsilon", "smc_gain", "torque_limit")
 _NESTED = ("model", "reference", "observer", "digital", "plausibility")
 _DIGITAL_PER_JOINT = ("horizon_factor", "gain_floor")
-_SECTIONS = ("model", "joints", "controller", "observer", "digital", "plant", "sensors", "run")
+_SECTIONS = ("model", "joints", "controller", "observer", "digital", "plant", "sensors", "run", "bus")
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,6 +104,7 @@ class ArmScenario:
     run: RunConfig
     source: str = ""
     urdf_path: str = ""
+    bus: Any = None  # hil_contracts.arm_bus.ArmBusConfig: one drive node per joint (None: no drive bus declared)
 
     @property
     def n(self) -> int:
@@ -185,7 +187,7 @@ def parse_arm_scenario(raw: dict[str, Any], source: str = "") -> ArmScenario:
         urdf = (Path(source).parent if source else Path.cwd()) / urdf
     sc = ArmScenario(top.get("name", Path(source).stem or "arm"), top.get("description", ""), model,
                      tuple(p[0] for p in parsed), tuple(p[1] for p in parsed), controller, plant, sensors, run,
-                     source, str(urdf))
+                     source, str(urdf), parse_arm_bus(raw["bus"], len(parsed)) if "bus" in raw else None)
     _check_urdf(sc)
     _cross_checks(sc)
     return sc
@@ -230,6 +232,8 @@ def _cross_checks(sc: ArmScenario) -> None:
     if c.rate_hz > sc.plant.rate_hz:
         raise ConfigError(f"controller.rate_hz: must not exceed plant.rate_hz {sc.plant.rate_hz:g} "
                           f"(got {c.rate_hz:g})")
+    if sc.bus is not None:  # a declared drive bus: its cycle must fit it (also after --ctrl-hz)
+        check_arm_bus(sc.bus, sc.n, c.rate_hz)
 
 
 def arm_schema() -> dict[str, Any]:
@@ -242,4 +246,4 @@ def arm_schema() -> dict[str, Any]:
                                     "description": "per link name: mass / inertia factors and a com offset"}
     return {"model": section_schema(ModelSection), "joints": {"type": "array", "items": joint,
                                                               "minItems": 1, "maxItems": MAX_JOINTS},
-            "plant": plant}
+            "plant": plant, "bus": arm_bus_schema()}

@@ -16,7 +16,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from can_dbc import codec
+from can_dbc import bus_load, codec
 from firmware_py.core.fields import (
     NONNEG,
     Custom,
@@ -178,6 +178,10 @@ class BusProfileConfig:
                                    "(target torque is per mille of it)", "N m")
     sync_loss_cycles: int = param(3, Int(1, 100), "cia402: the drive faults after this many cycle periods "
                                   "without SYNC")
+    bitrate_bps: float = param(1e6, Real(ge=1e4, le=1e6), "the CAN bus' (nominal) bit rate: the cycle's worst-case "
+                               "load must fit it (can_dbc.bus_load)", "bit/s")
+    data_bitrate_bps: float | None = param(None, Maybe(Real(ge=1e4, le=1.2e7)), "CAN FD's data phase bit rate "
+                                           "(null: classic CAN; bsm-hil profile only)", "bit/s")
 
 
 # the YAML's top-level sections and the struct each one is
@@ -257,8 +261,28 @@ def scenario_from_text(text: str, source: str) -> Scenario:
     return parse_scenario(parse_yaml_text(text, source), source)
 
 
+def bus_load_refusal(bus: BusProfileConfig, n_axes: int, rate_hz: float) -> str | None:
+    """The one-line refusal of a cycle that does not fit its bus (can_dbc.bus_load), else None. Also refused: CAN
+    FD on a classic-CAN profile, a data phase slower than the nominal rate."""
+    if bus.data_bitrate_bps is not None:
+        if bus.profile not in bus_load.FD_PROFILES:
+            return (f"bus.data_bitrate_bps: CAN FD is not for the {bus.profile} profile (a classic CAN protocol; "
+                    f"CAN FD: {', '.join(bus_load.FD_PROFILES)})")
+        if bus.data_bitrate_bps < bus.bitrate_bps:
+            return (f"bus.data_bitrate_bps: must be >= bus.bitrate_bps {bus.bitrate_bps:g} "
+                    f"(got {bus.data_bitrate_bps:g})")
+    return bus_load.compute(str(bus.profile), n_axes, rate_hz, bus.bitrate_bps, bus.data_bitrate_bps,
+                            bus.heartbeat_hz).refusal()
+
+
 def _cross_checks(sc: Scenario) -> None:
     c, o, s = sc.controller, sc.controller.observer, sc.sensors
+    # a drive bus is checked here, before anything: its scenarios run only over it. The bsm-hil profile's
+    # scenarios also serve the sim at any rate, so its load is checked before a realtime run (tools/hil/launcher)
+    if sc.bus.profile != BusProfile.BSM_HIL or sc.bus.data_bitrate_bps is not None:
+        why = bus_load_refusal(sc.bus, 2, c.rate_hz)
+        if why is not None:
+            raise ConfigError(why)
     if not o.lambda2_min <= o.lambda2_init <= o.lambda2_max:
         raise ConfigError("observer.lambda2_init: must lie in [lambda2_min, lambda2_max] "
                           f"(got {o.lambda2_init:g} not in [{o.lambda2_min:g}, {o.lambda2_max:g}])")

@@ -88,9 +88,11 @@ def _run_hil(args: Any, sc: Scenario) -> int:
         print(f"bsm-hil: {clock_why}", file=sys.stderr)
         return 2
     if args.timing == "realtime":
+        from hil_contracts.scenario import bus_load_refusal
         from tools.hil.capacity import realtime_refusal
 
-        why = realtime_refusal(sc)
+        # the cycle must fit a real bus of bus.bitrate_bps (the drive profiles are checked at load already)
+        why = bus_load_refusal(sc.bus, getattr(sc, "n", 2), sc.controller.rate_hz) or realtime_refusal(sc)
         if why is not None:
             print(f"bsm-hil: {why}", file=sys.stderr)
             return 2
