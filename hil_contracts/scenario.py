@@ -277,12 +277,6 @@ def bus_load_refusal(bus: BusProfileConfig, n_axes: int, rate_hz: float) -> str 
 
 def _cross_checks(sc: Scenario) -> None:
     c, o, s = sc.controller, sc.controller.observer, sc.sensors
-    # a drive bus is checked here, before anything: its scenarios run only over it. The bsm-hil profile's
-    # scenarios also serve the sim at any rate, so its load is checked before a realtime run (tools/hil/launcher)
-    if sc.bus.profile != BusProfile.BSM_HIL or sc.bus.data_bitrate_bps is not None:
-        why = bus_load_refusal(sc.bus, 2, c.rate_hz)
-        if why is not None:
-            raise ConfigError(why)
     if not o.lambda2_min <= o.lambda2_init <= o.lambda2_max:
         raise ConfigError("observer.lambda2_init: must lie in [lambda2_min, lambda2_max] "
                           f"(got {o.lambda2_init:g} not in [{o.lambda2_min:g}, {o.lambda2_max:g}])")
@@ -310,6 +304,12 @@ def _cross_checks(sc: Scenario) -> None:
         raise ConfigError(f"controller.rate_hz: must not exceed plant.rate_hz {sc.plant.rate_hz:g} "
                           f"(got {c.rate_hz:g})")
     _bus_checks(sc)
+    # a drive bus is checked here, before anything: its scenarios run only over it. The bsm-hil profile's
+    # scenarios also serve the sim at any rate, so its load is checked before a realtime run (tools/hil/launcher)
+    if sc.bus.profile != BusProfile.BSM_HIL or sc.bus.data_bitrate_bps is not None:
+        why = bus_load_refusal(sc.bus, 2, c.rate_hz)
+        if why is not None:
+            raise ConfigError(why)
     if c.law is Law.BSM and c.rate_hz * sc.run.duration_s > 3.6e7:
         raise ConfigError(f"run.duration_s: {sc.run.duration_s:g} s at {c.rate_hz:g} Hz is more than 3.6e7 ticks, "
                           "the most one run logs")

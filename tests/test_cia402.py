@@ -22,7 +22,7 @@ canopen = pytest.importorskip("canopen")
 
 
 def _scenario(**bus):
-    return parse_scenario({"name": "cia402-test", "bus": {"profile": "cia402", **bus}})
+    return parse_scenario({"name": "cia402-test", "controller": {"rate_hz": 1000}, "bus": {"profile": "cia402", **bus}})
 
 
 class _Pump:
@@ -304,7 +304,7 @@ def test_world_clock_master_pairs_the_answers_by_count():
     from firmware_py.cia402_io import Cia402BusIO
     from firmware_py.runtime import Counters
 
-    sc = parse_scenario({"name": "cia402-pair", "bus": {"profile": "cia402"}})
+    sc = parse_scenario({"name": "cia402-pair", "controller": {"rate_hz": 1000}, "bus": {"profile": "cia402"}})
     bus = can.Bus(interface="virtual", channel=f"cia402-pair-{uuid.uuid4().hex[:8]}")
     try:
         io = Cia402BusIO(bus, Counters(), sc.bus, period_s=0.001)
@@ -350,7 +350,7 @@ def test_start_up_maps_the_pdos_only_where_a_drive_differs():
 
     assert _interpolation_period(1000) == (1, -3) and _interpolation_period(500) == (5, -4)
     assert _interpolation_period(250) == (25, -5)
-    sc = parse_scenario({"name": "cia402-map", "bus": {"profile": "cia402"}})
+    sc = parse_scenario({"name": "cia402-map", "controller": {"rate_hz": 1000}, "bus": {"profile": "cia402"}})
     channel = f"cia402-map-{uuid.uuid4().hex[:8]}"
     with _Pump(channel) as pump:
         a, b = pump.prof.nodes
@@ -377,7 +377,7 @@ def test_sdo_abort_at_start_up_is_one_line_naming_the_object():
     from firmware_py.cia402_io import Cia402BusIO, Cia402Error
     from firmware_py.runtime import Counters
 
-    sc = parse_scenario({"name": "cia402-abort", "bus": {"profile": "cia402"}})
+    sc = parse_scenario({"name": "cia402-abort", "controller": {"rate_hz": 1000}, "bus": {"profile": "cia402"}})
     channel = f"cia402-abort-{uuid.uuid4().hex[:8]}"
     with _Pump(channel) as pump:
         bus = can.Bus(interface="virtual", channel=channel)

@@ -21,7 +21,8 @@ def _msg(fid: int, data: bytes) -> can.Message:
 
 @pytest.mark.unit
 def test_one_odrive_axis_in_closed_loop_alone_drives_its_joint():
-    sc = parse_scenario({"name": "odrive-alone", "bus": {"profile": "odrive-cansimple"}})
+    sc = parse_scenario({"name": "odrive-alone", "controller": {"rate_hz": 1000},  # (10 kHz: not on 1 Mbit/s)
+                         "bus": {"profile": "odrive-cansimple"}})
     with virtual_bus_pair("odrive-alone") as (bus, _):
         prof = EmulatorProcess(sc, bus).profile
         n0, n1 = sc.bus.node_ids
