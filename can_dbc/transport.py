@@ -250,3 +250,44 @@ def fast_receiver(bus: can.BusABC):  # noqa: ANN201 - recv(timeout) -> Frame | c
                     return f
 
     return recv
+
+
+def fast_sender(bus: can.BusABC, timeout: float | None = None):  # noqa: ANN201 - send(fid, data) -> None
+    """send(fid, data): one standard data frame, as `bus.send(can.Message(...), timeout)` would send it. On the
+    udp_netns bus (can_dbc.udp_bus) the datagram python-can's udp_multicast would write is packed straight from
+    the id and the data (the same msgpack map, byte for byte: tests/test_udp_bus.py) and sent from a duplicate
+    of the bus' own sending socket (the same source port, so the echo filter still drops it at home). Why:
+    building a can.Message and its dict costs 3-4 times the pack itself, once a frame, and a drive profile sends
+    two to four frames a period. Any other bus: the plain path. A failed send raises can.CanError, as there."""
+    tx, dest = getattr(bus, "_tx", None), getattr(bus, "_dest", None)
+    try:
+        import msgpack
+    except ImportError:
+        msgpack = None
+    if not isinstance(tx, socket.socket) or dest is None or msgpack is None:
+        def send(fid: int, data: bytes) -> None:
+            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=timeout)
+
+        return send
+    sock = socket.socket(tx.family, tx.type, fileno=os.dup(tx.fileno()))
+    sock.settimeout(timeout)
+    # python-can's pack_message map (udp_multicast/utils.py), in its key order: only id, dlc and data vary
+    frame = {"timestamp": 0.0, "arbitration_id": 0, "is_extended_id": False, "is_remote_frame": False,
+             "is_error_frame": False, "channel": None, "dlc": 0, "data": b"", "is_fd": False,
+             "bitrate_switch": False, "error_state_indicator": False}
+    pack = msgpack.Packer(use_bin_type=True).pack
+    sendto = sock.sendto
+
+    def send(fid: int, data: bytes) -> None:
+        if len(data) > 8:
+            raise can.CanOperationError(f"udp_netns: {len(data)} data bytes in a classic frame")
+        frame["arbitration_id"], frame["dlc"], frame["data"] = fid, len(data), data
+        try:
+            sendto(pack(frame), dest)
+        except TimeoutError:
+            raise can.CanTimeoutError() from None
+        except OSError as e:
+            raise can.CanOperationError(f"udp_netns: failed to send ({e})") from e
+
+    send.socket = sock  # type: ignore[attr-defined] - closed with the process
+    return send

@@ -135,7 +135,12 @@ class Cia402Drive:
                 n.last_sync = w
 
     def watchdog_due(self) -> float:
-        return min(n.watch_due() for n in self.nodes)
+        due = math.inf
+        for n in self.nodes:  # (a loop, not min() over a generator: this runs on every wake-up, several a period)
+            d = n.watch_due()
+            if d < due:
+                due = d
+        return due
 
     def check_watchdog(self, w: float, started: bool) -> bool:  # noqa: ARG002
         """The nodes' heartbeats and watches (SYNC loss, the master's heartbeat); True if one faulted now."""

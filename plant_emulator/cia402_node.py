@@ -26,6 +26,7 @@ from collections.abc import Callable
 from can_dbc import cia402 as co
 
 PDO_INVALID = 0x8000_0000  # COB-ID bit 31: the PDO does not exist
+_WATCHED = frozenset({0x1006, 0x1016, 0x1017})  # the objects the watches read (cached: Cia402Node._watch_params)
 
 
 class Cia402Node:
@@ -37,6 +38,7 @@ class Cia402Node:
         self.sync_loss_cycles = sync_loss_cycles
         self.od = co.load_eds(node_id)
         self.value = {k: e.default for k, e in self.od.items()}
+        self._watch_params()
         self.nmt = co.NMT_BOOTUP
         self.state = co.NOT_READY
         self.error_code = 0
@@ -60,6 +62,17 @@ class Cia402Node:
 
     def _set(self, index: int, sub: int, v: int) -> None:
         self.value[(index, sub)] = v
+        if index in _WATCHED:
+            self._watch_params()
+
+    def _watch_params(self) -> None:
+        """The watches' settings, read from the dictionary when written, not on each of the loop's wake-ups
+        (several a period): heartbeat producer 0x1017 [s], SYNC period 0x1006 [s], the master's heartbeat
+        consumer 0x1016.1 (its node id, its time [s])."""
+        self.hb_producer_s = self.get(0x1017) * 1e-3
+        self.sync_period = self.get(0x1006) * 1e-6
+        consumer = self.get(0x1016, 1)
+        self.master_id, self.hb_consumer_s = (consumer >> 16) & 0x7F, (consumer & 0xFFFF) * 1e-3
 
     @property
     def torque_permille(self) -> int:
@@ -77,6 +90,7 @@ class Cia402Node:
     def boot(self, now: float) -> None:
         """Power-on / reset: the dictionary to its EDS defaults, boot-up message, PRE-OPERATIONAL."""
         self.value = {k: e.default for k, e in self.od.items()}
+        self._watch_params()
         self.state, self.error_code, self._cw = co.SWITCH_ON_DISABLED, 0, 0
         self.last_sync = self.last_master_hb = -math.inf
         self.sync_pending = False
@@ -279,37 +293,40 @@ class Cia402Node:
         return True
 
     def on_master_heartbeat(self, producer: int, now: float) -> None:
-        if producer == (self.get(0x1016, 1) >> 16) & 0x7F:
+        if producer == self.master_id:
             self.last_master_hb = now
 
     def sync_period_s(self) -> float:
-        return self.get(0x1006) * 1e-6
+        return self.sync_period
 
     def watch_due(self) -> float:
         """The next instant check() has something to do (heartbeat, SYNC and master-heartbeat watches)."""
-        due = self.next_heartbeat if self.get(0x1017) else math.inf
+        due = self.next_heartbeat if self.hb_producer_s else math.inf
         if self.state == co.OPERATION_ENABLED:
-            if self.sync_period_s() > 0:
-                due = min(due, self.last_sync + self.sync_loss_cycles * self.sync_period_s() + 1e-6)
-            hb = self.get(0x1016, 1) & 0xFFFF
-            if hb and self.last_master_hb > -math.inf:
-                due = min(due, self.last_master_hb + hb * 1e-3 + 1e-6)
+            if self.sync_period > 0:
+                d = self.last_sync + self.sync_loss_cycles * self.sync_period + 1e-6
+                if d < due:
+                    due = d
+            if self.hb_consumer_s and self.last_master_hb > -math.inf:
+                d = self.last_master_hb + self.hb_consumer_s + 1e-6
+                if d < due:
+                    due = d
         return due
 
     def check(self, now: float) -> bool:
         """Heartbeat production and the watches; True if the node faulted now."""
-        if self.get(0x1017) and now >= self.next_heartbeat:
+        if self.hb_producer_s and now >= self.next_heartbeat:
             if not self.heartbeat_silenced:
                 self._status()
-            self.next_heartbeat = max(self.next_heartbeat + self.get(0x1017) * 1e-3, now)
+            self.next_heartbeat = max(self.next_heartbeat + self.hb_producer_s, now)
         if self.state != co.OPERATION_ENABLED or self.nmt != co.NMT_OPERATIONAL:
             return False
-        period = self.sync_period_s()
+        period = self.sync_period
         if period > 0 and now - self.last_sync > self.sync_loss_cycles * period:
             self.fault(co.EMCY_SYNC)
             return True
-        hb = self.get(0x1016, 1) & 0xFFFF
-        if hb and self.last_master_hb > -math.inf and now - self.last_master_hb > hb * 1e-3:
+        hb = self.hb_consumer_s
+        if hb and self.last_master_hb > -math.inf and now - self.last_master_hb > hb:
             self.fault(co.EMCY_HEARTBEAT)
             return True
         return False

@@ -19,11 +19,13 @@ and the instant the newest torque takes effect, so the latency chain is measured
 
 from __future__ import annotations
 
+import struct
 import time
 from array import array
 
 import can
 
+from can_dbc.transport import fast_sender
 from hil_contracts.injection_spec import CIA402_KINDS
 from hil_contracts.records import TRUTH_LOG
 from hil_contracts.scenario import Scenario
@@ -37,6 +39,7 @@ from plant_emulator.realtime import run_realtime
 from plant_emulator.world_clock import WorldClock, wall_clock
 
 TRUTH_COLUMNS = TRUTH_LOG.names
+_ROW = struct.Struct(f"={len(TRUTH_COLUMNS)}d")  # one truth row, native doubles as array("d") holds them
 
 
 def _host_attr(name: str) -> property:
@@ -51,6 +54,7 @@ class EmulatorProcess:
         self.sc = sc
         self.telemetry = telemetry or TelemetrySender(None)
         self.bus = bus
+        self._send = fast_sender(bus, timeout=0.0005)
         self.recv = bus.recv  # realtime: the process binds a faster reader (can_dbc.transport.fast_receiver)
         self.period = 1.0 / sc.controller.rate_hz
         self.drive = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, self.period, sc.run.seed)
@@ -119,7 +123,7 @@ class EmulatorProcess:
 
     def send(self, fid: int, data: bytes) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=0.0005)
+            self._send(fid, data)  # (can_dbc.transport.fast_sender: no can.Message built on the udp_netns bus)
         except can.CanError:
             self.c.send_errors += 1
 
@@ -134,8 +138,7 @@ class EmulatorProcess:
         row = (index, t, p.a, p.b, p.da, p.db, p.tau1, p.tau2, x1, x2, c1, c2)
         i = self.rows
         if i < self.max_rows:
-            n = len(TRUTH_COLUMNS)
-            self.truth[i * n:(i + 1) * n] = array("d", row)
+            _ROW.pack_into(self.truth, i * _ROW.size, *row)  # into the preallocated pages: no array per sample
             self.rows = i + 1
         if self.telemetry.sock is not None:
             self.telemetry.truth((*row, time.monotonic_ns() if instant_ns is None else instant_ns, *self.applied))

@@ -177,10 +177,18 @@ kinds = [lambda: rnd.randbytes(rnd.randrange(1, 300)),                          
          lambda: msgpack.packb({"timestamp": 1.0, "arbitration_id": 0x900, "is_extended_id": False, "data": b"",
                                 "is_remote_frame": False, "is_error_frame": False})]   # a standard id > 0x7FF
 tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+import can
+from can_dbc import codec
+# both processes are up once the emulator's samples answer the controller: an encoder frame (bsm-hil) or a TPDO1
+# (cia402: after the controller's NMT start and SYNC); a fixed sleep after the recorder's start raced a loaded host
+sniff = can.Bus(interface="udp_netns", channel="239.74.163.2")
 deadline = time.monotonic() + 60
-while not os.path.exists(os.path.join(out, "run.mcap")) and time.monotonic() < deadline:
-    time.sleep(0.05)                 # the recorder is up: the processes start
-time.sleep(2.0)                      # into the enabled run (start-up and enable take ~1-2 s)
+while time.monotonic() < deadline:
+    m = sniff.recv(0.1)
+    if m is not None and m.arbitration_id in (codec.ENCODER_ID, 0x182, 0x183):
+        break
+sniff.shutdown()
+time.sleep(0.2)
 t_sent = time.time()
 sent = 0
 for i in range(150):
@@ -239,3 +247,37 @@ def test_netns_run_by_hand_makes_a_private_namespace_for_ones_own_client():
     assert r.returncode == 0, r.stderr
     private, ns = r.stdout.split()
     assert private == "True" and ns != current_netns()
+
+
+@pytest.mark.unit
+def test_fast_sender_writes_python_cans_own_datagram_from_the_bus_socket():
+    """can_dbc.transport.fast_sender (the emulator's send): the datagram is byte for byte what python-can's
+    udp_multicast packs for the same frame, from the bus' own source port (so the echo filter still drops it at
+    home); a bus without that socket gets the plain bus.send. Loopback unicast only."""
+    import socket
+    import types
+
+    from can_dbc.transport import fast_sender
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(2.0)
+        tx.bind(("127.0.0.1", 0))
+        send = fast_sender(types.SimpleNamespace(_tx=tx, _dest=rx.getsockname()), timeout=0.0005)
+        for fid, data in ((0x182, bytes(range(6))), (0x7FF, b""), (0x00E, b"\xff" * 8)):
+            send(fid, data)
+            got, src = rx.recvfrom(4096)
+            assert got == pack_message(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+            assert src[1] == tx.getsockname()[1]
+        with pytest.raises(can.CanError):
+            send(0x100, bytes(9))
+        send.socket.close()
+    finally:
+        rx.close()
+        tx.close()
+    sent = []
+    plain = fast_sender(types.SimpleNamespace(send=lambda m, timeout: sent.append((m.arbitration_id, timeout))), 0.1)
+    plain(0x123, b"x")
+    assert sent == [(0x123, 0.1)]
