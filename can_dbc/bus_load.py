@@ -1,7 +1,7 @@
 """The bus load of a scenario before a run: does its cycle fit the bus, worst case?
 
 Why: a real drive bus has a bit rate, and a cycle that needs more of it than there is cannot run there at all
-(six CiA 402 axes at 1 kHz need 1.32 Mbit/s of a 1 Mbit/s bus). The emulated bus (udp-netns, vcan) would carry
+(six CiA 402 axes at 1 kHz need 1.33 Mbit/s of a 1 Mbit/s bus). The emulated bus (udp-netns, vcan) would carry
 it anyway and the rehearsal would pass where the deployment cannot; so the load is computed from the profile's
 own frames and refused before anything starts, in one line that gives the load and the ways out.
 
@@ -15,7 +15,7 @@ the margin above MAX_LOAD.
 
 Frames per period, N axes:
     cia402            SYNC (0 bytes), one TPDO1 (6: statusword, position) and one RPDO1 (4: controlword, torque)
-                      per axis; a heartbeat (1) per node and the master's at `heartbeat_hz`. Classic CAN only.
+                      per axis; a heartbeat (1) per node at 20 Hz and the master's at 100 Hz. Classic CAN only.
     odrive-cansimple  per axis Get_Encoder_Estimates (8) and Set_Input_Torque (8); a heartbeat (8) per axis at
                       `heartbeat_hz`. Classic CAN only (CAN Simple is an 8-byte protocol).
     bsm-hil           classic: one encoder (8) and one torque (8) frame per group of two joints; CAN FD: one of
@@ -32,7 +32,9 @@ from dataclasses import dataclass
 
 MAX_LOAD = 0.8  # of the bus' time: the rest is the margin for the sporadic frames and a cycle's own slack
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
-FD_PROFILES = ("bsm-hil",)  # the profiles whose frames may be CAN FD (the drives' protocols are classic CAN)
+FD_PROFILES = ("bsm-hil",)
+# what the project's CiA 402 master sets up (firmware_py.cia402_io: 0x1017 = 50 ms on each drive) and sends itself
+CIA402_DRIVE_HEARTBEAT_HZ, CIA402_MASTER_HEARTBEAT_HZ = 20.0, 100.0  # the profiles whose frames may be CAN FD (the drives' protocols are classic CAN)
 
 
 def classic_bits(data_bytes: int) -> int:
@@ -67,7 +69,7 @@ def cyclic_frames(profile: str, n_axes: int, rate_hz: float, heartbeat_hz: float
     """The profile's cyclic frames for N axes at the control rate (the module docstring lists them)."""
     if profile == "cia402":
         return (Frame("SYNC", 0, rate_hz), Frame("TPDO1", 6, n_axes * rate_hz), Frame("RPDO1", 4, n_axes * rate_hz),
-                Frame("heartbeat", 1, (n_axes + 1) * heartbeat_hz))
+                Frame("heartbeat", 1, n_axes * CIA402_DRIVE_HEARTBEAT_HZ + CIA402_MASTER_HEARTBEAT_HZ))
     if profile == "odrive-cansimple":
         return (Frame("Get_Encoder_Estimates", 8, n_axes * rate_hz), Frame("Set_Input_Torque", 8, n_axes * rate_hz),
                 Frame("heartbeat", 8, n_axes * heartbeat_hz))

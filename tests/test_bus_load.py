@@ -43,6 +43,12 @@ def test_frame_lengths_are_the_codecs_own():
     assert frames["Torque"] == len(codec.encode_torque(0.1, 0.2, 1, 2, codec.FLAG_ENABLED))
     # worst-case stuffing: 8 data bytes are 135 bit times (of them 24 stuff bits), an empty frame 55
     assert bus_load.classic_bits(8) == 135 and bus_load.classic_bits(0) == 55
+    from firmware_py.cia402_io import HEARTBEAT_MS
+
+    assert bus_load.CIA402_DRIVE_HEARTBEAT_HZ == 1000.0 / HEARTBEAT_MS  # what the master writes to 0x1017
+    # docs/deploy.md's hand count for two CiA 402 axes at 1 kHz: 475 bits a cycle, 9.1 kbit/s of heartbeats
+    two = bus_load.compute("cia402", 2, 1000.0)
+    assert round(two.cycle_s * 1e6) == 475 and round(two.per_s_extra * 1e6) == 9100
 
 
 def test_six_cia402_axes_at_1khz_on_1mbit_are_refused_in_one_line(tmp_path):
@@ -51,12 +57,12 @@ def test_six_cia402_axes_at_1khz_on_1mbit_are_refused_in_one_line(tmp_path):
         load_scenario(path)
     msg = str(e.value)
     assert "\n" not in msg and msg.startswith("bus: 6 cia402 axes at 1000 Hz")
-    assert "132%" in msg and "1.32 Mbit/s" in msg
+    assert "133%" in msg and "1.33 Mbit/s" in msg
     assert "lower controller.rate_hz" in msg and "second bus" in msg and "classic CAN" in msg
     # the CLI: one line, exit 2, before anything runs
     p = subprocess.run([sys.executable, "-m", "tools.cli", "sim", "--config", str(path), "--out",
                         str(tmp_path / "o")], capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "132%" in p.stderr
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "133%" in p.stderr
     assert not (tmp_path / "o").exists()
 
 
