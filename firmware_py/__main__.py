@@ -57,6 +57,8 @@ def run() -> int:
         fw.io.recv = fast_receiver(bus)
     clock = ClockMode(args.clock)
     sync_master = getattr(fw.io, "sync_master", False) and not args.dry_run
+    if clock is ClockMode.WORLD and hasattr(fw.io, "use_world_clock") and not args.dry_run:
+        fw.io.use_world_clock()  # ODrive against the emulator: the pairs are counted (the emulator skips none)
     if clock is ClockMode.WORLD and not fw.io.has_counter and not sync_master:
         print(f"firmware: clock: profile {sc.bus.profile} has no sample counter: a paused world cannot be told "
               "from lost samples; wall clock", flush=True)

@@ -220,6 +220,8 @@ def publish_axis_pair(io, index: int | None = None) -> None:  # noqa: ANN001 - a
             step = max(1, round((rx - io.rx_time) / io.period_s))
             io.c.encoder_lost += step - 1
         io.sample_index += step
+        if getattr(io, "burst_s", 0.0):  # world clock (ODrive: the pairs counted): as BusIO._encoder
+            io.bursting = io.bursting + 1 if 0.0 < rx - io.rx_time < io.burst_s else 0
     io.rx_time = rx
     io.last_counter = io.sample_index & 0xFF
     io.fresh = True

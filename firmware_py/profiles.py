@@ -61,7 +61,7 @@ class OdriveBusIO:
     """
 
     resynced = False  # no sample counter in CAN Simple: never a counter resync
-    has_counter = False  # a lost pair shows only in the receive times: the world clock cannot be told apart
+    has_counter = False  # a lost pair shows only in the receive times (see use_world_clock for the emulator)
 
     def __init__(self, bus: can.BusABC, counters: Any, cfg: Any, event: Callable[[str], None] | None = None,
                  dry_run: bool = False, period_s: float | None = None,
@@ -73,6 +73,8 @@ class OdriveBusIO:
                                   else getattr(cfg, "absolute_position_rad", None))
         self.recv = bus.recv  # the process binds a faster reader of the same bus (can_dbc.transport.fast_receiver)
         self.period_s = period_s  # the estimates' period: indexes a pair by its receive time (no counter here)
+        self.burst_s = 0.0        # world clock: a pair sooner than this after the last one came in a burst
+        self.bursting = 0         # consecutive pairs that did (held up on the way, not a paused world)
         self.c = counters
         self.cfg = cfg
         self.nodes = tuple(cfg.node_ids)
@@ -185,6 +187,15 @@ class OdriveBusIO:
         self._new[j] = True
         if self._new[0] and self._new[1]:
             publish_axis_pair(self)
+
+    def use_world_clock(self) -> None:
+        """Against the emulator on the world clock: a pause of the world (a stall of the emulator or the host) is
+        not a loss, and the emulator skips no sample there, so every complete pair is the next sample: the pairs
+        are counted (sample_index + 1 each) instead of indexed by their receive times, and the world clock's gap
+        logic works as with a counter. Never against real drives: they keep their own time (the launcher runs
+        --drive external on the wall clock)."""
+        self.period_s = None
+        self.has_counter = True
 
     def drain(self) -> None:
         recv = self.recv

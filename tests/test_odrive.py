@@ -423,7 +423,7 @@ def test_hil_realtime_on_the_odrive_profile(tmp_path):
     assert "node 2: IDLE -> CLOSED_LOOP_CONTROL (requested)" in emu_events, emu_events
     assert any("CLOSED_LOOP_CONTROL -> IDLE" in t for t in emu_events), emu_events
     if hil["ticks_with_law"] <= 50 and c["final_state"] == "FAULT":
-        # this profile stays on the wall clock (no sample counter): a host stall faults it, as designed. XFAIL
+        # a host stall that faults it (the wall clock, or one the world clock does not cover), as designed. XFAIL
         # only with evidence of one: the launcher's stall finder puts a stall just before the fault, the emulator
         # skipped samples (its wall clock ran through a stall), the fault names lost periods, or a drive's
         # watchdog saw 20 ms without a frame. Without it the assertion below fails as before.

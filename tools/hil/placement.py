@@ -23,11 +23,10 @@ def resolve_clock(args: Any, sc: Scenario, external: bool) -> tuple[str, str]:
         if asked == "auto":
             return "world", "the emulator is the world and the controller's SYNC its clock"
         return asked, "asked for"
-    if sc.bus.profile == "odrive-cansimple":
-        if asked == "world":
-            return "", (f"--clock world: the {sc.bus.profile} profile has no sample counter, so a paused world "
-                        "cannot be told from lost samples; use --clock wall")
-        return "wall", f"{sc.bus.profile} has no sample counter"
+    if sc.bus.profile == "odrive-cansimple" and asked == "auto":
+        # no sample counter in CAN Simple, but the emulator on the world clock skips no sample: the controller
+        # counts the estimate pairs (firmware_py.profiles.OdriveBusIO.use_world_clock)
+        return "world", "the emulator is the clock; the controller counts the estimate pairs"
     if asked == "auto":
         return "world", "the emulator is the clock"
     return asked, "asked for"
