@@ -38,9 +38,10 @@ class Cia402Drive:
         sc, b = host.sc, host.sc.bus
         self.host, self.c = host, host.c
         self.nodes = tuple(Cia402Node(n, host.send, b.sync_loss_cycles, host.event) for n in b.node_ids)
+        n_axes = len(b.node_ids)  # one node per joint: two (the two-link bus), or N (hil_contracts.arm_bus)
         self.incr_per_count = tuple(b.direction[j] * b.gear_ratio[j] * b.encoder_increments / sc.sensors.encoder_cpr
-                                    for j in range(2))
-        self.joint_per_permille = tuple(b.direction[j] * b.gear_ratio[j] / 1000.0 for j in range(2))
+                                    for j in range(n_axes))
+        self.joint_per_permille = tuple(b.direction[j] * b.gear_ratio[j] / 1000.0 for j in range(n_axes))
         self._of: dict[int, tuple[int, int]] = {}
         for j, n in enumerate(b.node_ids):
             self._of[co.RPDO1_BASE + n] = (0, j)
@@ -51,7 +52,7 @@ class Cia402Drive:
         self._own = frozenset(own)
         self.RX_IDS = (co.NMT_ID, co.SYNC_ID, co.HEARTBEAT_BASE + co.MASTER_ID, *self._of, codec.ENABLE_ID,
                        codec.ESTOP_ID)
-        start_state(self)
+        start_state(self, n_axes)
         self.injector: Cia402Injector | None = None  # cia-* fault injection (set_injections)
         for node in self.nodes:
             node.boot(0.0)
@@ -65,10 +66,9 @@ class Cia402Drive:
         """Which nodes apply torque; each is a drive of its own (one enabled alone moves its joint)."""
         return tuple(self.node_enabled(n) for n in self.nodes)
 
-    def joint_torques(self) -> tuple[float, float]:
+    def joint_torques(self) -> tuple[float, ...]:
         k = self.joint_per_permille
-        a, b = self.nodes
-        return a.torque_permille * a.rated_torque_nm * k[0], b.torque_permille * b.rated_torque_nm * k[1]
+        return tuple(n.torque_permille * n.rated_torque_nm * k[j] for j, n in enumerate(self.nodes))
 
     def handle(self, msg: can.Message, now: float) -> int:
         """Route one frame to its node(s); the axis of an accepted RPDO1, -2 for SYNC, else -1."""
@@ -115,15 +115,15 @@ class Cia402Drive:
             return OFF
         if j >= 0 and now_on[j]:
             self.tau = self.joint_torques()
-            self.start_ok = self.tau != (0.0, 0.0)
+            self.start_ok = any(self.tau)
             self.ref_instant = self.host.last_sent_world
-            if j == 1 or not now_on[1]:
+            if not any(now_on[j + 1:]):  # the last enabled node's command completes the cycle's (counted once)
                 self.c.torque_ok += 1
             self.watchdog = codec.WATCHDOG_OK
             return TORQUE
         return NONE
 
-    def torque_kept(self) -> tuple[float, float]:
+    def torque_kept(self) -> tuple[float, ...]:
         """After OFF or a node's fault: the torques of the nodes still enabled (applied again at once)."""
         self.tau = self.joint_torques()
         return self.tau
@@ -154,11 +154,15 @@ class Cia402Drive:
             self.tau = self.joint_torques()
         return tripped
 
-    def send_sample(self, c1: int, c2: int, index: int) -> None:  # noqa: ARG002
+    def send_sample(self, c1: int, c2: int, index: int) -> None:
         """Latch a sample as position actual; realtime: it is the pending SYNC's, so TPDO1 goes out now."""
+        self.send_counts((c1, c2), index)
+
+    def send_counts(self, counts: tuple[int, ...], index: int) -> None:  # noqa: ARG002
+        """send_sample for N joints: one count per node, in joint order."""
         k = self.incr_per_count
-        self.nodes[0].position = round(c1 * k[0])
-        self.nodes[1].position = round(c2 * k[1])
+        for j, n in enumerate(self.nodes):
+            n.position = round(counts[j] * k[j])
         self.c.encoder_sent += 1
         self.answer_sync()
 
@@ -177,12 +181,12 @@ class Cia402Drive:
     def lockstep_armed(self, msg: can.Message | None) -> bool:
         if msg is not None and self.handle(msg, 0.0) == -2:
             self.answer_sync()
-        armed = all(self.enabled())  # lockstep pairs the two nodes' RPDO1s: both must be enabled
+        armed = all(self.enabled())  # lockstep pairs the nodes' RPDO1s: every node must be enabled
         if armed:
             self.host.event("every node OPERATION ENABLED in CST: lockstep starts")
         return armed
 
-    def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, float] | None:
+    def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, ...] | None:
         j = self.handle(msg, k * self.host.period)
         if j == -2:
             self.answer_sync()

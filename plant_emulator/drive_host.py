@@ -63,25 +63,25 @@ class DriveHost:
 
 
 def pair_complete(got: list[bool], j: int, c: EmuCounters) -> bool:
-    """Lockstep with one frame per axis: axis j's command is in; True (and counted) once both are."""
+    """Lockstep with one frame per axis: axis j's command is in; True (and counted) once every axis' is."""
     if got[j]:
-        c.torque_repeat += 1  # a second torque for this axis before the other's: newest wins
+        c.torque_repeat += 1  # a second torque for this axis before the others': newest wins
     got[j] = True
-    if not (got[0] and got[1]):
+    if not all(got):
         return False
-    got[0] = got[1] = False
+    got[:] = [False] * len(got)
     c.torque_ok += 1
     return True
 
 
-def start_state(prof: Any) -> None:
-    """The surface's state at start-up for a profile without a sample echo (ODrive, CiA 402)."""
+def start_state(prof: Any, n_axes: int = 2) -> None:
+    """The surface's state at start-up for a profile without a sample echo (ODrive, CiA 402), one axis per joint."""
     prof.watchdog = codec.WATCHDOG_WAITING
-    prof.tau = (0.0, 0.0)
+    prof.tau = (0.0,) * n_axes
     prof.start_ok = False
     prof.ref_instant = 0.0
     prof.applied_index = -1  # no echo on these buses
-    prof._got = [False, False]
+    prof._got = [False] * n_axes
 
 
 def paired_torques(prof: Any, j: int) -> tuple[float, float] | None:

@@ -72,3 +72,45 @@ def test_a_drive_family_imports_nothing_above_it_and_plant_emulator_has_no_impor
 
     cycles = [m for m in graph if m in reach(m, set())]
     assert cycles == [], {m: sorted(graph[m]) for m in cycles}
+
+
+@pytest.mark.unit
+def test_six_cia402_nodes_of_an_n_joint_bus_are_six_independent_drives(tmp_path):
+    """issue 24 item 4: the CiA 402 profile with one node per joint of a 6-joint scenario's bus (hil_contracts.
+    arm_bus): node 5 alone brought up (NMT start, CST over SDO, the enable sequence over RPDO1) applies its own
+    joint's torque and nothing else; a SYNC is answered by the operational node alone, with its own joint's
+    position; the lockstep cycle completes only once every node's RPDO1 is in."""
+    import struct
+    import types
+
+    from can_dbc import cia402 as co
+    from hil_contracts.arm_bus import parse_arm_bus
+    from hil_contracts.scenario import SensorConfig
+    from plant_emulator.cia402_drive import Cia402Drive
+    from plant_emulator.drive_host import DriveHost, EmuCounters
+
+    sent: list[tuple[int, bytes]] = []
+    bus = parse_arm_bus({"profile": "cia402", "gear_ratio": [2, 2, 2, 2, 3, 2]}, 6)
+    sc = types.SimpleNamespace(bus=bus, sensors=SensorConfig(encoder_cpr=1 << 17))
+    prof = Cia402Drive(DriveHost(sc, 1e-3, None, EmuCounters(), lambda f, d: sent.append((f, d)), lambda t: None))
+    assert [n.id for n in prof.nodes] == [2, 3, 4, 5, 6, 7] and prof.tau == (0.0,) * 6
+    node, j = 6, 4
+    prof.frame(_msg(co.NMT_ID, bytes((co.NMT_START, node))), 0.0, 0.0)
+    prof.frame(_msg(co.SDO_RX_BASE + node, struct.pack("<BHB4s", 0x2F, 0x6060, 0, bytes((co.MODE_CST, 0, 0, 0)))),
+               0.0, 0.0)
+    for cw in (co.CW_SHUTDOWN, co.CW_SWITCH_ON, co.CW_ENABLE_OPERATION):
+        code = prof.frame(_msg(co.RPDO1_BASE + node, co.encode_rpdo1(cw, 0)), 0.0, 0.0)
+    assert prof.enabled() == (False, False, False, False, True, False)
+    code = prof.frame(_msg(co.RPDO1_BASE + node, co.encode_rpdo1(co.CW_ENABLE_OPERATION, 250)), 0.001, 0.0)
+    rated = prof.nodes[j].rated_torque_nm
+    assert code == TORQUE and prof.tau == pytest.approx((0, 0, 0, 0, 0.25 * rated * 3, 0))
+    sent.clear()
+    prof.frame(_msg(co.SYNC_ID, b""), 0.002, 0.0)
+    prof.send_counts((0, 0, 0, 0, 1000, 0), 1)
+    tpdo = [(f, co.decode_tpdo1(d)) for f, d in sent if co.TPDO1_BASE < f < co.TPDO1_BASE + 0x80]
+    assert [f for f, _ in tpdo] == [co.TPDO1_BASE + node]          # only the operational node answers the SYNC
+    assert tpdo[0][1][1] == round(1000 * 3 * bus.encoder_increments / (1 << 17))  # its own joint, its own gear
+    got = [False] * 6
+    from plant_emulator.drive_host import pair_complete
+
+    assert [pair_complete(got, i, prof.c) for i in range(6)] == [False] * 5 + [True]
