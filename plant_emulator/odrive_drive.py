@@ -51,15 +51,16 @@ class OdriveDrive:
         # serial numbers: made up, distinct per axis (Address discovery answers them)
         self.axes = tuple(OdriveAxis(n, b.watchdog_s, serial_number=EMULATED_SERIAL + j)
                           for j, n in enumerate(b.node_ids))
-        self.rev_per_count = tuple(b.direction[j] * b.gear_ratio[j] / sc.sensors.encoder_cpr for j in range(2))
-        self.joint_per_motor = tuple(b.direction[j] * b.gear_ratio[j] for j in range(2))
-        self.rev_per_rad = tuple(b.direction[j] * b.gear_ratio[j] / od.TWO_PI for j in range(2))
-        self._last_est = [od.encode_encoder_estimates(0.0, 0.0)] * 2
-        self._last_motor = [(0.0, 0.0), (0.0, 0.0)]  # (pos rev, vel rev/s) of the last estimates sent
-        self._last_counts = [0, 0]
+        n = len(b.node_ids)  # one axis per joint: two (the two-link bus), or N (hil_contracts.arm_bus)
+        self.rev_per_count = tuple(b.direction[j] * b.gear_ratio[j] / sc.sensors.encoder_cpr for j in range(n))
+        self.joint_per_motor = tuple(b.direction[j] * b.gear_ratio[j] for j in range(n))
+        self.rev_per_rad = tuple(b.direction[j] * b.gear_ratio[j] / od.TWO_PI for j in range(n))
+        self._last_est = [od.encode_encoder_estimates(0.0, 0.0)] * n
+        self._last_motor = [(0.0, 0.0)] * n  # (pos rev, vel rev/s) of the last estimates sent
+        self._last_counts = [0] * n
         self.refilter = None  # set by the process: re-applies the bus' kernel filter after re-addressing
         self._build_ids()
-        start_state(self)
+        start_state(self, n)
 
     def _build_ids(self) -> None:
         """The ids of the axes' current node ids (again after an Address frame moved one)."""
@@ -114,12 +115,13 @@ class OdriveDrive:
         self.tau = self.joint_torques()
         return True
 
-    def joint_torques(self) -> tuple[float, float]:
-        a, k = self.axes, self.joint_per_motor
-        return a[0].torque() * k[0], a[1].torque() * k[1]
+    def joint_torques(self) -> tuple[float, ...]:
+        k = self.joint_per_motor
+        return tuple(ax.torque() * k[j] for j, ax in enumerate(self.axes))
 
     def both_closed_loop(self) -> bool:
-        return self.axes[0].closed_loop and self.axes[1].closed_loop
+        """Every axis (both of a two-link arm) in closed loop."""
+        return all(ax.closed_loop for ax in self.axes)
 
     def handle(self, msg: can.Message, now: float) -> int:
         """Apply one frame to its axis; returns the axis index of a Set_Input_Torque, else -1."""
@@ -203,23 +205,23 @@ class OdriveDrive:
         """Each axis is an independent drive: its Set_Input_Torque acts on its own joint as soon as that axis is
         in closed loop, whatever the other does; an axis leaving closed loop takes its own torque off at once
         (OFF), the other keeps its own (`torque_kept`)."""
-        was = (self.axes[0].closed_loop, self.axes[1].closed_loop)
+        was = [ax.closed_loop for ax in self.axes]
         j = self.handle(msg, w)
-        if (was[0] and not self.axes[0].closed_loop) or (was[1] and not self.axes[1].closed_loop):
+        if any(on and not ax.closed_loop for on, ax in zip(was, self.axes, strict=True)):
             self.tau = self.joint_torques()
             return OFF  # disarmed (IDLE / Estop): its torque off now
         if j >= 0 and self.axes[j].closed_loop:
             self.tau = self.joint_torques()
-            self.start_ok = self.tau != (0.0, 0.0)
+            self.start_ok = any(self.tau)
             self.ref_instant = self.host.last_sent_world
-            if j == 1 or not self.axes[1].closed_loop:
+            if not any(ax.closed_loop for ax in self.axes[j + 1:]):  # the last armed axis': counted once a cycle
                 self.c.torque_ok += 1
             if self.watchdog != codec.WATCHDOG_OK and self.both_closed_loop():
                 self.watchdog = codec.WATCHDOG_OK
             return TORQUE
         return NONE
 
-    def torque_kept(self) -> tuple[float, float]:
+    def torque_kept(self) -> tuple[float, ...]:
         """After OFF or an axis' watchdog: the torques of the axes still in closed loop (applied again at once)."""
         self.tau = self.joint_torques()
         return self.tau
@@ -246,20 +248,20 @@ class OdriveDrive:
             self.tau = self.joint_torques()
         return tripped
 
-    def send_sample(self, c1: int, c2: int, index: int) -> None:  # noqa: ARG002
+    def send_sample(self, c1: int, c2: int, index: int) -> None:
         p = self.host.plant
+        self.send_counts((c1, c2), index, (p.da, p.db))
+
+    def send_counts(self, counts: tuple[int, ...], index: int, dq: tuple[float, ...]) -> None:  # noqa: ARG002
+        """send_sample for N joints: each axis' Get_Encoder_Estimates from its joint's counts and velocity."""
         r, v = self.rev_per_count, self.rev_per_rad
         send = self.host.send
-        a = self.axes
-        self._last_counts[0], self._last_counts[1] = c1, c2
-        m1 = self._last_motor[0] = (c1 * r[0] + a[0].pos_offset, p.da * v[0])
-        m2 = self._last_motor[1] = (c2 * r[1] + a[1].pos_offset, p.db * v[1])
-        e1 = od.encode_encoder_estimates(*m1)
-        e2 = od.encode_encoder_estimates(*m2)
-        self._last_est[0], self._last_est[1] = e1, e2
-        send(self._enc_ids[0], e1)
-        send(self._enc_ids[1], e2)
-        self.c.encoder_sent += 2  # frames, as the controller counts them
+        for j, ax in enumerate(self.axes):
+            c = self._last_counts[j] = counts[j]
+            m = self._last_motor[j] = (c * r[j] + ax.pos_offset, dq[j] * v[j])
+            e = self._last_est[j] = od.encode_encoder_estimates(*m)
+            send(self._enc_ids[j], e)
+        self.c.encoder_sent += len(self.axes)  # frames, as the controller counts them
 
     def send_status(self) -> None:
         for j, ax in enumerate(self.axes):
@@ -272,10 +274,10 @@ class OdriveDrive:
             self.handle(msg, time.monotonic())
         armed = self.both_closed_loop() and all(a.control_mode == od.CONTROL_MODE_TORQUE for a in self.axes)
         if armed:
-            self.host.event("both axes in CLOSED_LOOP_CONTROL, torque control: lockstep starts")
+            self.host.event("every axis in CLOSED_LOOP_CONTROL, torque control: lockstep starts")
         return armed
 
-    def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, float] | None:  # noqa: ARG002
+    def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, ...] | None:  # noqa: ARG002
         j = self.handle(msg, time.monotonic())
         if j >= 0 and not self.axes[j].closed_loop:
             self.c.torque_disabled += 1

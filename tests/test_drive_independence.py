@@ -74,6 +74,18 @@ def test_a_drive_family_imports_nothing_above_it_and_plant_emulator_has_no_impor
     assert cycles == [], {m: sorted(graph[m]) for m in cycles}
 
 
+def _n_joint_host(bus, sent: list):  # noqa: ANN001, ANN202 - an ArmBusConfig; a DriveHost
+    """A profile's DriveHost for an N-joint bus (no plant: the frame-level surface only); frames into `sent`."""
+    import types
+
+    from hil_contracts.scenario import SensorConfig
+    from plant_emulator.drive_host import DriveHost, EmuCounters
+
+    sc = types.SimpleNamespace(bus=bus, sensors=SensorConfig(encoder_cpr=1 << 17),
+                               controller=types.SimpleNamespace(rate_hz=500.0))
+    return DriveHost(sc, 2e-3, None, EmuCounters(), lambda f, d: sent.append((f, d)), lambda t: None)
+
+
 @pytest.mark.unit
 def test_six_cia402_nodes_of_an_n_joint_bus_are_six_independent_drives(tmp_path):
     """issue 24 item 4: the CiA 402 profile with one node per joint of a 6-joint scenario's bus (hil_contracts.
@@ -81,18 +93,14 @@ def test_six_cia402_nodes_of_an_n_joint_bus_are_six_independent_drives(tmp_path)
     joint's torque and nothing else; a SYNC is answered by the operational node alone, with its own joint's
     position; the lockstep cycle completes only once every node's RPDO1 is in."""
     import struct
-    import types
 
     from can_dbc import cia402 as co
     from hil_contracts.arm_bus import parse_arm_bus
-    from hil_contracts.scenario import SensorConfig
     from plant_emulator.cia402_drive import Cia402Drive
-    from plant_emulator.drive_host import DriveHost, EmuCounters
 
     sent: list[tuple[int, bytes]] = []
     bus = parse_arm_bus({"profile": "cia402", "gear_ratio": [2, 2, 2, 2, 3, 2]}, 6)
-    sc = types.SimpleNamespace(bus=bus, sensors=SensorConfig(encoder_cpr=1 << 17))
-    prof = Cia402Drive(DriveHost(sc, 1e-3, None, EmuCounters(), lambda f, d: sent.append((f, d)), lambda t: None))
+    prof = Cia402Drive(_n_joint_host(bus, sent))
     assert [n.id for n in prof.nodes] == [2, 3, 4, 5, 6, 7] and prof.tau == (0.0,) * 6
     node, j = 6, 4
     prof.frame(_msg(co.NMT_ID, bytes((co.NMT_START, node))), 0.0, 0.0)
@@ -114,3 +122,33 @@ def test_six_cia402_nodes_of_an_n_joint_bus_are_six_independent_drives(tmp_path)
     from plant_emulator.drive_host import pair_complete
 
     assert [pair_complete(got, i, prof.c) for i in range(6)] == [False] * 5 + [True]
+
+
+@pytest.mark.unit
+def test_six_odrive_axes_of_an_n_joint_bus_are_six_independent_drives():
+    """issue 24 item 4: ODrive, one axis per joint of a 6-joint bus: axis 3 alone in closed loop applies its own
+    joint's torque; each axis' estimates are its own joint's counts and velocity; disarming it takes only its
+    torque off."""
+    from hil_contracts.arm_bus import parse_arm_bus
+    from plant_emulator.odrive_drive import OdriveDrive
+
+    sent: list[tuple[int, bytes]] = []
+    bus = parse_arm_bus({"profile": "odrive-cansimple", "node_ids": [10, 11, 12, 13, 14, 15],
+                         "direction": [1, 1, 1, -1, 1, 1]}, 6)
+    prof = OdriveDrive(_n_joint_host(bus, sent))
+    assert [a.node_id for a in prof.axes] == [10, 11, 12, 13, 14, 15]
+    n = 13  # joint 3, its motor reversed
+    prof.frame(_msg(od.arb_id(n, od.SET_AXIS_STATE), od.encode_set_axis_state(od.AXIS_STATE_CLOSED_LOOP_CONTROL)),
+               0.0, 0.0)
+    prof.frame(_msg(od.arb_id(n, od.SET_CONTROLLER_MODE),
+                    od.encode_set_controller_mode(od.CONTROL_MODE_TORQUE, od.INPUT_MODE_PASSTHROUGH)), 0.0, 0.0)
+    assert prof.frame(_msg(od.arb_id(n, od.SET_INPUT_TORQUE), od.encode_set_input_torque(0.5)), 0.0, 0.0) == TORQUE
+    assert prof.tau == pytest.approx((0, 0, 0, -0.5, 0, 0)) and prof.start_ok and not prof.both_closed_loop()
+    sent.clear()
+    prof.send_counts((0, 0, 0, 1 << 16, 0, 0), 0, (0, 0, 0, 2.0, 0, 0))
+    est = {fid: od.decode_encoder_estimates(d) for fid, d in sent}
+    assert len(est) == 6 and est[od.arb_id(n, od.GET_ENCODER_ESTIMATES)] == pytest.approx((-0.5, -2.0 / od.TWO_PI))
+    assert est[od.arb_id(10, od.GET_ENCODER_ESTIMATES)] == (0.0, 0.0)
+    assert prof.frame(_msg(od.arb_id(n, od.SET_AXIS_STATE), od.encode_set_axis_state(od.AXIS_STATE_IDLE)),
+                      0.0, 0.0) == OFF
+    assert prof.torque_kept() == (0.0,) * 6
