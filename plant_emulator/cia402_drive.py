@@ -158,8 +158,8 @@ class Cia402Drive:
         """Latch a sample as position actual; realtime: it is the pending SYNC's, so TPDO1 goes out now."""
         self.send_counts((c1, c2), index)
 
-    def send_counts(self, counts: tuple[int, ...], index: int) -> None:  # noqa: ARG002
-        """send_sample for N joints: one count per node, in joint order."""
+    def send_counts(self, counts: tuple[int, ...], index: int, dq: tuple[float, ...] = ()) -> None:  # noqa: ARG002
+        """send_sample for N joints: one count per node, in joint order (TPDO1 carries no velocity: dq unused)."""
         k = self.incr_per_count
         for j, n in enumerate(self.nodes):
             n.position = round(counts[j] * k[j])

@@ -152,3 +152,67 @@ def test_six_odrive_axes_of_an_n_joint_bus_are_six_independent_drives():
     assert prof.frame(_msg(od.arb_id(n, od.SET_AXIS_STATE), od.encode_set_axis_state(od.AXIS_STATE_IDLE)),
                       0.0, 0.0) == OFF
     assert prof.torque_kept() == (0.0,) * 6
+
+
+class _Decoupled:
+    """A test arm of n independent unit inertias without gravity (q'' = tau - xi): no Pinocchio needed."""
+
+    def __init__(self, n: int) -> None:
+        import numpy as np
+
+        self.n, self.joint_names, self._np = n, tuple(f"j{i}" for i in range(n)), np
+
+    def accel(self, q, dq, r):  # noqa: ANN001, ANN201, ARG002
+        return list(r)
+
+    def accel_array(self, q, dq, r):  # noqa: ANN001, ANN201, ARG002
+        return self._np.asarray(r, dtype=float)
+
+
+@pytest.mark.integration
+def test_six_odrive_axes_in_lockstep_around_the_n_joint_plant(tmp_path):
+    """plant_emulator.lockstep_n: the 6-joint UR5 scenario's bus as six ODrive axes (250 Hz: 41 % of 1 Mbit/s),
+    a minimal master on a virtual bus (closed loop and torque mode per axis, then per tick: the six estimates in,
+    six Set_Input_Torque out); each cycle advances the plant one period and each joint moves with its own torque."""
+    import threading
+
+    from hil_contracts.scenario import load_scenario
+    from plant_emulator.lockstep_n import LockstepN
+    from tests.helpers import ROOT
+
+    text = (ROOT / "config" / "arm" / "ur5-1k.yaml").read_text().replace("  rate_hz: 1000\n  xi0",
+                                                                        "  rate_hz: 250\n  xi0")
+    (tmp_path / "urdf").symlink_to(ROOT / "config" / "arm" / "urdf")
+    path = tmp_path / "six.yaml"
+    assert "plant:\n  rate_hz: 10000\n" in text
+    path.write_text(text.replace("plant:\n  rate_hz: 10000\n", "plant:\n  rate_hz: 10000\n  disturbance_scale: 0.0\n")
+                    + "bus: {profile: odrive-cansimple}\n")
+    sc = load_scenario(path)
+    want = (1.0, -1.0, 0.5, -0.5, 2.0, -2.0)
+    ticks = 4
+    with virtual_bus_pair("lockstep-n") as (emu_bus, master):
+        emu = LockstepN(sc, emu_bus, arm=_Decoupled(6))
+        done: list[bool] = []
+        th = threading.Thread(target=lambda: done.append(emu.run(ticks, stall_timeout_s=10.0)), daemon=True)
+        th.start()
+        nodes = sc.bus.node_ids
+        for n in nodes:
+            master.send(_msg(od.arb_id(n, od.SET_AXIS_STATE), od.encode_set_axis_state(
+                od.AXIS_STATE_CLOSED_LOOP_CONTROL)))
+            master.send(_msg(od.arb_id(n, od.SET_CONTROLLER_MODE), od.encode_set_controller_mode(
+                od.CONTROL_MODE_TORQUE, od.INPUT_MODE_PASSTHROUGH)))
+        est_ids = {od.arb_id(n, od.GET_ENCODER_ESTIMATES) for n in nodes}
+        for _ in range(ticks):
+            seen: set[int] = set()
+            while seen != est_ids:
+                m = master.recv(10.0)
+                assert m is not None, "no estimates from the emulated axes"
+                if m.arbitration_id in est_ids:
+                    seen.add(m.arbitration_id)
+            for n, t in zip(nodes, want, strict=True):
+                master.send(_msg(od.arb_id(n, od.SET_INPUT_TORQUE), od.encode_set_input_torque(t)))
+        th.join(10.0)
+    assert done == [True] and len(emu.torques) == ticks
+    assert all(t == pytest.approx(want) for t in emu.torques)   # gear 1, direction +1: joint torque = motor torque
+    gained = emu.drive.plant.dq - [p.dq0 for p in sc.joint_plant]  # unit inertias, no gravity, no disturbance
+    assert all((v > 0) == (w > 0) and v != 0 for v, w in zip(gained, want, strict=True)), gained
