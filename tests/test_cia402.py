@@ -545,12 +545,14 @@ def test_launcher_estop_on_the_cia402_profile(tmp_path):
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--no-fail", "--bus", "udp-netns",
                           "--config", str(CONFIG / "cia402-two-axis.yaml"), "--duration", "10", "--out", str(out),
-                          "--no-plots", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          "--no-plots"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, start_new_session=True)
-    deadline = time.monotonic() + 60
-    while not (out / "run.mcap").exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(2.5)  # into the enabled run
+    # into the enabled run: both processes up (the emulator's start-up line comes after the controller's), then
+    # the drives' bring-up and the Enable (a fixed 2.5 s after the recorder's start raced a loaded host)
+    for line in p.stdout:
+        if "emulator: emulator: bus " in line:
+            break
+    time.sleep(1.5)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 128 + signal.SIGTERM, err
