@@ -216,3 +216,56 @@ def test_six_odrive_axes_in_lockstep_around_the_n_joint_plant(tmp_path):
     assert all(t == pytest.approx(want) for t in emu.torques)   # gear 1, direction +1: joint torque = motor torque
     gained = emu.drive.plant.dq - [p.dq0 for p in sc.joint_plant]  # unit inertias, no gravity, no disturbance
     assert all((v > 0) == (w > 0) and v != 0 for v, w in zip(gained, want, strict=True)), gained
+
+
+@pytest.mark.integration
+def test_six_cia402_nodes_in_lockstep_around_the_n_joint_plant(tmp_path):
+    """plant_emulator.lockstep_n with six CiA 402 nodes (the UR5 scenario at 500 Hz: 67 % of 1 Mbit/s): a minimal
+    master (NMT start, CST over SDO, the enable sequence over RPDO1 per node; then per tick SYNC, the six TPDO1s
+    in, six RPDO1s out); each cycle's torques are the nodes' own, and each joint moves with its own."""
+    import struct
+    import threading
+
+    from can_dbc import cia402 as co
+    from hil_contracts.scenario import load_scenario
+    from plant_emulator.lockstep_n import LockstepN
+    from tests.helpers import ROOT
+
+    text = (ROOT / "config" / "arm" / "ur5-1k.yaml").read_text().replace("  rate_hz: 1000\n  xi0",
+                                                                        "  rate_hz: 500\n  xi0")
+    (tmp_path / "urdf").symlink_to(ROOT / "config" / "arm" / "urdf")
+    path = tmp_path / "six.yaml"
+    path.write_text(text.replace("plant:\n  rate_hz: 10000\n", "plant:\n  rate_hz: 10000\n  disturbance_scale: 0.0\n")
+                    + "bus: {profile: cia402}\n")
+    sc = load_scenario(path)
+    permille = (100, -100, 50, -50, 200, -200)
+    ticks = 4
+    with virtual_bus_pair("lockstep-n-cia") as (emu_bus, master):
+        emu = LockstepN(sc, emu_bus, arm=_Decoupled(6))
+        done: list[bool] = []
+        th = threading.Thread(target=lambda: done.append(emu.run(ticks, stall_timeout_s=10.0)), daemon=True)
+        th.start()
+        nodes = sc.bus.node_ids
+        for n in nodes:  # the nodes one after the other, as a master may
+            master.send(_msg(co.NMT_ID, bytes((co.NMT_START, n))))
+            master.send(_msg(co.SDO_RX_BASE + n, struct.pack("<BHB4s", 0x2F, 0x6060, 0,
+                                                             bytes((co.MODE_CST, 0, 0, 0)))))
+            for cw in (co.CW_SHUTDOWN, co.CW_SWITCH_ON, co.CW_ENABLE_OPERATION):
+                master.send(_msg(co.RPDO1_BASE + n, co.encode_rpdo1(cw, 0)))
+        tpdo_ids = {co.TPDO1_BASE + n for n in nodes}
+        for _ in range(ticks):
+            master.send(_msg(co.SYNC_ID, b""))
+            seen: set[int] = set()
+            while seen != tpdo_ids:
+                m = master.recv(10.0)
+                assert m is not None, "no TPDO1 from the emulated nodes"
+                if m.arbitration_id in tpdo_ids:
+                    seen.add(m.arbitration_id)
+            for n, t in zip(nodes, permille, strict=True):
+                master.send(_msg(co.RPDO1_BASE + n, co.encode_rpdo1(co.CW_ENABLE_OPERATION, t)))
+        th.join(10.0)
+    assert done == [True] and len(emu.torques) == ticks
+    rated = emu.profile.nodes[0].rated_torque_nm  # 0x6076 as the EDS gives it (the node's own, not the scenario's)
+    assert all(t == pytest.approx([p * rated / 1000.0 for p in permille]) for t in emu.torques)
+    gained = emu.drive.plant.dq - [p.dq0 for p in sc.joint_plant]
+    assert all((v > 0) == (w > 0) and v != 0 for v, w in zip(gained, permille, strict=True)), gained
