@@ -16,7 +16,7 @@ import dataclasses
 from typing import Any
 
 from firmware_py.core.fields import ListOf, Real, param
-from hil_contracts.scenario import _NODE_ID, BusProfileConfig, _direction, bus_load_refusal
+from hil_contracts.scenario import _NODE_ID, BusProfileConfig, _direction, bus_load_refusal, drive_bus_checks
 from hil_contracts.schema import ConfigError, parse_fields, section_schema
 
 _PER_AXIS = ("node_ids", "gear_ratio", "direction", "absolute_position_rad")
@@ -57,9 +57,11 @@ def parse_arm_bus(raw: Any, n: int) -> Any:
     return dataclasses.replace(b, node_ids=ids, gear_ratio=gear, direction=sense)
 
 
-def check_arm_bus(b: Any, n: int, rate_hz: float) -> None:
-    """The cycle of n axes at rate_hz must fit the bus (one line with the load and the ways out)."""
-    why = bus_load_refusal(b, n, rate_hz)
+def check_arm_bus(b: Any, lim: tuple[float, ...], rate_hz: float) -> None:
+    """What the profile's frames can address and carry for each joint's torque limit `lim` (the two-link checks,
+    per joint), then the cycle of its axes at rate_hz must fit the bus (one line with the load and the ways out)."""
+    drive_bus_checks(b, lim)
+    why = bus_load_refusal(b, len(lim), rate_hz)
     if why is not None:
         raise ConfigError(why)
 

@@ -233,7 +233,7 @@ def _cross_checks(sc: ArmScenario) -> None:
         raise ConfigError(f"controller.rate_hz: must not exceed plant.rate_hz {sc.plant.rate_hz:g} "
                           f"(got {c.rate_hz:g})")
     if sc.bus is not None:  # a declared drive bus: its cycle must fit it (also after --ctrl-hz)
-        check_arm_bus(sc.bus, sc.n, c.rate_hz)
+        check_arm_bus(sc.bus, tuple(jp.torque_limit for jp in sc.joints), c.rate_hz)
 
 
 def arm_schema() -> dict[str, Any]:

@@ -316,9 +316,13 @@ def _cross_checks(sc: Scenario) -> None:
 
 
 def _bus_checks(sc: Scenario) -> None:
-    """What the chosen profile's frames can address and carry: node ids per protocol, and (CiA 402) that the
-    controller's torque limit fits the int16 per-mille target torque 0x6071 with a usable resolution."""
-    b, lim = sc.bus, sc.controller.torque_limit
+    drive_bus_checks(sc.bus, tuple(sc.controller.torque_limit))
+
+
+def drive_bus_checks(b: Any, lim: tuple[float, ...]) -> None:
+    """What the chosen profile's frames can address and carry: node ids per protocol, and (CiA 402) that each
+    joint's torque limit `lim[j]` fits the int16 per-mille target torque 0x6071 with a usable resolution. `b`: the
+    two-link bus section or an N-joint one (hil_contracts.arm_bus), one node per joint."""
     if b.profile == BusProfile.ODRIVE_CANSIMPLE:
         for j, n in enumerate(b.node_ids):
             if n in ODRIVE_RESERVED_NODES or n > ODRIVE_NODE_MAX:
@@ -333,7 +337,7 @@ def _bus_checks(sc: Scenario) -> None:
         if n == MASTER_ID:
             raise ConfigError(f"bus.node_ids[{j}]: {n} is this controller's own CANopen node id (the master's "
                               f"heartbeat 0x{0x700 + MASTER_ID:03X}); a drive takes 1..{MASTER_ID - 1}")
-    for j in range(2):
+    for j in range(len(b.node_ids)):
         per_permille = b.rated_torque_nm * b.gear_ratio[j] / 1000.0  # joint N m per 0x6071 step
         if lim[j] / per_permille > 32767:
             raise ConfigError(f"bus.rated_torque_nm: {b.rated_torque_nm:g} N m x gear {b.gear_ratio[j]:g} puts joint "

@@ -20,6 +20,9 @@ from tests.helpers import ROOT
 UR5 = ROOT / "config" / "arm" / "ur5-1k.yaml"
 
 pytestmark = pytest.mark.unit
+# the UR5's 150 N m shoulder on a 1 N m rated motor needs a gear for 0x6071's int16 per mille (the load check's
+# subject here is the bus, so every CiA 402 case is geared)
+GEARED = "gear_ratio: [100, 100, 100, 100, 100, 100]"
 
 
 def _ur5(tmp_path: Path, rate_hz: float, bus: str) -> Path:
@@ -52,7 +55,7 @@ def test_frame_lengths_are_the_codecs_own():
 
 
 def test_six_cia402_axes_at_1khz_on_1mbit_are_refused_in_one_line(tmp_path):
-    path = _ur5(tmp_path, 1000, "{profile: cia402}")
+    path = _ur5(tmp_path, 1000, "{profile: cia402, " + GEARED + "}")
     with pytest.raises(ConfigError) as e:
         load_scenario(path)
     msg = str(e.value)
@@ -67,7 +70,7 @@ def test_six_cia402_axes_at_1khz_on_1mbit_are_refused_in_one_line(tmp_path):
 
 
 def test_a_fitting_six_axis_scenario_loads_with_one_node_per_joint(tmp_path):
-    sc = load_scenario(_ur5(tmp_path, 500, "{profile: cia402}"))
+    sc = load_scenario(_ur5(tmp_path, 500, "{profile: cia402, " + GEARED + "}"))
     assert sc.bus.node_ids == (2, 3, 4, 5, 6, 7) and len(sc.bus.gear_ratio) == sc.n == 6
     load = bus_load.compute("cia402", 6, 500.0)
     assert load.fits and 0.6 < load.load < bus_load.MAX_LOAD
@@ -78,9 +81,10 @@ def test_a_fitting_six_axis_scenario_loads_with_one_node_per_joint(tmp_path):
 
 @pytest.mark.parametrize(("bus", "match"), [
     ("{profile: odrive-cansimple, node_ids: [2, 3]}", r"^bus\.node_ids: one entry per joint, 6 \(got 2\)"),
-    ("{profile: cia402, node_ids: [2, 3, 4, 5, 6, 6]}", r"^bus\.node_ids: every joint needs its own"),
-    ("{profile: cia402, data_bitrate_bps: 5000000}", r"^bus\.data_bitrate_bps: CAN FD is not for the cia402"),
-    ("{profile: cia402, direction: [1, 1, 1, 1, 1, 0.5]}", r"^bus\.direction\[5\]: must be 1 or -1"),
+    ("{profile: cia402, node_ids: [2, 3, 4, 5, 6, 6], " + GEARED + "}", r"^bus\.node_ids: every joint needs its own"),
+    ("{profile: cia402, data_bitrate_bps: 5000000, " + GEARED + "}",
+     r"^bus\.data_bitrate_bps: CAN FD is not for the cia402"),
+    ("{profile: cia402, direction: [1, 1, 1, 1, 1, 0.5], " + GEARED + "}", r"^bus\.direction\[5\]: must be 1 or -1"),
     ("{profile: odrive-cansimple}", r"^bus: 6 odrive-cansimple axes at 500 Hz"),
 ])
 def test_bad_n_axis_buses_are_one_line_errors(tmp_path, bus, match):
@@ -103,3 +107,10 @@ def test_two_link_drive_profiles_are_checked_at_load_and_the_shipped_ones_fit():
     text = (ROOT / "config" / "cia402-two-axis.yaml").read_text()
     with pytest.raises(ConfigError, match=r"^bus: 2 cia402 axes at 2000 Hz need 0\.95"):
         scenario_from_text(text.replace("  rate_hz: 1000\n", "  rate_hz: 2000\n", 1), "c.yaml")
+
+
+def test_an_n_joint_drive_bus_gets_the_two_link_checks_per_joint(tmp_path):
+    """The CiA 402 torque range per joint (the UR5's 150 N m shoulder over a 0.01 N m rated motor at gear 1 is
+    15000 x 1000 per mille, beyond int16) and the ODrive node range, named by the key as for two joints."""
+    with pytest.raises(ConfigError, match=r"^bus\.rated_torque_nm: 0\.01 N m x gear 1 puts joint 1's torque limit 150"):
+        load_scenario(_ur5(tmp_path, 500, "{profile: cia402, rated_torque_nm: 0.01}"))

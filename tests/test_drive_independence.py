@@ -236,7 +236,7 @@ def test_six_cia402_nodes_in_lockstep_around_the_n_joint_plant(tmp_path):
     (tmp_path / "urdf").symlink_to(ROOT / "config" / "arm" / "urdf")
     path = tmp_path / "six.yaml"
     path.write_text(text.replace("plant:\n  rate_hz: 10000\n", "plant:\n  rate_hz: 10000\n  disturbance_scale: 0.0\n")
-                    + "bus: {profile: cia402}\n")
+                    + "bus: {profile: cia402, gear_ratio: [100, 100, 100, 100, 100, 100]}\n")
     sc = load_scenario(path)
     permille = (100, -100, 50, -50, 200, -200)
     ticks = 4
@@ -266,6 +266,6 @@ def test_six_cia402_nodes_in_lockstep_around_the_n_joint_plant(tmp_path):
         th.join(10.0)
     assert done == [True] and len(emu.torques) == ticks
     rated = emu.profile.nodes[0].rated_torque_nm  # 0x6076 as the EDS gives it (the node's own, not the scenario's)
-    assert all(t == pytest.approx([p * rated / 1000.0 for p in permille]) for t in emu.torques)
+    assert all(t == pytest.approx([p * rated * 100 / 1000.0 for p in permille]) for t in emu.torques)  # gear 100
     gained = emu.drive.plant.dq - [p.dq0 for p in sc.joint_plant]
     assert all((v > 0) == (w > 0) and v != 0 for v, w in zip(gained, permille, strict=True)), gained
