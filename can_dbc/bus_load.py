@@ -32,9 +32,9 @@ from dataclasses import dataclass
 
 MAX_LOAD = 0.8  # of the bus' time: the rest is the margin for the sporadic frames and a cycle's own slack
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
-FD_PROFILES = ("bsm-hil",)
+FD_PROFILES = ("bsm-hil",)  # the profiles whose frames may be CAN FD (the drives' protocols are classic CAN)
 # what the project's CiA 402 master sets up (firmware_py.cia402_io: 0x1017 = 50 ms on each drive) and sends itself
-CIA402_DRIVE_HEARTBEAT_HZ, CIA402_MASTER_HEARTBEAT_HZ = 20.0, 100.0  # the profiles whose frames may be CAN FD (the drives' protocols are classic CAN)
+CIA402_DRIVE_HEARTBEAT_HZ, CIA402_MASTER_HEARTBEAT_HZ = 20.0, 100.0
 
 
 def classic_bits(data_bytes: int) -> int:

@@ -23,10 +23,12 @@ def resolve_clock(args: Any, sc: Scenario, external: bool) -> tuple[str, str]:
         if asked == "auto":
             return "world", "the emulator is the world and the controller's SYNC its clock"
         return asked, "asked for"
-    if sc.bus.profile == "odrive-cansimple" and asked == "auto":
-        # no sample counter in CAN Simple, but the emulator on the world clock skips no sample: the controller
-        # counts the estimate pairs (firmware_py.profiles.OdriveBusIO.use_world_clock)
-        return "world", "the emulator is the clock; the controller counts the estimate pairs"
+    if sc.bus.profile == "odrive-cansimple":
+        # CAN Simple's estimates carry no counter, but the emulator on the world clock skips none, so the
+        # controller counts the pairs: a stall of either process (or the host) is a world pause (docs/hil.md)
+        if asked == "auto":
+            return "world", "the emulator is the clock; the controller counts the estimate pairs"
+        return asked, "asked for"
     if asked == "auto":
         return "world", "the emulator is the clock"
     return asked, "asked for"
