@@ -216,11 +216,12 @@ def publish_axis_pair(io, index: int | None = None) -> None:  # noqa: ANN001 - a
         io.sample_index = index
     else:
         step = 1
-        if io.period_s and io.sample_index >= 0 and not io.count_pairs:
+        # (getattr: the CiA 402 IO comes here in lockstep and before its first SYNC, without ODrive's world fields)
+        if io.period_s and io.sample_index >= 0 and not getattr(io, "count_pairs", False):
             step = max(1, round((rx - io.rx_time) / io.period_s))
             io.c.encoder_lost += step - 1
         io.sample_index += step
-        if io.burst_s:
+        if getattr(io, "burst_s", 0.0):
             io.bursting = io.bursting + 1 if 0.0 < rx - io.rx_time < io.burst_s else 0
     io.rx_time = rx
     io.last_counter = io.sample_index & 0xFF
