@@ -25,7 +25,7 @@ from can_dbc import arm_frames
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
-from hil_contracts.arm_bus import (
+from hil_contracts.arm_nodes import (
     OPERATOR_IDS,
     Stop,
     frames,

@@ -1,112 +1,70 @@
-"""What the two N-joint bus processes (firmware_py.arm_node, plant_emulator.arm_node) share: their command
-line, the scenario with the launcher's overrides, the bus, the SIGTERM that ends them, and their log.
+"""The drive bus of an N-joint scenario: one drive node per joint (ODrive, CiA 402), and its load before a run.
 
-Why apart from the two-link processes: those are unrolled for two joints on their hot path and carry the
-drive profiles, the world clock and the injections; the N-joint nodes speak only the bsm-hil arm profile
-(can_dbc.arm_frames), lockstep and realtime (docs/arm.md says what they leave out).
+    bus: {profile: cia402, node_ids: [2, 3, 4, 5, 6, 7], bitrate_bps: 1000000}
+
+Why a section of its own beside the two-link `bus:` (hil_contracts.scenario.BusProfileConfig): there, the
+per-axis settings are pairs; here they are lists of one entry per joint (node_ids, gear_ratio, direction;
+empty: node ids 2, 3, ... in joint order, gear 1, direction +1). Every scalar setting is the two-link section's
+own declaration (taken from BusProfileConfig, not written again), so the two cannot drift apart. The load check
+is the two-link one (hil_contracts.scenario.bus_load_refusal over can_dbc.bus_load) for N axes, at load time:
+a scenario that declares a drive bus runs only over it.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import signal
-import sys
-from pathlib import Path
+import dataclasses
 from typing import Any
 
-import numpy as np
+from firmware_py.core.fields import ListOf, Real, param
+from hil_contracts.scenario import _NODE_ID, BusProfileConfig, _direction, bus_load_refusal, drive_bus_checks
+from hil_contracts.schema import ConfigError, parse_fields, section_schema
 
-from can_dbc import codec
-from can_dbc.transport import BusSpecError, open_bus
+_PER_AXIS = ("node_ids", "gear_ratio", "direction", "absolute_position_rad")
+MAX_AXES = 12
+_LISTS = (
+    ("node_ids", tuple[int, ...],
+     param((), ListOf(_NODE_ID, MAX_AXES), "one drive node per joint, in joint order (empty: 2, 3, ...)")),
+    ("gear_ratio", tuple[float, ...],
+     param((), ListOf(Real(gt=0.0, le=1e4), MAX_AXES), "motor rev per joint rev, per joint (empty: 1)")),
+    ("direction", tuple[float, ...],
+     param((), ListOf(Real(ge=-1.0, le=1.0), MAX_AXES), "+1 or -1 per joint: motor sense (empty: +1)")),
+)
+_SHARED = tuple((f.name, f.type, dataclasses.field(default=f.default, metadata=f.metadata))
+                for f in dataclasses.fields(BusProfileConfig) if f.name not in _PER_AXIS)
 
-
-class Stop:
-    """Set by SIGTERM/SIGINT: the loop ends after its current step and the log is still written."""
-
-    def __init__(self) -> None:
-        self.flag = False
-        for s in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(s, self._set)
-
-    def _set(self, *_: Any) -> None:
-        self.flag = True
-
-
-def node_args(prog: str, argv: list[str] | None = None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog=prog)
-    ap.add_argument("--config", required=True)
-    ap.add_argument("--bus", required=True)
-    ap.add_argument("--timing", choices=("lockstep", "realtime"), required=True)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--seed", type=int)
-    ap.add_argument("--duration", type=float)
-    ap.add_argument("--law")
-    ap.add_argument("--ctrl-hz", type=float)
-    ap.add_argument("--dry-run", action="store_true", help="controller: listen, run the law, send nothing "
-                    "(the torque it would send is logged; docs/arm.md)")
-    ap.add_argument("--can-fd", action="store_true", help="one CAN FD frame each way (can_dbc.arm_frames)")
-    ap.add_argument("--cpu", type=int, help="realtime: pin the loop to this CPU (both nodes on one: a host stall "
-                    "then stops both, and the world pauses with the controller)")
-    return ap.parse_args(argv)
+ArmBusConfig = dataclasses.make_dataclass("ArmBusConfig", (*_SHARED, *_LISTS), frozen=True, slots=True)
+ArmBusConfig.__doc__ = "The drive bus of an N-joint scenario (hil_contracts.arm_bus)."
+ArmBusConfig.__module__ = __name__
 
 
-def scenario_and_bus(args: argparse.Namespace) -> tuple[Any, Any]:
-    """The scenario (with --seed/--duration) and the open bus; a problem is one line on stderr, exit 2."""
-    from hil_contracts.arm_scenario import ArmScenario
-    from hil_contracts.scenario import load_scenario
-    from hil_contracts.schema import ConfigError
-
-    try:
-        sc = load_scenario(args.config).with_overrides(seed=args.seed, duration_s=args.duration, law=args.law,
-                                                     ctrl_hz=args.ctrl_hz)
-        if not isinstance(sc, ArmScenario):
-            raise ConfigError(f"{args.config}: not an N-joint scenario (joints:, model:)")
-        bus = open_bus(args.bus, fd=args.can_fd)
-    except (ConfigError, BusSpecError) as e:
-        print(f"{sys.argv[0]}: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    return sc, bus
-
-
-def frames(args: argparse.Namespace, n: int) -> Any:
-    from can_dbc import arm_frames
-
-    return arm_frames.layout(n, arm_frames.FD if args.can_fd else arm_frames.GROUPS)
+def parse_arm_bus(raw: Any, n: int) -> Any:
+    """The `bus:` section of an N-joint scenario, its per-joint lists resolved to n entries; every problem one
+    line naming the key."""
+    b = ArmBusConfig(**parse_fields(ArmBusConfig, "bus", raw))
+    ids = b.node_ids or tuple(range(2, 2 + n))
+    gear = b.gear_ratio or (1.0,) * n
+    sense = b.direction or (1.0,) * n
+    for key, v in (("node_ids", ids), ("gear_ratio", gear), ("direction", sense)):
+        if len(v) != n:
+            raise ConfigError(f"bus.{key}: one entry per joint, {n} (got {len(v)})")
+    if len(set(ids)) != n:
+        raise ConfigError(f"bus.node_ids: every joint needs its own node id (got {list(ids)})")
+    for i, d in enumerate(sense):
+        try:
+            _direction(d)
+        except ValueError as e:
+            raise ConfigError(f"bus.direction[{i}]: {e}") from None
+    return dataclasses.replace(b, node_ids=ids, gear_ratio=gear, direction=sense)
 
 
-def send_all(bus: Any, out: list[tuple[int, bytes]], fd: bool) -> None:
-    import can
-
-    for fid, data in out:
-        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd))
-
-
-def is_enable(msg: Any) -> bool:
-    if msg.arbitration_id != codec.ENABLE_ID:
-        return False
-    code, val = codec.decode_enable_checked(bytes(msg.data))
-    return code == codec.FrameError.OK and val is not None and val[0] == codec.REQUEST_ENABLE
+def check_arm_bus(b: Any, lim: tuple[float, ...], rate_hz: float) -> None:
+    """What the profile's frames can address and carry for each joint's torque limit `lim` (the two-link checks,
+    per joint), then the cycle of its axes at rate_hz must fit the bus (one line with the load and the ways out)."""
+    drive_bus_checks(b, lim)
+    why = bus_load_refusal(b, len(lim), rate_hz)
+    if why is not None:
+        raise ConfigError(why)
 
 
-OPERATOR_IDS = (codec.ENABLE_ID, codec.ESTOP_ID)
-
-
-def operator_stop(msg: Any) -> str | None:
-    """"ESTOP" or "DISABLED" for a valid E-stop frame or Disable request (the operator's: zero torque from
-    then on), else None."""
-    fid, data = msg.arbitration_id, bytes(msg.data)
-    if fid == codec.ESTOP_ID:
-        return "ESTOP" if codec.decode_estop_checked(data)[0] == codec.FrameError.OK else None
-    if fid == codec.ENABLE_ID:
-        code, val = codec.decode_enable_checked(data)
-        ok = code == codec.FrameError.OK and val is not None and val[0] == codec.REQUEST_DISABLE
-        return "DISABLED" if ok else None
-    return None
-
-
-def write_log(out: str, name: str, rows: list[list[float]], width: int, info: dict[str, Any]) -> None:
-    d = Path(out)
-    d.mkdir(parents=True, exist_ok=True)
-    np.save(d / f"{name}.npy", np.array(rows, dtype=float).reshape(-1, width))
-    (d / f"{name}.json").write_text(json.dumps(info, indent=1) + "\n")
+def arm_bus_schema() -> dict:
+    return section_schema(ArmBusConfig)

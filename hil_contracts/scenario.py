@@ -16,7 +16,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from can_dbc import codec
+from can_dbc import bus_load, codec
 from firmware_py.core.fields import (
     NONNEG,
     Custom,
@@ -178,6 +178,10 @@ class BusProfileConfig:
                                    "(target torque is per mille of it)", "N m")
     sync_loss_cycles: int = param(3, Int(1, 100), "cia402: the drive faults after this many cycle periods "
                                   "without SYNC")
+    bitrate_bps: float = param(1e6, Real(ge=1e4, le=1e6), "the CAN bus' (nominal) bit rate: the cycle's worst-case "
+                               "load must fit it (can_dbc.bus_load)", "bit/s")
+    data_bitrate_bps: float | None = param(None, Maybe(Real(ge=1e4, le=1.2e7)), "CAN FD's data phase bit rate "
+                                           "(null: classic CAN; bsm-hil profile only)", "bit/s")
 
 
 # the YAML's top-level sections and the struct each one is
@@ -257,6 +261,20 @@ def scenario_from_text(text: str, source: str) -> Scenario:
     return parse_scenario(parse_yaml_text(text, source), source)
 
 
+def bus_load_refusal(bus: BusProfileConfig, n_axes: int, rate_hz: float) -> str | None:
+    """The one-line refusal of a cycle that does not fit its bus (can_dbc.bus_load), else None. Also refused: CAN
+    FD on a classic-CAN profile, a data phase slower than the nominal rate."""
+    if bus.data_bitrate_bps is not None:
+        if bus.profile not in bus_load.FD_PROFILES:
+            return (f"bus.data_bitrate_bps: CAN FD is not for the {bus.profile} profile (a classic CAN protocol; "
+                    f"CAN FD: {', '.join(bus_load.FD_PROFILES)})")
+        if bus.data_bitrate_bps < bus.bitrate_bps:
+            return (f"bus.data_bitrate_bps: must be >= bus.bitrate_bps {bus.bitrate_bps:g} "
+                    f"(got {bus.data_bitrate_bps:g})")
+    return bus_load.compute(str(bus.profile), n_axes, rate_hz, bus.bitrate_bps, bus.data_bitrate_bps,
+                            bus.heartbeat_hz).refusal()
+
+
 def _cross_checks(sc: Scenario) -> None:
     c, o, s = sc.controller, sc.controller.observer, sc.sensors
     if not o.lambda2_min <= o.lambda2_init <= o.lambda2_max:
@@ -286,15 +304,25 @@ def _cross_checks(sc: Scenario) -> None:
         raise ConfigError(f"controller.rate_hz: must not exceed plant.rate_hz {sc.plant.rate_hz:g} "
                           f"(got {c.rate_hz:g})")
     _bus_checks(sc)
+    # a drive bus is checked here, before anything: its scenarios run only over it. The bsm-hil profile's
+    # scenarios also serve the sim at any rate, so its load is checked before a realtime run (tools/hil/launcher)
+    if sc.bus.profile != BusProfile.BSM_HIL or sc.bus.data_bitrate_bps is not None:
+        why = bus_load_refusal(sc.bus, 2, c.rate_hz)
+        if why is not None:
+            raise ConfigError(why)
     if c.law is Law.BSM and c.rate_hz * sc.run.duration_s > 3.6e7:
         raise ConfigError(f"run.duration_s: {sc.run.duration_s:g} s at {c.rate_hz:g} Hz is more than 3.6e7 ticks, "
                           "the most one run logs")
 
 
 def _bus_checks(sc: Scenario) -> None:
-    """What the chosen profile's frames can address and carry: node ids per protocol, and (CiA 402) that the
-    controller's torque limit fits the int16 per-mille target torque 0x6071 with a usable resolution."""
-    b, lim = sc.bus, sc.controller.torque_limit
+    drive_bus_checks(sc.bus, tuple(sc.controller.torque_limit))
+
+
+def drive_bus_checks(b: Any, lim: tuple[float, ...]) -> None:
+    """What the chosen profile's frames can address and carry: node ids per protocol, and (CiA 402) that each
+    joint's torque limit `lim[j]` fits the int16 per-mille target torque 0x6071 with a usable resolution. `b`: the
+    two-link bus section or an N-joint one (hil_contracts.arm_bus), one node per joint."""
     if b.profile == BusProfile.ODRIVE_CANSIMPLE:
         for j, n in enumerate(b.node_ids):
             if n in ODRIVE_RESERVED_NODES or n > ODRIVE_NODE_MAX:
@@ -309,7 +337,7 @@ def _bus_checks(sc: Scenario) -> None:
         if n == MASTER_ID:
             raise ConfigError(f"bus.node_ids[{j}]: {n} is this controller's own CANopen node id (the master's "
                               f"heartbeat 0x{0x700 + MASTER_ID:03X}); a drive takes 1..{MASTER_ID - 1}")
-    for j in range(2):
+    for j in range(len(b.node_ids)):
         per_permille = b.rated_torque_nm * b.gear_ratio[j] / 1000.0  # joint N m per 0x6071 step
         if lim[j] / per_permille > 32767:
             raise ConfigError(f"bus.rated_torque_nm: {b.rated_torque_nm:g} N m x gear {b.gear_ratio[j]:g} puts joint "

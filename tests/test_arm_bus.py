@@ -135,7 +135,7 @@ def test_realtime_run_mechanics(tmp_path):
 def test_operator_stop_frames_are_recognised_and_a_corrupt_one_is_not():
     import can
 
-    from hil_contracts.arm_bus import operator_stop
+    from hil_contracts.arm_nodes import operator_stop
 
     def m(fid: int, data: bytes) -> can.Message:
         return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
