@@ -619,7 +619,7 @@ def _world_master(frames, delay_s: float):  # noqa: ANN001, ANN202
     from firmware_py.cia402_io import Cia402BusIO
     from firmware_py.runtime import Counters
 
-    sc = parse_scenario({"name": "cia402-wait", "bus": {"profile": "cia402"}})
+    sc = parse_scenario({"name": "cia402-wait", "controller": {"rate_hz": 1000}, "bus": {"profile": "cia402"}})
     bus = _ScriptedBus(frames, delay_s)
     events = []
     io = Cia402BusIO(bus, Counters(), sc.bus, event=events.append, period_s=0.001)
