@@ -75,7 +75,12 @@ class WallClockTicks:
         _wait_first_frame(fw)
         arrival = time.monotonic_ns()
         fw.io.fresh = False  # that sample is consumed by the alignment
-        self.clock = fw.clock = FixedRateClock(fw.period, start_ns=arrival + int(phase * fw.period * 1e9))
+        # the last 150 us before a deadline are spun for a precise wake-up; a SYNC master on the world clock needs
+        # none (the world advances one period per SYNC received, whenever it comes), and the spin was about a third
+        # of its CPU (0.15 core at 1 kHz)
+        spin_s = 0.0 if self.world else 150e-6
+        self.clock = fw.clock = FixedRateClock(fw.period, spin_s=spin_s,
+                                               start_ns=arrival + int(phase * fw.period * 1e9))
         self.end_ns = None if duration_s is None else self.clock.start_ns + int(duration_s * 1e9)
         self.target = phase * fw.period
         self.max_step = int(fw.period * 1e9 * PHASE_MAX_STEP)
