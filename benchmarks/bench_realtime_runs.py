@@ -109,6 +109,24 @@ def chain(run: Path) -> dict[str, dict[str, float]]:
     return r.get("latency_chain", {}).get("stages_us", {})
 
 
+def start_digest(run: Path, ticks: int = 10) -> str:
+    """sha1 of the first law ticks' (sample index, q1, q2, tau1, tau2), bit for bit: a deterministic start gives
+    the same digest in every run of one seed."""
+    import hashlib
+
+    from can_dbc import codec
+    from firmware_py.runtime import TICK_COLUMNS
+
+    try:
+        rows = np.load(run / "controller" / "controller.npy")
+    except (OSError, ValueError):
+        return "no controller.npy"
+    c = {n: i for i, n in enumerate(TICK_COLUMNS)}
+    law = rows[rows[:, c["state"]] == int(codec.STATE_ENABLED)][:ticks]
+    cols = [c[n] for n in ("sample_index", "q1", "q2", "tau1", "tau2")]
+    return hashlib.sha1(np.ascontiguousarray(law[:, cols]).tobytes()).hexdigest()[:12]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=10)
@@ -117,6 +135,8 @@ def main() -> int:
     ap.add_argument("--clock", default="auto", choices=("auto", "world", "wall"))
     ap.add_argument("--out", default="/tmp/bench-rt")
     ap.add_argument("--hog", action="store_true", help="a busy process at normal priority beside every run")
+    ap.add_argument("--seed", type=int, help="the scenario's seed (issue 22: seed 7's start); each run then prints "
+                    "a digest of its first 10 law ticks (sample index, q, tau): the same digest = the same start")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -134,7 +154,8 @@ def main() -> int:
         ct = start_cyclictest(a.duration + 3)
         ru0, w0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic()
         p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", a.config, "--duration",
-                            str(a.duration), "--out", str(run), "--no-plots", "--clock", a.clock], cwd=ROOT,
+                            str(a.duration), "--out", str(run), "--no-plots", "--clock", a.clock,
+                            *(["--seed", str(a.seed)] if a.seed is not None else [])], cwd=ROOT,
                            capture_output=True, text=True, timeout=10 * a.duration + 120, env=env)
         ru1, wall = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic() - w0
         cmd_cores = (ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime) / wall
@@ -165,7 +186,8 @@ def main() -> int:
                  if w else "") +
               f"CPU {cpu.get('tree_cores', float('nan')):.3f} cores (the command {cmd_cores:.3f}); "
               f"sample->applied p50 {lat.get('p50', 0):.0f} "
-              f"p99 {lat.get('p99', 0):.0f} us; {cyc_txt}", flush=True)
+              f"p99 {lat.get('p99', 0):.0f} us; {cyc_txt}"
+              + (f"; start digest {start_digest(run)}" if a.seed is not None else ""), flush=True)
         rows.append({"run": i, "ok": good, "verdict": hil.get("verdict"), "covered_s": hil.get("duration_covered_s"),
                      "final_state": hil["controller"]["final_state"], "world": {k: v for k, v in w.items()
                                                                                 if k != "pause_list"},
