@@ -1,5 +1,5 @@
 """docs/safety.md's issue-23 table names, for every case, the test that proves it: each name must be a test in
-this tree, unless its row says the work is on a branch not merged yet ("(launch branch)", "(tools branch)")."""
+this tree."""
 
 from __future__ import annotations
 
@@ -24,14 +24,13 @@ def test_every_issue_23_case_has_a_row_and_a_test_named_in_it():
         assert "::test_" in r, r
 
 
-def test_every_test_the_table_names_exists_in_this_tree_or_its_row_names_its_branch():
+def test_every_test_the_table_names_exists_in_this_tree():
     missing = []
     for r in _rows():
-        on_branch = re.search(r"\((launch|tools) branch\)", r)
         current = None
         for path, name in re.findall(r"`(tests/[a-z0-9_]+\.py)?::(test_[a-z0-9_]+)", r):
             current = path or current
             src = (ROOT / current).read_text(encoding="utf-8") if (ROOT / current).is_file() else ""
-            if not re.search(rf"^def {name}\(", src, re.M) and not on_branch:
+            if not re.search(rf"^def {name}\(", src, re.M):
                 missing.append(f"{current}::{name}")
     assert not missing, missing
