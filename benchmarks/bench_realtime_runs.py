@@ -109,22 +109,48 @@ def chain(run: Path) -> dict[str, dict[str, float]]:
     return r.get("latency_chain", {}).get("stages_us", {})
 
 
-def start_digest(run: Path, ticks: int = 10) -> str:
-    """sha1 of the first law ticks' (sample index, q1, q2, tau1, tau2), bit for bit: a deterministic start gives
-    the same digest in every run of one seed."""
-    import hashlib
-
+def start_rows(run: Path, ticks: int = 50) -> np.ndarray | None:
+    """The first law ticks' (sample index from the first, q1, q2, tau1, tau2), or None without a log."""
     from can_dbc import codec
     from firmware_py.runtime import TICK_COLUMNS
 
     try:
         rows = np.load(run / "controller" / "controller.npy")
     except (OSError, ValueError):
-        return "no controller.npy"
+        return None
     c = {n: i for i, n in enumerate(TICK_COLUMNS)}
     law = rows[rows[:, c["state"]] == int(codec.STATE_ENABLED)][:ticks]
-    cols = [c[n] for n in ("sample_index", "q1", "q2", "tau1", "tau2")]
-    return hashlib.sha1(np.ascontiguousarray(law[:, cols]).tobytes()).hexdigest()[:12]
+    if not len(law):
+        return None
+    out = law[:, [c[n] for n in ("sample_index", "q1", "q2", "tau1", "tau2")]].copy()
+    out[:, 0] -= out[0, 0]
+    return out
+
+
+def start_digest(rows: np.ndarray | None, ticks: int = 10) -> str:
+    """sha1 of the first law ticks, bit for bit (the same digest = the same start)."""
+    import hashlib
+
+    if rows is None:
+        return "no controller log"
+    return hashlib.sha1(np.ascontiguousarray(rows[:ticks]).tobytes()).hexdigest()[:12]
+
+
+def same_start(starts: list[np.ndarray]) -> str:
+    """How many leading law ticks are bit-identical in every run, and what differs first. In realtime a torque
+    acts at its real arrival (plus the modelled delay), so the runs part once the transport's own jitter moves a
+    sample across an encoder count; the start itself (issue 22 item 3) must not part."""
+    if len(starts) < 2:
+        return "start: fewer than two runs with a log"
+    n = min(len(s) for s in starts)
+    a = np.array([s[:n] for s in starts])
+    same = np.all(a == a[0], axis=(0, 2))
+    k = int(np.argmin(same)) if not same.all() else n
+    if k == n:
+        return f"start: the first {n} law ticks bit-identical in all {len(starts)} runs"
+    d = np.abs(a[:, k] - a[0, k]).max(axis=0)
+    return (f"start: the first {k} law ticks bit-identical in all {len(starts)} runs; at tick {k} they part by "
+            f"|dq| <= {max(d[1], d[2]):.3g} rad, |dtau| <= {max(d[3], d[4]):.3g} N m")
 
 
 def main() -> int:
@@ -149,6 +175,7 @@ def main() -> int:
     ok = 0
     rows = []
     pooled: dict[str, list[float]] = {}
+    starts: list[np.ndarray] = []
     for i in range(a.runs):
         run = out / f"run{i:02d}"
         ct = start_cyclictest(a.duration + 3)
@@ -169,6 +196,7 @@ def main() -> int:
         good = p.returncode == 0 and hil.get("verdict") == "HELD"
         ok += good
         st = chain(run)
+        start = start_rows(run) if a.seed is not None else None
         for k in ("sample_to_applied", "sample_to_bus", "encoder_bus_to_torque_bus", "torque_bus_to_applied"):
             if k in st:
                 pooled.setdefault(k, []).append(st[k]["p99"])
@@ -187,7 +215,9 @@ def main() -> int:
               f"CPU {cpu.get('tree_cores', float('nan')):.3f} cores (the command {cmd_cores:.3f}); "
               f"sample->applied p50 {lat.get('p50', 0):.0f} "
               f"p99 {lat.get('p99', 0):.0f} us; {cyc_txt}"
-              + (f"; start digest {start_digest(run)}" if a.seed is not None else ""), flush=True)
+              + (f"; start digest {start_digest(start)}" if a.seed is not None else ""), flush=True)
+        if start is not None:
+            starts.append(start)
         rows.append({"run": i, "ok": good, "verdict": hil.get("verdict"), "covered_s": hil.get("duration_covered_s"),
                      "final_state": hil["controller"]["final_state"], "world": {k: v for k, v in w.items()
                                                                                 if k != "pause_list"},
@@ -196,6 +226,8 @@ def main() -> int:
         print(stop_hog(hog, t0))
     (out / "bench.json").write_text(json.dumps(rows, indent=1) + "\n")
     print(f"{ok}/{a.runs} ran the whole {a.duration:g} s and held every constraint")
+    if a.seed is not None:
+        print(same_start(starts))
     cores = [r["cpu"]["tree_cores"] for r in rows if r.get("cpu", {}).get("tree_cores")]
     if cores:
         per: dict[str, list[float]] = {}
