@@ -32,6 +32,7 @@ from hil_contracts.scenario import (
     RunConfig,
     SensorConfig,
     Sinusoid,
+    override_controller_and_run,
 )
 from hil_contracts.schema import ConfigError, check_value, declared, mapping, parse_fields, section_schema
 from hil_contracts.urdf_model import LinkPerturbation, UrdfError, UrdfSpec, read_chain
@@ -122,17 +123,7 @@ class ArmScenario:
 
     def with_overrides(self, *, law: str | None = None, ctrl_hz: float | None = None,
                        seed: int | None = None, duration_s: float | None = None) -> ArmScenario:
-        c, r = self.controller, self.run
-        checks = {f.name: f.metadata["check"] for f in dataclasses.fields(ControllerParams) if "check" in f.metadata}
-        run_checks = {f.name: f.metadata["check"] for f in dataclasses.fields(RunConfig)}
-        if law is not None:
-            c = dataclasses.replace(c, law=check_value(checks["law"], "--law", law))
-        if ctrl_hz is not None:
-            c = dataclasses.replace(c, rate_hz=check_value(checks["rate_hz"], "--ctrl-hz", ctrl_hz))
-        if seed is not None:
-            r = dataclasses.replace(r, seed=check_value(run_checks["seed"], "--seed", seed))
-        if duration_s is not None:
-            r = dataclasses.replace(r, duration_s=check_value(run_checks["duration_s"], "--duration", duration_s))
+        c, r = override_controller_and_run(self.controller, self.run, law, ctrl_hz, seed, duration_s)
         out = dataclasses.replace(self, controller=c, run=r)
         _cross_checks(out)
         return out

@@ -192,6 +192,22 @@ _SECTIONS = {"controller": ControllerParams, **_CONTROLLER_SECTIONS, "plant": Pl
 _TOP = {"name": Text(200), "description": Text(2000)}
 
 
+def override_controller_and_run(c: Any, r: Any, law: str | None, ctrl_hz: float | None, seed: int | None,
+                                duration_s: float | None) -> tuple[Any, Any]:
+    """The command line's --law, --ctrl-hz, --seed and --duration applied to a scenario's controller and run
+    sections, each checked by its field's own declaration (the error names the option); two-link and N-joint."""
+    declared = {f.name: f.metadata["check"] for f in dataclasses.fields(ControllerParams) if "check" in f.metadata}
+    run_checks = {f.name: f.metadata["check"] for f in dataclasses.fields(RunConfig)}
+    if law is not None:
+        c = dataclasses.replace(c, law=check_value(declared["law"], "--law", law))
+    if ctrl_hz is not None:
+        c = dataclasses.replace(c, rate_hz=check_value(declared["rate_hz"], "--ctrl-hz", ctrl_hz))
+    if seed is not None:
+        r = dataclasses.replace(r, seed=check_value(run_checks["seed"], "--seed", seed))
+    if duration_s is not None:
+        r = dataclasses.replace(r, duration_s=check_value(run_checks["duration_s"], "--duration", duration_s))
+    return c, r
+
 @dataclass(frozen=True, slots=True)
 class Scenario:
     name: str
@@ -213,17 +229,7 @@ class Scenario:
     def with_overrides(self, *, law: str | None = None, ctrl_hz: float | None = None,
                        seed: int | None = None, duration_s: float | None = None) -> Scenario:
         """Command-line overrides, validated like the file (their errors name the option)."""
-        c, r = self.controller, self.run
-        declared = {f.name: f.metadata["check"] for f in dataclasses.fields(ControllerParams) if "check" in f.metadata}
-        run_checks = {f.name: f.metadata["check"] for f in dataclasses.fields(RunConfig)}
-        if law is not None:
-            c = dataclasses.replace(c, law=check_value(declared["law"], "--law", law))
-        if ctrl_hz is not None:
-            c = dataclasses.replace(c, rate_hz=check_value(declared["rate_hz"], "--ctrl-hz", ctrl_hz))
-        if seed is not None:
-            r = dataclasses.replace(r, seed=check_value(run_checks["seed"], "--seed", seed))
-        if duration_s is not None:
-            r = dataclasses.replace(r, duration_s=check_value(run_checks["duration_s"], "--duration", duration_s))
+        c, r = override_controller_and_run(self.controller, self.run, law, ctrl_hz, seed, duration_s)
         out = dataclasses.replace(self, controller=c, run=r)
         _cross_checks(out)
         return out
