@@ -110,6 +110,8 @@ class Firmware:
         self.world = False        # world clock (emulation): misses are counted from the samples' counters
         self.last_law_index = -1  # sample index the law last ran on
         self._idle_sample: tuple[int, float, float] | None = None  # the last sample seen while not ENABLED
+        self._start_q = (0.0, 0.0)  # the sample the law started on
+        self._reanchors = 0         # restarts left on a repeat of it (emulated CAN Simple: Firmware._reanchor)
         self.recheck = self.recheck_none  # realtime sources bind their own re-check before the send
         self.ticks = None         # the tick source of the running loop (firmware_py.loops)
 
@@ -210,6 +212,8 @@ class Firmware:
             # FAULT) were never the law's to miss, so the world clock's gap count starts here (issue 23: a re-enable
             # after 0.2 s disabled faulted on "200 encoder samples missed", each forged Enable added its gap)
             self.last_law_index = -1
+            self._start_q = (q1, q2)
+            self._reanchors = 2 if getattr(io, "count_pairs", False) else 0
             self._enter(ENABLED, "enabled on a fresh encoder sample")
         elif fresh and self.state != ENABLED:
             self._idle_sample = (io.sample_index, *io.q())  # the arm's motion while the law is off (re-enable)
@@ -237,6 +241,8 @@ class Firmware:
                                 "(delayed in transport: stale, though their counters are in sequence)")
                     fresh = False
         if self.state == ENABLED:
+            if fresh and self.k == 1 and self._reanchors and io.q() == self._start_q:
+                self._reanchor(io, mon)
             if fresh:
                 self.missed_in_row = 0
                 self.last_law_index = io.sample_index
@@ -310,6 +316,21 @@ class Firmware:
             self._log(deadline_ns, lateness_ns, t_start, -1, math.inf)
             self.k += 1
         return True
+
+    def _reanchor(self, io, mon) -> None:  # noqa: ANN001 - the drive IO and the monitor (or None)
+        """The law starts again on this sample, which repeats the start sample to the last bit: in emulation with
+        no sample number on the torque (ODrive CAN Simple on the world clock: `count_pairs`) the plant starts on
+        our first torque, and this pair was latched before that torque arrived (a stall of ours at the start).
+        Its t = 0 is then this sample's, so the law's is too; a discrete alternative at the start otherwise
+        (measured: the observer's velocity 0.90 -> 0.24 rad/s, the torque saturated 2 ms in, |D2| 1.31 of its
+        bound). At most twice a start, and never on a real drive (the wall clock, no `count_pairs`)."""
+        q1, q2 = io.q()
+        self._reanchors -= 1
+        self.ctrl.reset(0.0, q1, q2)
+        if mon is not None:
+            mon.reset(q1, q2, (self.ctrl.obs.x2[0], self.ctrl.obs.x2[1]), io.sample_index)
+        self.k = 0
+        self._event("the law restarted on this sample: it repeats the start sample (the plant had not started)")
 
     def _start_velocity(self, index: int, q1: float, q2: float) -> tuple[float, float]:
         """The residual monitor's start velocity: the control observer's (the reference's, x2_init) unless the

@@ -543,3 +543,31 @@ def test_launcher_estop_reaches_odrive_axes_itself():
         while (m := rx.recv(0.0)) is not None:
             ids.append(m.arbitration_id)
         assert ids == [codec.ENABLE_ID]  # a clean stop sends no Estop
+
+
+def test_emulated_can_simple_start_repeating_the_start_sample_restarts_the_law(osc):
+    """World clock in emulation (count_pairs): the plant starts on the first torque, so a pair latched before it
+    arrived repeats the start sample bit for bit. The law restarts on it (k = 0 again: the same first torque)
+    instead of reading a stopped arm (measured beside a CPU hog: the observer's velocity fell 0.90 -> 0.24 rad/s
+    and the torque saturated 2 ms in). On the strict wall clock (a real drive) nothing is restarted."""
+    def torques(fw, out):  # noqa: ANN001, ANN202
+        return [od.decode_set_input_torque(bytes(m.data)) for m in out if m.arbitration_id in fw.io._torque_id]
+
+    for world in (True, False):
+        with firmware_on_virtual_bus(osc.controller, osc.sensors.encoder_cpr, profile=osc.bus) as (fw, peer, step):
+            if world:
+                fw.io.use_world_clock()
+            _tx(peer, codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0))
+            step()
+            _heartbeats(peer)
+            _estimates(peer)
+            first = torques(fw, step())            # the law's first tick, on (0.01, 0.02) rev
+            assert fw.state == ENABLED and len(first) == 2
+            _estimates(peer)                       # the same pair again: the plant had not started
+            again = torques(fw, step())
+            assert any("the law restarted" in t for _, t in fw.events) == world, fw.events
+            assert fw.k == (1 if world else 2) and fw.state == ENABLED
+            assert (again == first) == world       # restarted: the same first torque; else the law's second
+            _estimates(peer, pos=(0.0102, 0.0203))  # the plant moves: never restarted again
+            step()
+            assert sum("the law restarted" in t for _, t in fw.events) == (1 if world else 0)
