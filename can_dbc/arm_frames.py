@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import struct
 
+from can_dbc import bus_load as bus_load_model
 from can_dbc.codec import FLAG_ENABLED, FRAME_LEN, crc8, crc8_sae_j1850
 
 ENCODER_GROUP_BASE = 0x120
@@ -38,7 +39,6 @@ MAX_GROUPS = 8
 JOINTS_PER_GROUP = 2
 RAW_MAX = 32767
 COUNTS_LIMIT = 1 << 23
-BITS_PER_FRAME = 135  # a standard 8-byte data frame with worst-case stuffing (docs/bus.md)
 
 _ENC = struct.Struct("<IHB")
 _ENC_UNPACK = struct.Struct("<Q")
@@ -124,9 +124,11 @@ def decode_torque_group(fid: int, data: bytes | bytearray,
     return fid - TORQUE_GROUP_BASE, ra * lsb, rb * lsb, counter, echo, flags
 
 
-def bus_load(n_joints: int, rate_hz: float, bitrate: float = 1e6) -> float:
-    """Fraction of a bitrate that the groups take each way together at rate_hz (worst-case stuffing)."""
-    return 2 * groups(n_joints) * BITS_PER_FRAME * rate_hz / bitrate
+def bus_load(n_joints: int, rate_hz: float, bitrate: float = 1e6, fd: bool = False) -> float:
+    """Fraction of a bitrate that the cycle's frames take each way together at rate_hz, worst-case stuffing:
+    can_dbc.bus_load's arithmetic (the one place), without the status frames."""
+    r = bus_load_model.compute("bsm-hil", n_joints, rate_hz, bitrate, FD_BITRATE_DATA if fd else None)
+    return r.cycle_s * rate_hz
 
 
 # --- CAN FD: one frame each way ------------------------------------------------------------------
@@ -239,13 +241,7 @@ class _Fd(_Layout):
         return 0, [r * lsb for r in raws], c, echo, flags
 
     def bus_load(self, rate_hz: float, bitrate: float = 1e6) -> float:
-        """Both frames per period: ~30 bits of arbitration and ~12 of ACK/EOF/IFS at the nominal rate, the
-        DLC, data, CRC-21 and its fixed stuff bits (+ ~10 % stuffing) at FD_BITRATE_DATA."""
-        t = 0.0
-        for payload in (3 * self.n + 1, 2 * self.n + 3):
-            data_bits = 1.1 * (8 * _fd_len(payload) + 4 + 28)
-            t += 42 / bitrate + data_bits / FD_BITRATE_DATA
-        return t * rate_hz
+        return bus_load(self.n, rate_hz, bitrate, fd=True)
 
 
 GROUPS, FD = "groups", "fd"

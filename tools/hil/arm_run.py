@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from can_dbc import arm_frames, codec
+from can_dbc.bus_load import MAX_LOAD
 from can_dbc.transport import BusSpecError, open_bus, parse_bus_spec, send_only
 
 ROOT = Path(__file__).resolve().parent.parent.parent
@@ -42,9 +43,9 @@ def refusal(sc: Any, timing: str, lay: Any = None) -> str | None:
     if why is None and timing == "realtime":
         lay = lay or arm_frames.layout(sc.n)
         load = lay.bus_load(sc.controller.rate_hz)
-        if load > 0.8:
+        if load > MAX_LOAD:
             why = (f"controller.rate_hz: {sc.n} joints at {sc.controller.rate_hz:g} Hz take {load:.0%} of a "
-                   "1 Mbit/s bus with the bsm-hil groups (over 80 %); lower the rate, or --can-fd")
+                   f"1 Mbit/s bus with the bsm-hil groups (over {MAX_LOAD:.0%}); lower the rate, or --can-fd")
     return why
 
 
