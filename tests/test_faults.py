@@ -92,16 +92,17 @@ def test_bsm_hil_faults_every_row_meets_its_bounds(tmp_path):
     assert len(rows) >= 17 and all(not r["misses"] for r in rows)
     assert "rows met their bounds" in p.stdout
     by = {r["inject"].split("@")[0].split(":")[0]: r for r in rows}
-    assert by["pause-controller"]["detect_ms"] <= 21.0 and by["kill-controller"]["detect_ms"] <= 21.0
-    # the world clock (the default): a gap shows at the next frame (3 periods for 3 lost), a dead emulator after
-    # the 50 ms bound observed awake (docs/hil.md); the wall clock keeps 2 + 1 and 3 + 1 ms (`--clock wall`)
-    awake_ms = by["kill-emulator"]["detect_ms"] - by["kill-emulator"].get("own_stall_ms", 0.0)  # its own stalls apart
-    assert by["drop-burst"]["detect_ms"] <= 4.0 and awake_ms <= 53.0
+    # judged_ms: on the world clock (the default) the watchdog's time is world time (the world's pauses apart),
+    # the controller's is the time it observed awake (its own stalls apart; docs/hil.md)
+    assert by["pause-controller"]["judged_ms"] <= 21.0 and by["kill-controller"]["judged_ms"] <= 21.0
+    # a gap shows at the next frame (3 periods for 3 lost), a dead emulator after the 50 ms bound observed awake;
+    # the wall clock keeps 2 + 1 and 3 + 1 ms (`--clock wall`)
+    assert by["drop-burst"]["judged_ms"] <= 4.0 and by["kill-emulator"]["judged_ms"] <= 53.0
     for k in ("corrupt", "replay", "duplicate", "drop", "drop-burst"):
         assert by[k]["detected"] >= by[k]["injected"] > 0
     # valid frames with wrong values: caught by the firmware's plausibility monitor, as the fault they are
-    assert by["stuck"]["detect_ms"] <= 31.0 and "model residual" in by["stuck"]["fault_reason"]
-    assert by["noise"]["detect_ms"] <= 6.0 and "speed/acceleration" in by["noise"]["fault_reason"]
+    assert by["stuck"]["judged_ms"] <= 31.0 and "model residual" in by["stuck"]["fault_reason"]
+    assert by["noise"]["judged_ms"] <= 6.0 and "speed/acceleration" in by["noise"]["fault_reason"]
     # the torque direction: the drive's own checks count every frame; a long loss trips its watchdog, and the
     # controller learns it from EmuStatus and faults
     for k in ("torque-corrupt", "torque-replay", "torque-duplicate"):
@@ -109,7 +110,7 @@ def test_bsm_hil_faults_every_row_meets_its_bounds(tmp_path):
     inj = {r["inject"]: r for r in rows}
     assert inj["torque-drop@0.15:n=3"]["detected"] >= 3
     long_loss = inj["torque-drop@0.15:n=40"]
-    assert long_loss["detect_ms"] <= 21.0 and "watchdog tripped" in long_loss["fault_reason"]
+    assert long_loss["judged_ms"] <= 21.0 and "watchdog tripped" in long_loss["fault_reason"]
     # the CiA 402 table (tools/hil/faults_cia402.py, config/cia402-two-axis.yaml on the wall clock)
     cia = {r["inject"].split("@")[0].split(":")[0]: r
            for r in json.loads((tmp_path / "faults_cia402.json").read_text())}

@@ -207,13 +207,20 @@ def measure(row: Row, out: Path, rc: int, clock: str = "world") -> dict[str, Any
             if clock == "world" and row.detect_by != "watchdog" and cinfo is not None:
                 # the world clock's bounds are silence the controller observed AWAKE (docs/hil.md): its own
                 # stalls inside the window are not the emulator's silence, and are reported apart
-                own = sum(max(0.0, min(t0 + d, t_det) - max(t0, t_inj)) for t0, d in cinfo.get("own_stalls", []))
-                res["own_stall_ms"] = own * 1e3
-                judged -= own * 1e3
+                res["own_stall_ms"] = _overlap_ms(cinfo.get("own_stalls", []), t_inj, t_det)
+                judged -= res["own_stall_ms"]
+            elif clock == "world" and row.detect_by == "watchdog" and einfo is not None:
+                # the drive's watchdog counts world time: the world pauses (the emulator descheduled) inside
+                # the window are not silence the drive saw, and are reported apart (a CI run: 41 ms, 21 of them
+                # world pauses, reaction 19.5 ms of truth time)
+                res["own_stall_ms"] = _overlap_ms(einfo.get("world_clock", {}).get("pause_list", []), t_inj, t_det)
+                judged -= res["own_stall_ms"]
+            res["judged_ms"] = judged  # the figure held against the bound
             if judged > det_bound + HOST_MS:
+                whose = "world pauses" if row.detect_by == "watchdog" else "the controller's own stalls"
                 miss.append(f"detection {judged:.2f} ms > {det_bound:g} + {HOST_MS:g} ms"
-                            + (f" ({res['own_stall_ms']:.1f} ms of the controller's own stalls excluded)"
-                               if res.get("own_stall_ms") else ""))
+                            + (f" ({res['own_stall_ms']:.1f} ms of {whose} excluded)" if res.get("own_stall_ms")
+                               else ""))
     if react_bound is not None and einfo is not None:
         truth = np.load(out / "emulator" / "emulator.npy")
         ti = {n: i for i, n in enumerate(TRUTH_COLUMNS)}
@@ -268,6 +275,11 @@ def measure(row: Row, out: Path, rc: int, clock: str = "world") -> dict[str, Any
     return res
 
 
+def _overlap_ms(spans: list, t_from: float, t_to: float) -> float:
+    """How much of (epoch start, length s) spans lies inside [t_from, t_to], in ms."""
+    return 1e3 * sum(max(0.0, min(t0 + d, t_to) - max(t0, t_from)) for t0, d in spans)
+
+
 def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.2f}"
 
@@ -282,7 +294,8 @@ def table(results: list[dict[str, Any]], clock: str = "world") -> str:
         rb = "-" if react_bound is None else f"{react_bound:g}+1 sample+{HOST_MS:g}"
         cnt = f"{r.get('injected')} / {r.get('detected')}" if "injected" in r else "-"
         verdict = "ok" if not r["misses"] else "MISS: " + "; ".join(r["misses"])
-        det = _fmt(r["detect_ms"]) + (f", {r['detect_ms'] - r['own_stall_ms']:.2f} awake" if r.get("own_stall_ms")
+        kind = "of world time" if row.detect_by == "watchdog" else "awake"
+        det = _fmt(r["detect_ms"]) + (f", {r['detect_ms'] - r['own_stall_ms']:.2f} {kind}" if r.get("own_stall_ms")
                                       else "")
         lines.append(f"| {name} | `{row.inject}` | {det} ({db}) | {_fmt(r['react_ms'])} ({rb}) | "
                      f"{cnt} | {_fmt(r.get('max_age_ms'))} | {verdict} |")
