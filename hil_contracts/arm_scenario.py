@@ -24,7 +24,7 @@ from typing import Any
 
 from firmware_py.core.controller_n import JointParams
 from firmware_py.core.fields import ANY, ListOf, Real, Section, Text, param
-from firmware_py.core.params import ControllerParams, DigitalParams, ObserverParams
+from firmware_py.core.params import ControllerParams, DigitalParams, ObserverParams, PlausibilityParams
 from hil_contracts.arm_bus import arm_bus_schema, check_arm_bus, parse_arm_bus
 from hil_contracts.scenario import (
     _TOP,
@@ -89,7 +89,8 @@ class PlantNConfig:
 _PAIR_FIELDS = ("rho", "kb1", "kb2", "epsilon", "smc_gain", "torque_limit")
 _NESTED = ("model", "reference", "observer", "digital", "plausibility")
 _DIGITAL_PER_JOINT = ("horizon_factor", "gain_floor")
-_SECTIONS = ("model", "joints", "controller", "observer", "digital", "plant", "sensors", "run", "bus")
+_PLAUSIBILITY_PER_JOINT = ("max_speed", "max_accel", "residual_limit")
+_SECTIONS = ("model", "joints", "controller", "observer", "digital", "plausibility", "plant", "sensors", "run", "bus")
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,9 +164,15 @@ def parse_arm_scenario(raw: dict[str, Any], source: str = "") -> ArmScenario:
     for k in _DIGITAL_PER_JOINT:
         if isinstance(dig_raw, dict) and k in dig_raw:
             raise ConfigError(f"digital.{k}: per joint in an N-joint scenario (joints[i].{k})")
+    plaus_raw = raw.get("plausibility") or {}
+    for k in _PLAUSIBILITY_PER_JOINT:
+        if isinstance(plaus_raw, dict) and k in plaus_raw:
+            raise ConfigError(f"plausibility.{k}: per joint in an N-joint scenario (joints[i].{k})")
+    plausibility = PlausibilityParams(**parse_fields(PlausibilityParams, "plausibility", plaus_raw,
+                                                     skip=_PLAUSIBILITY_PER_JOINT))
     observer = ObserverParams(**parse_fields(ObserverParams, "observer", raw.get("observer")))
     digital = DigitalParams(**parse_fields(DigitalParams, "digital", dig_raw, skip=_DIGITAL_PER_JOINT))
-    controller = ControllerParams(observer=observer, digital=digital,
+    controller = ControllerParams(observer=observer, digital=digital, plausibility=plausibility,
                                   **parse_fields(ControllerParams, "controller", ctrl_raw,
                                                  skip=_NESTED + _PAIR_FIELDS))
     plant_raw = dict(mapping("plant", raw.get("plant"), set(declared(PlantNConfig)) | {"links"}))
@@ -237,4 +244,5 @@ def arm_schema() -> dict[str, Any]:
                                     "description": "per link name: mass / inertia factors and a com offset"}
     return {"model": section_schema(ModelSection), "joints": {"type": "array", "items": joint,
                                                               "minItems": 1, "maxItems": MAX_JOINTS},
-            "plant": plant, "bus": arm_bus_schema()}
+            "plant": plant, "bus": arm_bus_schema(),
+            "plausibility": section_schema(PlausibilityParams, skip=_PLAUSIBILITY_PER_JOINT)}

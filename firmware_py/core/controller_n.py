@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from firmware_py.core.arm import ArmDynamicsN
-from firmware_py.core.fields import NONNEG, POSITIVE, Real, Text, param
+from firmware_py.core.fields import NONNEG, POSITIVE, Maybe, Real, Text, param
 from firmware_py.core.observer import make_observer
 from firmware_py.core.params import ControllerParams, HMode, InputMap, Law, ObserverInput, Switching
 
@@ -44,6 +44,12 @@ class JointParams:
     ref_offset: float = param(0.0, Real(ge=-100.0, le=100.0), "its offset", "rad")
     gain_floor: float = param(0.0, NONNEG, "the switching gain k is at least this (digital law)")
     horizon_factor: float = param(1.0, POSITIVE, "this joint's implicit horizon is implicit_horizon x this")
+    max_speed: float = param(10.0, POSITIVE, "the joint's physical speed limit (encoder plausibility)", "rad/s")
+    max_accel: float | None = param(None, Maybe(POSITIVE, ("auto",)),
+                                    "null or auto: 2x what the torque limits reach (encoder plausibility)", "rad/s^2")
+    residual_limit: float | None = param(None, Maybe(POSITIVE, ("auto",)),
+                                         "torque the nominal model may leave unexplained; null or auto: a quarter "
+                                         "of torque_limit (encoder plausibility)", "N m")
 
     @property
     def ks(self) -> float:

@@ -10,6 +10,7 @@ t, q1..qn, dq1..dqn, qd1..qdn, dq1_hat.., s1.., tau1..), so tools.sim.metrics an
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -19,6 +20,8 @@ import numpy as np
 
 from firmware_py.core.arm import ArmDynamicsN, make_model
 from firmware_py.core.controller_n import ControllerN
+from firmware_py.core.plausibility import OK, VERDICT_NAMES
+from firmware_py.core.plausibility_n import monitor_for, report
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
 from hil_contracts.arm_scenario import ArmScenario
 from plant_emulator.plant_n import EmulatedDriveN
@@ -94,6 +97,8 @@ def simulate_arm(sc: ArmScenario, progress: Callable[[float], None] | None = Non
                            [p.dq0 for p in sc.joint_plant], drive_limit, sc.sensors, period, sc.run.seed)
     ctrl = ControllerN(c, sc.joints, nominal)
     enc, plant, rec = drive.encoder, drive.plant, ctrl.rec
+    mon = monitor_for(c, sc.joints, nominal, 2.0 * math.pi / sc.sensors.encoder_cpr)
+    first_fault: tuple[float, str] | None = None
     flat: list[float] = []
     faults = 0
     t0 = time.perf_counter()
@@ -104,9 +109,19 @@ def simulate_arm(sc: ArmScenario, progress: Callable[[float], None] | None = Non
         t_k = k * period
         if k == 0:
             ctrl.reset(t_k, q)
+            if mon is not None:
+                mon.reset(q, ctrl.obs.x2)
         truth_q, truth_dq = plant.q.tolist(), plant.dq.tolist()
+        verdict = OK if mon is None else mon.check(k, q)
         tau = ctrl.update(t_k, q)
         faults += rec.fault
+        if mon is not None:  # report mode: the law is not stopped (the firmware would fault)
+            if verdict == OK:
+                verdict = mon.step(q, tau)
+                if verdict != OK and first_fault is None:
+                    first_fault = (t_k, VERDICT_NAMES[verdict])
+            elif mon.implausible_fault and first_fault is None:
+                first_fault = (t_k, VERDICT_NAMES[verdict])
         drive.command(k, tau)  # already on the LSB grid (ControllerN._limit); no 16-bit bus range here
         flat.append(t_k)
         flat += truth_q
@@ -120,7 +135,8 @@ def simulate_arm(sc: ArmScenario, progress: Callable[[float], None] | None = Non
     if progress is not None:
         progress(1.0)
     series = np.array(flat, dtype=float).reshape(-1, 1 + 6 * n)
-    return SimResultN(sc, series, tuple(ctrl.barrier_hits), faults, time.perf_counter() - t0)
+    return SimResultN(sc, series, tuple(ctrl.barrier_hits), faults, time.perf_counter() - t0,
+                      None if mon is None else report(mon, first_fault))
 
 
 def dataclasses_replace_amp(d: Any, scale: float) -> Any:
