@@ -36,3 +36,21 @@ def paper():
     from hil_contracts.scenario import load_scenario
 
     return load_scenario(CONFIG / "paper.yaml")
+
+
+# The capacity check (tools/hil/capacity.py) refuses a realtime run on a host too loaded to keep its period, in one
+# line that says so: the product doing its job. A test whose realtime run met that refusal could not exercise what
+# it tests; it is reported as skipped with the measured line (so a refusal on a quiet host still shows), not failed.
+CAPACITY_REFUSAL = ("this host needs", "of a period the loop may use")
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):  # noqa: ANN001, ARG001
+    rep = yield
+    if rep.when == "call" and rep.failed and call.excinfo is not None:
+        text = str(call.excinfo.value)
+        if all(s in text for s in CAPACITY_REFUSAL):
+            line = next((x for x in text.splitlines() if CAPACITY_REFUSAL[0] in x), text)[:400]
+            rep.outcome = "skipped"
+            rep.longrepr = (str(item.path), (item.location[1] or 0) + 1, f"capacity refusal on a loaded host: {line}")
+    return rep

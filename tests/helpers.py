@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import io
 import itertools
+import subprocess
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -75,9 +76,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def ws_connect(port: int, deadline: float, subprotocols: list[str], timeout_s: float = 2):  # noqa: ANN201
+def ws_connect(port: int, deadline: float, subprotocols: list[str], timeout_s: float = 2,  # noqa: ANN201
+               proc: subprocess.Popen | None = None):
     """A websocket-client connection to ws://127.0.0.1:port, retried until the deadline (the server is still
-    starting); its reads time out after timeout_s."""
+    starting); its reads time out after timeout_s. With `proc` (the run serving it): a run that ended before
+    serving fails with its own output (e.g. a capacity refusal), not with a bare "connection refused"."""
     import pytest
 
     websocket = pytest.importorskip("websocket")
@@ -87,6 +90,9 @@ def ws_connect(port: int, deadline: float, subprotocols: list[str], timeout_s: f
             ws.settimeout(timeout_s)
             return ws
         except (OSError, websocket.WebSocketException):
+            if proc is not None and proc.poll() is not None:
+                out = proc.communicate()[0] if proc.stdout is not None else ""
+                raise AssertionError(f"the run ended (exit {proc.returncode}) before serving: {out}") from None
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.1)

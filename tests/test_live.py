@@ -36,7 +36,7 @@ def test_live_view_streams_a_realtime_run_to_a_foxglove_client(tmp_path):
     channels: dict[str, dict] = {}
     try:
         deadline = time.monotonic() + 30
-        ws = ws_connect(port, deadline, SUBPROTOCOLS)
+        ws = ws_connect(port, deadline, SUBPROTOCOLS, proc=proc)
         assert ws.getsubprotocol() in SUBPROTOCOLS
         sub = None
         while time.monotonic() < deadline and len(got) < 200:
