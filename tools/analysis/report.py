@@ -326,6 +326,11 @@ def summary_text(doc: dict[str, Any]) -> str:
     reps = doc.get("runs", [doc])
     lines = []
     for r in reps:
+        if "arm" in r:  # an N-joint arm recording (tools/analysis/arm.py)
+            from tools.analysis.arm import arm_summary
+
+            lines += arm_summary(r)
+            continue
         lp, ch = r["loop"], r["latency_chain"]
         lat = lp.get("lateness_us", {})
         enc2tq = ch.get("stages_us", {}).get("encoder_bus_to_torque_bus", {})

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from tools.analysis.arm import arm_report, is_arm, write_arm_html
 from tools.analysis.bus import bus_load_section, frames_section
 from tools.analysis.cia402_bus import cia402_section
 from tools.analysis.constraints import constraints_section, telemetry_section, torque_section
@@ -69,13 +70,28 @@ def run_analysis(paths: list[str], out: Path, bitrate: float = DEFAULT_BITRATE, 
                  plots: bool = True, loaded: list[RunData] | None = None) -> dict[str, Any]:
     """Analyse one or more files (or the RunData already `loaded` from them); writes report.json, the PNGs
     and report.html into `out`. Every input is read before anything is written."""
-    runs = [analyze(rd, bitrate, config) for rd in (loaded if loaded is not None else [load(p) for p in paths])]
+    loaded = loaded if loaded is not None else [load(p) for p in paths]
+    if any(is_arm(rd) for rd in loaded):  # an N-joint arm recording: its own sections (tools/analysis/arm.py)
+        return _arm_analysis(loaded, out, bitrate)
+    runs = [analyze(rd, bitrate, config) for rd in loaded]
     out.mkdir(parents=True, exist_ok=True)
     images = write_plots(out, runs) if plots and not plotting_missing() else []
     doc = runs[0].report if len(runs) == 1 else {"runs": [a.report for a in runs], "compare": _compare(runs)}
     doc = _clean(doc)
     (out / "report.json").write_text(json.dumps(doc, indent=1) + "\n")
     write_html(out, runs, images)
+    return doc
+
+
+def _arm_analysis(loaded: list[RunData], out: Path, bitrate: float) -> dict[str, Any]:
+    """report.json and report.html of one N-joint arm recording (the two-link figures do not apply to it)."""
+    if len(loaded) > 1:
+        raise ValueError(f"{loaded[0].path if is_arm(loaded[0]) else loaded[1].path}: an N-joint arm recording is "
+                         "analysed on its own, not compared with others")
+    doc = _clean(arm_report(loaded[0], bitrate))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_arm_html(out, doc)
     return doc
 
 
@@ -144,7 +160,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         return 2
     if not args.quiet:
         print(summary_text(doc))
-        print(f"wrote report.json, report.html and plots to {out}")
+        print(f"wrote report.json, report.html{'' if 'arm' in doc else ' and plots'} to {out}")
     return 0
 
 

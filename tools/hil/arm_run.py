@@ -24,6 +24,7 @@ import numpy as np
 from can_dbc import arm_frames, codec
 from can_dbc.bus_load import MAX_LOAD
 from can_dbc.transport import BusSpecError, open_bus, parse_bus_spec, send_only
+from tools.hil.arm_record import start_recorder, stop_recorder
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 
@@ -101,7 +102,9 @@ def run_arm(args: Any, sc: Any) -> int:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 2
     procs: list[subprocess.Popen] = []
+    recorder, rec_stats = None, None
     try:
+        recorder = start_recorder(args, sc, spec, out, args.quiet)  # before the nodes: it hears every frame
         procs.append(_start("firmware_py.arm_node", args, sc, out / "controller", str(spec)))
         procs.append(_start("plant_emulator.arm_node", args, sc, out / "emulator", str(spec)))
         time.sleep(0.05)
@@ -139,7 +142,8 @@ def run_arm(args: Any, sc: Any) -> int:
             except subprocess.TimeoutExpired:
                 p.kill()
         bus.shutdown()
-    return _report(args, sc, out, wall, say, str(spec), lay)
+        rec_stats = stop_recorder(recorder, out)  # last: it finishes run.mcap
+    return _report(args, sc, out, wall, say, str(spec), lay, rec_stats)
 
 
 def _operator(fid: int, data: bytes) -> Any:
@@ -148,7 +152,8 @@ def _operator(fid: int, data: bytes) -> Any:
     return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
 
 
-def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay: Any) -> int:
+def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay: Any,
+            rec_stats: dict[str, Any] | None = None) -> int:
     from tools.sim.report import write_sim_outputs
     from tools.sim.simulator_n import SimResultN
 
@@ -170,7 +175,7 @@ def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay:
            "ticks": int(len(ctl)), "samples": int(len(emu)),
            "tick_work_us": {"median": float(np.median(work)), "p99": float(np.percentile(work, 99)),
                             "max": float(work.max())},
-           "controller": info_c, "emulator": info_e}
+           "controller": info_c, "emulator": info_e, "recorder": rec_stats}
     metrics = json.loads((out / "metrics.json").read_text())
     fault = info_c.get("fault")
     covered = len(emu) / sc.controller.rate_hz
@@ -181,7 +186,8 @@ def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay:
     say(f"controller: {len(ctl)} ticks, {info_c['lost']} lost, {info_c['stale']} stale, fault {fault}; emulator: "
         f"{info_e['samples_sent']} samples, {info_e['stale']} stale answers, {info_e['watchdog_trips']} watchdog "
         f"trips; tick work median {hil['tick_work_us']['median']:.0f} us, max {hil['tick_work_us']['max']:.0f} us")
-    say(f"{'HELD' if held else 'NOT HELD'}: wrote metrics.json, timeseries.csv, hil.json to {out}")
+    say(f"{'HELD' if held else 'NOT HELD'}: wrote metrics.json, timeseries.csv, hil.json"
+        + (", run.mcap" if rec_stats else "") + f" to {out}")
     if getattr(args, "no_fail", False):
         return 0
     return 0 if held else 1

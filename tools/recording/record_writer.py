@@ -168,7 +168,7 @@ class RecordWriter:
                                         bool(flags & F_FD), bool(flags & F_BRS), bool(flags & F_ESI), dlc, data,
                                         t_ns, mono)
         self.stats["frames_by_id"][fid] += 1
-        if name and not self.decoder.foreign:
+        if name and not self.decoder.foreign and fid in ml.CONTRACT_NAMES:  # (an arm's groups: their JSON says)
             self._bus_events(fid, data, t_ns)
 
     def _dgram(self, data: bytes, t_ns: int) -> None:
@@ -336,6 +336,10 @@ def writer_main(argv: list[str]) -> int:
             pos = end
             if kind == K_META:
                 meta = json.loads(payload)
+                if "arm" in meta:  # an N-joint arm run: its frames per joint group (tools/recording/arm_decoder.py)
+                    from tools.recording.arm_decoder import decoder_for
+
+                    decoder = decoder_for(meta, decoder)
                 try:
                     writer = RecordWriter(Path(args.out), decoder, args.channel, args.chunk_size, meta, **kw)
                 except OSError as e:  # the file cannot even be started (disk full, read-only): one line

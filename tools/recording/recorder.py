@@ -360,11 +360,17 @@ def run_metadata(bus_spec: str, config: str | None, overrides: dict[str, Any], e
         sc = load_scenario(config).with_overrides(**{k: v for k, v in overrides.items() if v is not None})
         c = sc.controller
         run.update({"scenario": sc.name, "law": c.law, "rate_hz": repr(c.rate_hz), "seed": str(sc.run.seed),
-                    "duration_s": repr(sc.run.duration_s), "kb1": json.dumps(list(c.kb1)),
-                    "kb2": json.dumps(list(c.kb2)), "ks": json.dumps(list(c.ks)), "rho": json.dumps(list(c.rho)),
-                    "torque_limit": json.dumps(list(c.torque_limit)), "encoder_cpr": str(sc.sensors.encoder_cpr),
+                    "duration_s": repr(sc.run.duration_s), "encoder_cpr": str(sc.sensors.encoder_cpr),
                     "plant_rate_hz": repr(sc.plant.rate_hz), "delay_up_s": repr(sc.sensors.delay_up_s),
                     "delay_down_s": repr(sc.sensors.delay_down_s), "jitter_s": repr(sc.sensors.jitter_s)})
+        if hasattr(sc, "joint_plant"):  # an N-joint arm: its bounds per joint in the "arm" record, not the pairs
+            from tools.recording.arm_decoder import ARM_META, arm_metadata
+
+            meta[ARM_META] = arm_metadata(sc, extra.get("arm_layout") == "fd")
+            run["joints"] = str(sc.n)
+        else:
+            run.update({"kb1": json.dumps(list(c.kb1)), "kb2": json.dumps(list(c.kb2)), "ks": json.dumps(list(c.ks)),
+                        "rho": json.dumps(list(c.rho)), "torque_limit": json.dumps(list(c.torque_limit))})
         meta["config"] = {"path": str(config), "text": Path(config).read_text(encoding="utf-8"),
                           "overrides": json.dumps({k: v for k, v in overrides.items() if v is not None})}
     meta["run"] = run
@@ -412,7 +418,7 @@ def run_record(args: argparse.Namespace) -> int:
     qlen = raise_unix_qlen() if args.telemetry else None
     telemetry_sock = None
     try:
-        bus = open_bus(spec)
+        bus = open_bus(spec, fd=extra.get("arm_layout") == "fd")  # an arm over CAN FD: SocketCAN in FD mode
     except BusSpecError as e:
         print(f"bsm-hil record: {e}", file=sys.stderr)
         return 2
