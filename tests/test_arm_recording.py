@@ -7,25 +7,14 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from can_dbc import arm_frames
-from tests.helpers import CONFIG, ROOT
-from tools.hil.netns import probe
 
 pytest.importorskip("pinocchio")
-NETNS_OK, NETNS_WHY = probe()
-needs_netns = pytest.mark.skipif(not NETNS_OK, reason=f"no private network namespace here: {NETNS_WHY}")
-ARM = CONFIG / "arm"
-
-
-def bsm(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+from tests.test_arm_bus import ARM, NETNS_OK, NETNS_WHY, bsm, needs_netns  # noqa: E402 - the arm runs' helpers
 
 
 def _info(name: str, fd: bool):  # noqa: ANN202
