@@ -191,7 +191,7 @@ def test_a_dry_run_runs_the_law_without_an_enable_and_never_transmits(tmp_path):
     assert info["dry_run"]["frames_not_sent"] == 51 * 2 and info["fault"] is None
 
 
-@pytest.mark.parametrize("extra,flag", [(["--drive", "external"], "--drive external"), (["--live"], "--live"),
+@pytest.mark.parametrize("extra,flag", [(["--drive", "external"], "--drive external"),
                                         (["--inject", "drop-burst@0.1:n=3"], "--inject")])
 def test_what_the_n_joint_run_does_not_do_yet_is_refused_in_one_line(tmp_path, extra, flag):
     r = bsm("run", "--config", str(ARM / "ur5-1k.yaml"), "--timing", "lockstep", "--out", str(tmp_path), *extra)

@@ -48,12 +48,12 @@ def run(args: argparse.Namespace) -> int:
     if (rc := refuse("run", out_problem(args.out, "dir"))) is not None:  # before any process starts
         return rc
     sc = scenario(args)  # --seed, --duration (<= 3600 s), --ctrl-hz checked like the file; before --live's listener
+    if (rc := live_refused("run", args)) is not None:
+        return rc
     if hasattr(sc, "joint_plant"):  # an N-joint arm (hil_contracts.arm_scenario): its own two processes
         from tools.hil.arm_run import run_arm
 
         return run_arm(args, sc)
-    if (rc := live_refused("run", args)) is not None:
-        return rc
     from tools.hil.launcher import run_hil
 
     return run_hil(args, sc)

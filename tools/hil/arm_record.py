@@ -31,6 +31,8 @@ def start_recorder(args: Any, sc: Any, spec: Any, out: Path, quiet: bool) -> Chi
             "--meta", "arm_layout=" + ("fd" if getattr(args, "can_fd", False) else "groups"),
             "--law", sc.controller.law, "--ctrl-hz", repr(sc.controller.rate_hz), "--seed", str(sc.run.seed),
             "--run-duration", repr(sc.run.duration_s)]
+    if getattr(args, "live", False):  # the live view: the writer process streams what it writes (per joint)
+        argv += ["--live", "--host", args.host, "--port", str(args.port)]
     if quiet:
         argv.append("--quiet")
     rec = start("recorder", "tools.recording.recorder", argv, quiet)

@@ -71,11 +71,10 @@ def run_arm(args: Any, sc: Any) -> int:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 2
     not_here = [flag for flag, on in (("--drive external", getattr(args, "drive", "emulated") == "external"),
-                                      ("--inject", bool(getattr(args, "inject", None) or sc.run.inject)),
-                                      ("--live", bool(getattr(args, "live", False)))) if on]
+                                      ("--inject", bool(getattr(args, "inject", None) or sc.run.inject))) if on]
     if not_here:
-        print(f"bsm-hil: {not_here[0]}: not available for an N-joint arm yet (the emulator, no injections, no live "
-              "view; docs/arm.md)", file=sys.stderr)
+        print(f"bsm-hil: {not_here[0]}: not available for an N-joint arm yet (the emulator, no injections; "
+              "docs/arm.md)", file=sys.stderr)
         return 2
     lay = _layout(args, sc)
     if (why := refusal(sc, args.timing, lay)) is not None:
