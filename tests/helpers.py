@@ -90,3 +90,37 @@ def ws_connect(port: int, deadline: float, subprotocols: list[str], timeout_s: f
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.1)
+
+
+def ws_collect(ws, deadline: float, topic: str, count: int, sub_id: int = 1) -> tuple[dict, list[bytes]]:  # noqa: ANN001
+    """Read a Foxglove WebSocket connection until `count` messages of `topic` came (or the deadline, or the run
+    ended): subscribes to it once it is advertised. (channels by topic, the messages' payloads)."""
+    import json
+    import struct
+
+    import pytest
+
+    websocket = pytest.importorskip("websocket")
+    channels: dict[str, dict] = {}
+    got: list[bytes] = []
+    sub = None
+    while time.monotonic() < deadline and len(got) < count:
+        try:
+            op, data = ws.recv_data()
+        except websocket.WebSocketTimeoutException:
+            continue
+        except (OSError, websocket.WebSocketException):
+            break  # the run ended
+        if op == websocket.ABNF.OPCODE_TEXT:
+            msg = json.loads(data)
+            if msg["op"] == "advertise":
+                channels.update({c["topic"]: c for c in msg["channels"]})
+                if sub is None and topic in channels:
+                    sub = sub_id
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                        {"id": sub, "channelId": channels[topic]["id"]}]}))
+        elif op == websocket.ABNF.OPCODE_BINARY and data[0] == 0x01:  # MessageData
+            (sid,) = struct.unpack_from("<I", data, 1)
+            assert sid == sub
+            got.append(data[13:])
+    return channels, got

@@ -203,14 +203,13 @@ def test_live_view_of_an_arm_run_advertises_and_streams_per_joint_channels(tmp_p
     recording is still finished. Lockstep, and the run is stopped by the test: no outcome depends on the host's
     speed but the 60 s deadline."""
     import signal
-    import struct
     import subprocess
     import sys
     import time
 
     pytest.importorskip("foxglove")
-    websocket = pytest.importorskip("websocket")
-    from tests.helpers import ROOT, free_port, ws_connect
+    pytest.importorskip("websocket")
+    from tests.helpers import ROOT, free_port, ws_collect, ws_connect
 
     info = _info("puma560-3dof-1k", False)
     port = free_port()
@@ -218,28 +217,10 @@ def test_live_view_of_an_arm_run_advertises_and_streams_per_joint_channels(tmp_p
                              str(ARM / "puma560-3dof-1k.yaml"), "--bus", "udp-netns", "--timing", "lockstep",
                              "--duration", "60", "--out", str(tmp_path), "--no-plots", "--quiet", "--live", "--port",
                              str(port)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    channels: dict[str, dict] = {}
-    got: list[dict] = []
     try:
         deadline = time.monotonic() + 60
         ws = ws_connect(port, deadline, ["foxglove.websocket.v1", "foxglove.sdk.v1"])
-        sub = None
-        while time.monotonic() < deadline and len(got) < 20:
-            try:
-                op, data = ws.recv_data()
-            except websocket.WebSocketTimeoutException:
-                continue
-            if op == websocket.ABNF.OPCODE_TEXT:
-                msg = json.loads(data)
-                if msg["op"] == "advertise":
-                    channels.update({c["topic"]: c for c in msg["channels"]})
-                    if sub is None and "/can/EncoderGroup1" in channels:
-                        sub = 7
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": sub, "channelId": channels["/can/EncoderGroup1"]["id"]}]}))
-            elif op == websocket.ABNF.OPCODE_BINARY and data[0] == 0x01:
-                assert struct.unpack_from("<I", data, 1)[0] == sub
-                got.append(json.loads(data[13:]))
+        channels, raw = ws_collect(ws, deadline, "/can/EncoderGroup1", 20, sub_id=7)
         ws.close()
     finally:
         proc.send_signal(signal.SIGINT)
@@ -247,6 +228,7 @@ def test_live_view_of_an_arm_run_advertises_and_streams_per_joint_channels(tmp_p
     assert {"/can/rx", "/can/EncoderGroup0", "/can/EncoderGroup1", "/can/TorqueGroup0", "/can/TorqueGroup1"} \
         <= set(channels), (sorted(channels), text)
     assert "Torque_" + info.joints[2] in channels["/can/TorqueGroup1"]["schema"]
+    got = [json.loads(m) for m in raw]
     assert len(got) == 20 and all(set(d) >= {"valid", f"q_{info.joints[2]}", "SampleCounter"} for d in got)
     assert "Counts_" + info.joints[0] not in got[0]  # group 1 carries the third joint only
     _read_strict(tmp_path / "run.mcap")  # stopped by SIGINT: the recording is finished all the same

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import struct
 import subprocess
 import sys
 import time
@@ -14,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import ROOT, free_port, ws_connect
+from tests.helpers import ROOT, free_port, ws_collect, ws_connect
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]  # the protocol's name before and since SDK 0.x
 
@@ -26,38 +25,17 @@ def test_live_view_streams_a_realtime_run_to_a_foxglove_client(tmp_path):
     (5 s, not 2: on a loaded host the viewer connected 4-11 s after the start, and once its connection ended
     after 7 messages, most likely with the run.)"""
     pytest.importorskip("foxglove")
-    websocket = pytest.importorskip("websocket")
+    pytest.importorskip("websocket")
     port = free_port()
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", str(ROOT / "config" / "digital-1k.yaml"),
            "--duration", "5", "--out", str(out), "--no-plots", "--quiet", "--live", "--port", str(port)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    got: list[bytes] = []
-    channels: dict[str, dict] = {}
     try:
         deadline = time.monotonic() + 30
         ws = ws_connect(port, deadline, SUBPROTOCOLS)
         assert ws.getsubprotocol() in SUBPROTOCOLS
-        sub = None
-        while time.monotonic() < deadline and len(got) < 200:
-            try:
-                op, data = ws.recv_data()
-            except websocket.WebSocketTimeoutException:
-                continue
-            except (OSError, websocket.WebSocketException):
-                break  # the run ended
-            if op == websocket.ABNF.OPCODE_TEXT:
-                msg = json.loads(data)
-                if msg["op"] == "advertise":
-                    channels.update({c["topic"]: c for c in msg["channels"]})
-                    if sub is None and "/ctrl/state" in channels:
-                        sub = 1
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": sub, "channelId": channels["/ctrl/state"]["id"]}]}))
-            elif op == websocket.ABNF.OPCODE_BINARY and data[0] == 0x01:  # MessageData
-                (sid,) = struct.unpack_from("<I", data, 1)
-                assert sid == sub
-                got.append(data[13:])
+        channels, got = ws_collect(ws, deadline, "/ctrl/state", 200)
         ws.close()
     finally:
         text = proc.communicate(timeout=120)[0]
