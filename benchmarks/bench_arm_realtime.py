@@ -1,9 +1,11 @@
 """The N-joint arm realtime over the bus: M consecutive `bsm-hil run` of an arm scenario (default the 6-DOF
 config/arm/ur5-1k.yaml at --ctrl-hz 500, udp-netns, the bsm-hil arm profile: 3 frame groups each way, 41 % of
 1 Mbit/s) with cyclictest beside each run (benchmarks/bench_realtime_runs.py's settings). Prints per run the
-verdict, misses, world pauses, tick work and the worst margin per joint, then `N/M held`. Nothing asserted.
+verdict, misses, world pauses, tick work and the worst margin per joint, and the recorder's CPU and run.mcap's size
+per second (`--no-record`: without the recorder, for a side-by-side), then `N/M held`. Nothing asserted.
 
 Usage: python benchmarks/bench_arm_realtime.py [--runs 10] [--duration 20] [--ctrl-hz 500] [--can-fd] [--config F]
+       [--no-record]
        (--ctrl-hz 0 --can-fd: the scenario's 1 kHz over CAN FD)
 """
 
@@ -31,6 +33,7 @@ def main() -> int:
     ap.add_argument("--can-fd", action="store_true", help="one CAN FD frame each way (the scenario's 1 kHz fits)")
     ap.add_argument("--config", default="config/arm/ur5-1k.yaml")
     ap.add_argument("--out", default="/tmp/bench-arm-rt")
+    ap.add_argument("--no-record", action="store_true", help="without the recorder (run.mcap)")
     a = ap.parse_args()
     out = Path(a.out)
     print(f"{a.runs} x bsm-hil run --config {a.config} --ctrl-hz {a.ctrl_hz:g}{' --can-fd' * a.can_fd} "
@@ -42,7 +45,8 @@ def main() -> int:
         ct = start_cyclictest(a.duration + 3)
         p = subprocess.run([sys.executable, "-m", "tools.cli", "run", "--no-fail", "--config", a.config,
                             *(["--ctrl-hz", str(a.ctrl_hz)] if a.ctrl_hz else []),
-                            *(["--can-fd"] if a.can_fd else []), "--duration", str(a.duration), "--timing", "realtime",
+                            *(["--can-fd"] if a.can_fd else []), *(["--no-record"] if a.no_record else []),
+                            "--duration", str(a.duration), "--timing", "realtime",
                             "--bus", "udp-netns", "--out", str(run), "--no-plots", "--quiet"], cwd=ROOT,
                            capture_output=True, text=True, timeout=10 * a.duration + 120)
         cyc = read_cyclictest(ct)
@@ -56,6 +60,12 @@ def main() -> int:
         c, e, w = hil["controller"], hil["emulator"], hil["tick_work_us"]
         worst = [max(j["margin_delta1"], j["margin_delta2"], j["margin_s"]) for j in m["joints"]]
         cyc_txt = cyc if isinstance(cyc, str) else f"cyclictest p99 {cyc['p99']:.0f} us max {cyc['max']:.0f} us"
+        r = hil.get("recorder")
+        if r:  # the recorder's two processes' CPU over the run, and the file's size per second of world time
+            rx, wr = r["receive_cpu_s"], r["writer_cpu_s"]
+            mb_s = (run / "run.mcap").stat().st_size / 1e6 / hil["duration_covered_s"]
+            cyc_txt += (f"; recorder CPU {rx + wr:.2f} s (receive {rx:.2f}, writer {wr:.2f}) in "
+                        f"{r['duration_s']:.1f} s, run.mcap {mb_s:.3f} MB/s")
         print(f"run {i}: {hil['verdict']}, {hil['duration_covered_s']:.2f} s, fault {c['fault']}, misses "
               f"{c['misses'] + c['lost']}, {e['world_pauses']} world pauses ({e['world_paused_s'] * 1e3:.1f} ms), "
               f"tick work p50 {w['median']:.0f} max {w['max']:.0f} us; worst margin per joint "

@@ -23,6 +23,8 @@ READY_TIMEOUT_S = 30.0  # the recorder loads the scenario (and its URDF through 
 def start_recorder(args: Any, sc: Any, spec: Any, out: Path, quiet: bool) -> Child | None:
     """The recorder, READY before the nodes start (so it hears the first frame); None with --no-record.
     RuntimeError (one line) when it did not start."""
+    for stale in ("run.mcap", "recorder.json"):  # an earlier run's recording is never read as this run's
+        (out / stale).unlink(missing_ok=True)
     if not getattr(args, "record", True):
         return None
     argv = ["--bus", str(spec), "--out", str(out / "run.mcap"), "--config", str(sc.source),
