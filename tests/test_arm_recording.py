@@ -184,15 +184,17 @@ def test_analyze_of_an_arm_recording_names_every_joint_and_a_truncated_one_is_st
 
 
 @needs_netns
-def test_an_arm_run_with_no_record_writes_no_recording(tmp_path):
+def test_an_arm_run_with_no_record_writes_no_recording(tmp_path, capsys):
     r = bsm("run", "--config", str(ARM / "puma560-3dof-1k.yaml"), "--bus", "udp-netns", "--timing", "lockstep",
             "--duration", "0.05", "--out", str(tmp_path), "--no-plots", "--quiet", "--no-record")
     assert r.returncode == 0, r.stdout + r.stderr
     assert not (tmp_path / "run.mcap").exists() and (tmp_path / "hil.json").exists()
     assert json.loads((tmp_path / "hil.json").read_text())["recorder"] is None
-    r = bsm("run", "--config", str(ARM / "puma560-3dof-1k.yaml"), "--timing", "lockstep", "--out", str(tmp_path / "l"),
-            "--no-record", "--live")  # the live view streams what the recorder writes
-    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+    from tools.cli import main
+
+    rc = main(["run", "--config", str(ARM / "puma560-3dof-1k.yaml"), "--timing", "lockstep", "--out",
+               str(tmp_path / "l"), "--no-record", "--live"])  # the live view streams what the recorder writes
+    assert rc == 2 and capsys.readouterr().err.strip().splitlines() == [
         "bsm-hil run: --live streams what the recorder writes: it cannot go with --no-record"]
 
 
@@ -232,3 +234,43 @@ def test_live_view_of_an_arm_run_advertises_and_streams_per_joint_channels(tmp_p
     assert len(got) == 20 and all(set(d) >= {"valid", f"q_{info.joints[2]}", "SampleCounter"} for d in got)
     assert "Counts_" + info.joints[0] not in got[0]  # group 1 carries the third joint only
     _read_strict(tmp_path / "run.mcap")  # stopped by SIGINT: the recording is finished all the same
+
+
+@needs_netns
+def test_an_arm_recording_exports_every_frame_and_is_not_compared_with_another(arm_run, tmp_path, capsys):
+    import can
+
+    from tools.cli import main
+
+    name, fd, out = arm_run
+    log = tmp_path / "run.log"
+    assert main(["export", str(out / "run.mcap"), "--format", "log", "--out", str(log)]) == 0
+    with can.LogReader(str(log)) as r:
+        frames = list(r)
+    topics, _ = _read_strict(out / "run.mcap")
+    raw = topics["/can/rx"]
+    assert [(m.arbitration_id, bytes(m.data), m.is_fd) for m in frames] == [
+        (d["id"], bytes(d["bytes"]), d["is_fd"]) for d in raw]
+    assert any(m.is_fd for m in frames) == fd
+    capsys.readouterr()
+    rc = main(["analyze", str(out / "run.mcap"), str(out / "run.mcap"), "--out", str(tmp_path / "a"), "--no-plots"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "analysed on its own" in err[0]
+
+
+def test_a_recording_whose_arm_description_is_broken_is_refused_in_one_line(tmp_path, capsys):
+    """A hostile or damaged "arm" metadata record: exit 2, one line naming the record (never a traceback)."""
+    from tools import recording as ml
+    from tools.analysis.run import main
+
+    path = tmp_path / "bad.mcap"
+    sink = ml.McapSink(path, library="test")
+    frames = ml.FrameTopics(sink)
+    frames.write_fields(0x120, False, False, False, False, False, False, 8, bytes(8), 1_000_000_000, 1)
+    sink.metadata("arm", {"joints": '["a", "b"]', "torque_lsb": "0.005", "encoder_cpr": "4096", "rate_hz": "1000",
+                          "kb1": "[0.1]", "kb2": "[1, 1]", "ks": "[1, 1]", "torque_limit": "[1, 1]",
+                          "reference": "[[0, 1, 0, 0], [0, 1, 0, 0]]"})
+    sink.finish()
+    rc = main([str(path), "--out", str(tmp_path / "a"), "--no-plots"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "metadata arm" in err[0], err
