@@ -134,11 +134,11 @@ def test_an_arm_lockstep_run_records_every_joint_equal_to_its_own_logs(arm_run):
     assert np.max(np.abs(tau_bus - ctl[:, 1 + 3 * n: 1 + 4 * n])) <= info.torque_lsb / 2 + 1e-12
 
 
-def _analyze(capsys, *argv: str) -> tuple[int, str, str]:  # noqa: ANN001
+def _analyze(capsys, *argv: str, plots: bool = False) -> tuple[int, str, str]:  # noqa: ANN001
     """`bsm-hil analyze` in-process (its entry point; no interpreter start per call)."""
     from tools.analysis.run import main
 
-    rc = main([*argv, "--no-plots"])
+    rc = main([*argv, *([] if plots else ["--no-plots"])])
     got = capsys.readouterr()
     return rc, got.out, got.err
 
@@ -156,8 +156,14 @@ def test_analyze_of_an_arm_recording_names_every_joint_and_a_truncated_one_is_st
                                                                                          capsys):
     name, fd, out = arm_run
     info = _info(name, fd)
-    rc, said, err = _analyze(capsys, str(out / "run.mcap"), "--out", str(tmp_path / "a"))
+    rc, said, err = _analyze(capsys, str(out / "run.mcap"), "--out", str(tmp_path / "a"), plots=fd)
     assert rc == 0, err
+    from tools.optional import plotting_missing
+
+    if fd and plotting_missing() is None:  # (the figures once: matplotlib's import is most of their cost)
+        page = (tmp_path / "a" / "report.html").read_text()
+        for png in ("arm_joints_bus", "arm_latency_chain"):
+            assert (tmp_path / "a" / f"{png}.png").stat().st_size > 0 and f"alt='{png}'" in page
     for jn in info.joints:
         assert f"  {jn}: " in said
     assert "lateness" not in said and "CRC fail" not in said  # no two-link section on an arm file

@@ -82,8 +82,9 @@ def _by_tick(rows: list, parts: int, n: int) -> tuple[np.ndarray, np.ndarray, np
     return np.array(ks), np.array(first), np.array(last), np.array(vals, dtype=float).reshape(-1, n)
 
 
-def arm_report(rd: RunData, bitrate: float) -> dict[str, Any]:
-    """The report of one arm recording (report.json's keys; no two-link section)."""
+def arm_report(rd: RunData, bitrate: float, series: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The report of one arm recording (report.json's keys; no two-link section); `series` (a dict) gets the
+    per-tick arrays the figures draw (tools/analysis/arm_plots.py)."""
     info = ArmInfo(rd.metadata[ARM_META])
     n, parts, kinds = info.n, info.layout.parts(), message_names(info)
     dec = _decode(rd, info)
@@ -123,6 +124,12 @@ def arm_report(rd: RunData, bitrate: float) -> dict[str, Any]:
                        "torque_limit": info.torque_limit[j],
                        "margin_torque": peak / info.torque_limit[j] if peak is not None else None,
                        "at_torque_limit": int(np.sum(np.abs(t) >= info.torque_limit[j] - info.torque_lsb / 2))})
+    if series is not None:
+        ref = np.array([[off + a * math.sin(w * k / info.rate_hz + ph) for a, w, ph, off in info.reference]
+                        for k in ke.tolist()]).reshape(-1, n)
+        series.update(t_s=ke / info.rate_hz, t_tau_s=kt / info.rate_hz,
+                      d1_ratio=np.abs(counts * info.rad_per_count - ref) / np.array(info.kb1),
+                      tau_ratio=np.abs(tau) / np.array(info.torque_limit), chain_us=(t_last[it] - e_last[ie]) / 1e3)
     cons = {"available": bool(len(ke)), "source": "the bus: encoder counts x 2 pi / CPR against q*(k T)",
             "all_delta1_held": held if len(ke) else None, "joints": joints, "not_on_bus": NOT_ON_BUS}
     return {"file": rd.path, "format": rd.kind, "library": rd.library, "truncated": rd.truncated,
@@ -186,9 +193,10 @@ def arm_summary(r: dict[str, Any]) -> list[str]:
     return lines
 
 
-def write_arm_html(out: Any, r: dict[str, Any]) -> Any:
-    """report.html of an arm recording: the run, the frame groups, the chain and one row per joint (no figures:
-    the per-joint figures of the run are its joints.png)."""
+def write_arm_html(out: Any, r: dict[str, Any], images: list[Any] = ()) -> Any:
+    """report.html of an arm recording: the run, the frame groups, the chain, one row per joint and the figures
+    (inlined)."""
+    import base64
     import html
 
     from tools.analysis.report import _table
@@ -206,6 +214,8 @@ def write_arm_html(out: Any, r: dict[str, Any]) -> Any:
                                           j["at_torque_limit"]] for j in r["constraints"]["joints"]],
                                         ["joint", "samples", "|D1|/Kb1 max", "|tau|/limit max", "at the limit"]),
              f"<p>{html.escape(NOT_ON_BUS)}</p>"]
+    parts += [f"<h3>{html.escape(p.stem)}</h3><img alt='{html.escape(p.stem)}' src='data:image/png;base64,"
+              f"{base64.b64encode(p.read_bytes()).decode()}'>" for p in images]
     p = out / "report.html"
     p.write_text("<!doctype html><meta charset='utf-8'><title>bsm-hil arm report</title>" + "".join(parts) + "\n")
     return p

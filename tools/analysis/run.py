@@ -72,7 +72,7 @@ def run_analysis(paths: list[str], out: Path, bitrate: float = DEFAULT_BITRATE, 
     and report.html into `out`. Every input is read before anything is written."""
     loaded = loaded if loaded is not None else [load(p) for p in paths]
     if any(is_arm(rd) for rd in loaded):  # an N-joint arm recording: its own sections (tools/analysis/arm.py)
-        return _arm_analysis(loaded, out, bitrate)
+        return _arm_analysis(loaded, out, bitrate, plots)
     runs = [analyze(rd, bitrate, config) for rd in loaded]
     out.mkdir(parents=True, exist_ok=True)
     images = write_plots(out, runs) if plots and not plotting_missing() else []
@@ -83,15 +83,21 @@ def run_analysis(paths: list[str], out: Path, bitrate: float = DEFAULT_BITRATE, 
     return doc
 
 
-def _arm_analysis(loaded: list[RunData], out: Path, bitrate: float) -> dict[str, Any]:
+def _arm_analysis(loaded: list[RunData], out: Path, bitrate: float, plots: bool) -> dict[str, Any]:
     """report.json and report.html of one N-joint arm recording (the two-link figures do not apply to it)."""
     if len(loaded) > 1:
         raise ValueError(f"{loaded[0].path if is_arm(loaded[0]) else loaded[1].path}: an N-joint arm recording is "
                          "analysed on its own, not compared with others")
-    doc = _clean(arm_report(loaded[0], bitrate))
+    series: dict[str, Any] = {}
+    doc = _clean(arm_report(loaded[0], bitrate, series))
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(doc, indent=1) + "\n")
-    write_arm_html(out, doc)
+    images = []
+    if plots and not plotting_missing():
+        from tools.analysis.arm_plots import write_arm_plots
+
+        images = write_arm_plots(out, series, doc)
+    write_arm_html(out, doc, images)
     return doc
 
 
@@ -160,7 +166,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         return 2
     if not args.quiet:
         print(summary_text(doc))
-        print(f"wrote report.json, report.html{'' if 'arm' in doc else ' and plots'} to {out}")
+        print(f"wrote report.json, report.html and plots to {out}")
     return 0
 
 
