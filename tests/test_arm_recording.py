@@ -280,3 +280,29 @@ def test_a_recording_whose_arm_description_is_broken_is_refused_in_one_line(tmp_
     rc = main([str(path), "--out", str(tmp_path / "a"), "--no-plots"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "metadata arm" in err[0], err
+
+
+def test_the_writer_logs_a_bad_arm_frame_as_a_bus_fault_event_and_decodes_the_good_one(tmp_path):
+    """The recorder's writer process, in-process: an arm recording's frame of a bad CRC is an /events fault line
+    naming its group (as a two-link frame's is) and {"valid": false} on its topic; a good one is decoded."""
+    from hil_contracts.scenario import load_scenario
+    from tools import recording as ml
+    from tools.recording.arm_decoder import ArmFrameDecoder, arm_metadata
+    from tools.recording.pipe import PIPE_FRAME
+    from tools.recording.record_writer import RecordWriter
+
+    meta = {"arm": arm_metadata(load_scenario(ARM / "puma560-3dof-1k.yaml"), False)}
+    info = _info("puma560-3dof-1k", False)
+    out = tmp_path / "w.mcap"
+    w = RecordWriter(out, ArmFrameDecoder(info), "can0", ml.CHUNK_SIZE, meta)
+    (fid, good), = info.layout.encode_samples([5, 6, 7], 0)[1:]
+    bad = good[:3] + bytes((good[3] ^ 0x40,)) + good[4:]
+    for i, data in enumerate((good, bad)):
+        w._frame(PIPE_FRAME.pack(i, fid, 0, 8) + data, 1_000_000_000 + i)
+    w.close(None)
+    topics, _ = _read_strict(out)
+    dec = topics["/can/EncoderGroup1"]
+    assert dec[0]["valid"] and dec[0][f"Counts_{info.joints[2]}"] == 7 and dec[1] == {
+        "seq": 2, "valid": False, "crc_ok": False}
+    assert [e["message"] for e in topics["/events"] if e["name"] == "bus/fault"] == [
+        "bad CRC or length on 0x121 EncoderGroup1"]

@@ -106,6 +106,7 @@ class ArmFrameDecoder:
 
     def __init__(self, info: ArmInfo) -> None:
         self.info = info
+        self.rejected = False  # the last decode() was an arm frame of a wrong length or CRC (the writer's event)
         self._contract = FrameDecoder(None, info.encoder_cpr)
         self.kinds = message_names(info)
         self.names: dict[int, str] = dict(self._contract.names)
@@ -119,6 +120,7 @@ class ArmFrameDecoder:
 
     def decode(self, fid: int, data: bytes, seq: int) -> bytes | None:
         k = self.kinds.get(fid)
+        self.rejected = False
         if k is None:
             return self._contract.decode(fid, data, seq)
         info, (_, kind, part) = self.info, k
@@ -126,6 +128,7 @@ class ArmFrameDecoder:
         if kind == "encoder":
             d = info.layout.decode_sample(fid, data)
             if d is None:
+                self.rejected = True
                 return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
             counts = d[1][: len(js)]  # (a last group of one: its padding field is not a joint)
             doc = {"seq": seq, "valid": True, "crc_ok": True,
@@ -134,6 +137,7 @@ class ArmFrameDecoder:
         else:
             t = info.layout.decode_torque(fid, data, info.torque_lsb)
             if t is None:
+                self.rejected = True
                 return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
             doc = {"seq": seq, "valid": True, "crc_ok": True,
                    **{f"Torque_{j}": v for j, v in zip(js, t[1][: len(js)], strict=True)},

@@ -168,8 +168,10 @@ class RecordWriter:
                                         bool(flags & F_FD), bool(flags & F_BRS), bool(flags & F_ESI), dlc, data,
                                         t_ns, mono)
         self.stats["frames_by_id"][fid] += 1
-        if name and not self.decoder.foreign and fid in ml.CONTRACT_NAMES:  # (an arm's groups: their JSON says)
+        if name and not self.decoder.foreign and fid in ml.CONTRACT_NAMES:
             self._bus_events(fid, data, t_ns)
+        elif name and getattr(self.decoder, "rejected", False):  # an N-joint arm frame its decoder refused
+            self._crc_event(fid, t_ns, "bad CRC or length", name)
 
     def _dgram(self, data: bytes, t_ns: int) -> None:
         kind = data[:1]
@@ -246,10 +248,11 @@ class RecordWriter:
             name = {0: "DISABLE", 1: "ENABLE", 2: "CLEAR_FAULT_AND_ENABLE"}.get(v[0], str(v[0])) if v else "bad CRC"
             self._event(f"Enable request {name}", "bus", "enable", t_ns)
 
-    def _crc_event(self, fid: int, t_ns: int, what: str = "bad CRC") -> None:
+    def _crc_event(self, fid: int, t_ns: int, what: str = "bad CRC", name: str | None = None) -> None:
         self._crc_fail_events += 1
         if self._crc_fail_events <= 20:  # the analysis counts them all; the event log only shows the first
-            self._event(f"{what} on 0x{fid:03X} {ml.CONTRACT_NAMES.get(fid, '')}", "bus", "fault", t_ns)
+            name = ml.CONTRACT_NAMES.get(fid, "") if name is None else name
+            self._event(f"{what} on 0x{fid:03X} {name}", "bus", "fault", t_ns)
 
     def close(self, receive_stats: dict[str, Any] | None) -> dict[str, Any]:
         """Write what is held, the statistics and the closing metadata; finish() the file."""
