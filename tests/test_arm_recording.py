@@ -171,6 +171,10 @@ def test_analyze_of_an_arm_recording_names_every_joint_and_a_truncated_one_is_st
     ticks = len(np.load(out / "emulator" / "emulator.npy"))
     assert [j["name"] for j in rep["constraints"]["joints"]] == info.joints
     assert rep["latency_chain"]["ticks_sampled"] == rep["latency_chain"]["ticks_answered"] == ticks
+    groups = [d for d in rep["frames"]["per_id"].values() if "direction" in d]
+    assert len(groups) == 2 * info.layout.parts() and all(
+        d["count"] == ticks and d["lost"] == d["duplicate"] == d["out_of_window"] == d["crc_or_length_fail"] == 0
+        for d in groups)
     assert all(j["samples"] == ticks and 0.0 < j["margin_delta1"] < 1.0 for j in rep["constraints"]["joints"])
     metrics = json.loads((out / "metrics.json").read_text())
     assert rep["constraints"]["all_delta1_held"] == metrics["all_constraints_held"]
@@ -306,3 +310,45 @@ def test_the_writer_logs_a_bad_arm_frame_as_a_bus_fault_event_and_decodes_the_go
         "seq": 2, "valid": False, "crc_ok": False}
     assert [e["message"] for e in topics["/events"] if e["name"] == "bus/fault"] == [
         "bad CRC or length on 0x121 EncoderGroup1"]
+
+
+def test_analyze_counts_a_lost_and_a_corrupt_arm_frame_per_group(tmp_path, capsys):
+    """A synthetic 3-DOF recording (the writer's own sink and topics, the arm decoder): 20 samples and answers,
+    sample 5's group 1 lost on the bus, answer 9's group 0 corrupted. Counted per group; those two ticks are
+    incomplete (no margin from a sample that is not whole, no torque from half an answer); every other tick is in
+    the chain."""
+    from hil_contracts.scenario import load_scenario
+    from tools import recording as ml
+    from tools.recording.arm_decoder import ArmFrameDecoder, arm_metadata
+
+    meta = arm_metadata(load_scenario(ARM / "puma560-3dof-1k.yaml"), False)
+    info = _info("puma560-3dof-1k", False)
+    path = tmp_path / "syn.mcap"
+    sink = ml.McapSink(path, library="test")
+    sink.metadata("arm", meta)
+    topics = ml.FrameTopics(sink, ArmFrameDecoder(info))
+    t = 1_000_000_000
+    for k in range(20):
+        for fid, data in info.layout.encode_samples([k, -k, 2 * k], k):
+            if not (k == 5 and fid == 0x121):
+                t += 50_000
+                topics.write_fields(fid, False, False, False, False, False, False, 8, data, t, t)
+        for fid, data in info.layout.encode_torques([0.1, 0.2, 0.3], info.torque_lsb, k, k, 1):
+            bad = k == 9 and fid == 0x130
+            t += 100_000
+            topics.write_fields(fid, False, False, False, False, False, False, 8, data[:7] + bytes((
+                data[7] ^ 0xFF,)) if bad else data, t, t)
+    sink.finish()
+    from tools.analysis.run import main
+
+    assert main([str(path), "--out", str(tmp_path / "a"), "--no-plots"]) == 0
+    # (the corrupt frame is rejected, so its group's counter sequence misses it too: as the two-link check counts)
+    assert "CRC/length rejected 1, counter steps lost 2, repeated 0" in capsys.readouterr().out
+    rep = json.loads((tmp_path / "a" / "report.json").read_text())
+    per = rep["frames"]["per_id"]
+    assert (per["0x121"]["count"], per["0x121"]["lost"], per["0x120"]["lost"]) == (19, 1, 0)
+    assert (per["0x130"]["crc_or_length_fail"], per["0x130"]["lost"], per["0x131"]["crc_or_length_fail"]) == (1, 1, 0)
+    ch = rep["latency_chain"]
+    assert (ch["ticks_sampled"], ch["ticks_answered"], ch["samples_unanswered"]) == (19, 18, 1)
+    assert [j["samples"] for j in rep["constraints"]["joints"]] == [19, 19, 19]
+    assert [j["answers"] for j in rep["constraints"]["joints"]] == [19, 19, 19]

@@ -5,7 +5,8 @@ frames (0x100, 0x110); an arm run's recording holds the arm profile's frames onl
 side channel), described by the file's "arm" metadata record (tools/recording/arm_decoder.py). Everything here
 is read from the raw frames with can_dbc.arm_frames' own decoders:
 
-- frames: count, rate, CRC/length rejects per frame group, and how many samples and answers were complete;
+- frames: count, rate, CRC/length rejects, lost and repeated counters per frame group, and how many samples and
+  answers were complete;
 - bus load: worst-case bits per control period (docs/bus.md's frame lengths), and over wall time in realtime;
 - the latency chain per tick: a sample's first part on the bus -> its last part -> the last part of the torque
   answer that echoes it (the recorder's kernel receive stamps, one host clock);
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from can_dbc.codec import MAX_COUNTER_GAP
 from tools.analysis.bus import bus_load_section, frames_section, worst_case_bits
 from tools.analysis.load import RunData
 from tools.analysis.stats import stats
@@ -60,6 +62,15 @@ def _decode(rd: RunData, info: ArmInfo) -> dict[str, Any]:
     return {"rejects": rejects, **rows}
 
 
+def _counter_gaps(counters: list[int]) -> dict[str, int]:
+    """Lost, repeated and out-of-window steps of one part's sample counter (or echo) in arrival order, with the
+    contract's window (can_dbc.codec.MAX_COUNTER_GAP), as the two-link frames' counter check."""
+    gaps = np.diff(np.array(counters, dtype=np.int64)) & 0xFF
+    jump = (gaps > 1) & (gaps <= MAX_COUNTER_GAP)
+    return {"lost": int((gaps[jump] - 1).sum()), "duplicate": int((gaps == 0).sum()),
+            "out_of_window": int((gaps > MAX_COUNTER_GAP).sum())}
+
+
 def _by_tick(rows: list, parts: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(k, first part's t_ns, last part's t_ns, values N-wide) of every complete sample / answer."""
     if not rows:
@@ -95,7 +106,8 @@ def arm_report(rd: RunData, bitrate: float, series: dict[str, Any] | None = None
         d = frames["per_id"].get(f"0x{fid:03X}")
         if d is not None:
             d.update(name=name, direction="emulator -> controller" if kind == "encoder" else "controller -> emulator",
-                     joints=info.part_joints(part), crc_or_length_fail=dec["rejects"][fid])
+                     joints=info.part_joints(part), crc_or_length_fail=dec["rejects"][fid],
+                     **_counter_gaps([r[2] for r in dec[kind] if r[1] == part]))
     # the chain: the complete sample k -> the complete answer echoing it
     common, ie, it = np.intersect1d(ke, kt, return_indices=True)
     chain = {"ticks_sampled": int(len(ke)), "ticks_answered": int(len(common)),
@@ -167,10 +179,12 @@ def arm_summary(r: dict[str, Any]) -> list[str]:
     from pathlib import Path
 
     fr, ch, bl, c = r["frames"], r["latency_chain"], r["bus_load"], r["constraints"]
-    bad = sum(d.get("crc_or_length_fail", 0) or 0 for d in fr["per_id"].values())
+    groups = [d for d in fr["per_id"].values() if "direction" in d]  # the arm's frames (not Enable, E-stop)
+    bad, lost, dup = (sum(d.get(k) or 0 for d in groups) for k in ("crc_or_length_fail", "lost", "duplicate"))
     e2t = ch["stages_us"]["encoder_bus_to_torque_bus"]
     line = (f"{Path(r['file']).name}: N-joint arm, {len(r['arm']['joints'])} joints, {r['arm']['layout']} "
-            f"({r['arm']['parts_each_way']} each way), {fr['total']} frames (CRC/length rejected {bad}), "
+            f"({r['arm']['parts_each_way']} each way), {fr['total']} frames (CRC/length rejected {bad}, counter steps "
+            f"lost {lost}, repeated {dup}), "
             f"{ch['ticks_sampled']} samples, {ch['ticks_answered']} answered")
     if e2t.get("n"):
         line += f", encoder->torque on the bus p50 {e2t['p50']:.1f} p99 {e2t['p99']:.1f} us"
