@@ -26,6 +26,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from can_dbc.lsb import quantize_torque as _lsb_quantize
+
 DBC_PATH = Path(__file__).parent / "bsm_hil.dbc"
 
 
@@ -274,13 +276,9 @@ def torque_from_raw(raw: int) -> float:
 
 
 def quantize_torque(tau: float) -> float:
-    """Exactly decode(encode(tau)): the in-process simulator applies this so it is bit-identical with the bus."""
-    r = tau / 0.001
-    if r >= 32767.0:
-        return 32767 * 0.001
-    if r <= -32767.0:
-        return -32767 * 0.001
-    return round(r) * 0.001
+    """Exactly decode(encode(tau)) (can_dbc.lsb, compiled with the core; the in-process simulator calls it there so
+    it is bit-identical with the bus). Any real number: a numpy scalar or an int is taken as its double."""
+    return _lsb_quantize(tau if type(tau) is float else float(tau))
 
 
 # --- encoders: 8 bytes with the CRC filled in; rolling counters are taken mod 256 ----------------

@@ -7,7 +7,8 @@ the pure core never touches, so that lives in tools/core_build.py.
 from __future__ import annotations
 
 # the modules setup.py compiles, by import name (the one list). Not the bus codec: compiled, it would refuse
-# numpy integers that its callers may pass (a compiled `int` parameter takes exactly int).
+# numpy integers that its callers may pass (a compiled `int` parameter takes exactly int); only its torque
+# LSB arithmetic (can_dbc.lsb), which the codec calls with a float it converted itself.
 COMPILED_MODULES = (
     "firmware_py.core.dynamics",
     "firmware_py.core.reference",
@@ -19,4 +20,5 @@ COMPILED_MODULES = (
     "plant_emulator.sensors",
     "plant_emulator.emulator",
     "tools.sim.simulator",
+    "can_dbc.lsb",  # the bus torque LSB, called twice a tick by the simulator's loop
 )

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from can_dbc import codec
+from can_dbc.lsb import quantize_torque
 from firmware_py.core.controller import Controller
 from firmware_py.core.plausibility import OK, VERDICT_NAMES, EncoderMonitor
 from hil_contracts.scenario import Scenario
@@ -46,7 +46,6 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
     drive = EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, period, sc.run.seed)
     ctrl = Controller(c)
     enc = drive.encoder
-    quantize = codec.quantize_torque
     plant = drive.plant
     rec = ctrl.rec
     pp = c.plausibility
@@ -76,7 +75,7 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
                     first_fault = (t_k, VERDICT_NAMES[verdict])
             elif mon.implausible_fault and first_fault is None:
                 first_fault = (t_k, VERDICT_NAMES[verdict])
-        drive.command(k, quantize(tau1), quantize(tau2))  # what decode(encode()) on the bus gives
+        drive.command(k, quantize_torque(tau1), quantize_torque(tau2))  # what decode(encode()) on the bus gives
         extend((t_k, a, b, da, db, rec.q_ref[0], rec.q_ref[1], rec.dq_hat[0], rec.dq_hat[1], rec.s[0], rec.s[1],
                 plant.tau1, plant.tau2))
         if progress is not None and k % every == 0:
