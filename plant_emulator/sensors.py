@@ -49,7 +49,9 @@ class SampleSchedule:
 
     def next_jitter(self) -> float:
         """The next sample's jitter j_m in [0, jitter_max] (draws from the seeded stream)."""
-        return self._rng.uniform(0.0, self.jitter_max) if self.jitter_max > 0.0 else 0.0
+        # random.Random.uniform(0.0, jitter_max)'s own formula, written out: that method is interpreted, and the
+        # compiled loop called it once a tick (the same draws, bit for bit)
+        return 0.0 + (self.jitter_max - 0.0) * self._rng.random() if self.jitter_max > 0.0 else 0.0
 
     def sample_time(self, m: int) -> float:
         """Call with m = 0, 1, 2, ... in order: each call draws the next jitter value."""
