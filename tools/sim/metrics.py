@@ -53,12 +53,18 @@ def compute_metrics(res: SimResult) -> dict[str, Any]:
     c = res.scenario.controller
     n_joints, rho, kb1, kb2, ks, ref_v = joint_bounds(res)
     columns = getattr(res, "columns", COLUMNS)
+    # every column contiguous (one copy of the series): the element-wise arithmetic below is the same on any
+    # layout, and on strided columns it took about half of this function's time (a sweep computes it per run)
+    by_column = dict(zip(columns, np.ascontiguousarray(res.series.T), strict=True))
+    # every value finite (a real drive has no true velocity: its NaN columns do not count)
+    judged = [x for i, x in enumerate(columns) if i > 0 and (res.ground_truth or not TRUE_VELOCITY.match(x))]
+    finite = all(bool(np.all(np.isfinite(by_column[x]))) for x in judged)
     joints = []
     held = held_true = True
     for j in range(n_joints):
         n = str(j + 1)
-        q, dq, qd = res.column("q" + n), res.column("dq" + n), res.column("qd" + n)
-        dq_hat, s_hat, tau = res.column(f"dq{n}_hat"), res.column("s" + n), res.column("tau" + n)
+        q, dq, qd = by_column["q" + n], by_column["dq" + n], by_column["qd" + n]
+        dq_hat, s_hat, tau = by_column[f"dq{n}_hat"], by_column["s" + n], by_column["tau" + n]
         d1 = q - qd
         d2 = dq_hat - ref_v[:, j]
         d2_true = dq - ref_v[:, j]
@@ -90,9 +96,6 @@ def compute_metrics(res: SimResult) -> dict[str, Any]:
             for key in ("max_abs_delta2_true", "max_abs_s_true", "margin_delta2_true", "margin_s_true",
                         "observer_rms_error", "holds_true"):
                 del m[key]
-        # every value finite (a real drive has no true velocity: its NaN columns do not count)
-        cols = [i for i, x in enumerate(columns) if i > 0 and (res.ground_truth or not TRUE_VELOCITY.match(x))]
-        finite = bool(np.all(np.isfinite(res.series[:, cols])))
         m["holds"] = {k: bool(v and finite) for k, v in m["holds"].items()}
         held = held and all(m["holds"].values())
         if "holds_true" in m:
