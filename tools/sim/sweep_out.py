@@ -143,5 +143,6 @@ def plot(path: Path, margins: dict[str, dict[str, array]], names: list[str]) -> 
         ax.set_xticks([ci * 4 + 1 for ci in range(len(names))], names)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
+    # laid out by hand: tight_layout measured every tick label once more, about half of the figure's 0.4-0.6 s
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.93, wspace=0.04)
     fig.savefig(path, dpi=110)
