@@ -43,7 +43,7 @@ class ArmPlant:
     """True plant state and its integration; torque saturation is the drive's, applied here."""
 
     __slots__ = ("dyn", "xi", "h", "n", "t", "a", "b", "da", "db", "tau1", "tau2",
-                 "limit1", "limit2", "_torque_queue")
+                 "limit1", "limit2", "_torque_queue", "_xi_t", "_xi1", "_xi2")
 
     def __init__(self, dyn: ArmDynamics, xi: Disturbance, rate_hz: float,
                  q0: tuple[float, float], dq0: tuple[float, float],
@@ -58,6 +58,10 @@ class ArmPlant:
         self.tau1 = self.tau2 = 0.0
         self.limit1, self.limit2 = float(torque_limit[0]), float(torque_limit[1])
         self._torque_queue: deque[tuple[float, float, float]] = deque()
+        # the disturbance at the end of the last step, kept for the next one's start: xi is a function of t
+        # alone, so where the next step starts at that very double it is the same value (a third of the
+        # sinusoids of a step, evaluated once instead of twice)
+        self._xi_t, self._xi1, self._xi2 = math.nan, 0.0, 0.0
 
     @property
     def state(self) -> tuple[float, float, float, float]:
@@ -84,7 +88,10 @@ class ArmPlant:
         a, b, da, db = self.a, self.b, self.da, self.db
         u1, u2 = self.tau1, self.tau2
         hh = 0.5 * dt
-        x1, x2 = dist.at(t)
+        if t == self._xi_t:
+            x1, x2 = self._xi1, self._xi2
+        else:
+            x1, x2 = dist.at(t)
         k1a, k1b = dyn.accel(a, b, da, db, u1 - x1, u2 - x2)
         x1, x2 = dist.at(t + hh)
         r1, r2 = u1 - x1, u2 - x2
@@ -92,7 +99,9 @@ class ArmPlant:
         k2a, k2b = dyn.accel(a + hh * da, b + hh * db, da2, db2, r1, r2)
         da3, db3 = da + hh * k2a, db + hh * k2b
         k3a, k3b = dyn.accel(a + hh * da2, b + hh * db2, da3, db3, r1, r2)
-        x1, x2 = dist.at(t + dt)
+        t_end = t + dt
+        x1, x2 = dist.at(t_end)
+        self._xi_t, self._xi1, self._xi2 = t_end, x1, x2
         da4, db4 = da + dt * k3a, db + dt * k3b
         k4a, k4b = dyn.accel(a + dt * da3, b + dt * db3, da4, db4, u1 - x1, u2 - x2)
         s = dt / 6.0
