@@ -49,7 +49,7 @@ def stale_modules() -> list[str]:
 
 
 def describe() -> str:
-    """One line: 'compiled (mypyc, 10 of 10 modules)', or 'interpreted (...)' with how to get the compiled one."""
+    """One line: 'compiled (mypyc, 11 of 11 modules)', or 'interpreted (...)' with how to get the compiled one."""
     n, total = len(compiled_modules()), len(implementation.COMPILED_MODULES)
     if n == total and (stale := stale_modules()):
         return (f"compiled but STALE: {', '.join(stale)} edited after the build; rebuild with "

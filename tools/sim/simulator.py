@@ -8,6 +8,7 @@ run of the same scenario and seed is bit-identical.
 
 from __future__ import annotations
 
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ from hil_contracts.scenario import Scenario
 from plant_emulator.emulator import EmulatedDrive
 
 COLUMNS = ("t", "q1", "q2", "dq1", "dq2", "qd1", "qd2", "dq1_hat", "dq2_hat", "s1", "s2", "tau1", "tau2")
+ROW = struct.Struct(f"={len(COLUMNS)}d")  # one tick's row as native doubles, packed into the series' own buffer
 
 
 @dataclass
@@ -51,8 +53,10 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
     pp = c.plausibility
     mon = EncoderMonitor(pp, c.model, c.rate_hz, enc.rad_per_count, c.torque_limit) if pp.enabled else None
     first_fault: tuple[float, str] | None = None
-    flat: list[float] = []  # the rows, one after the other: one float list converts to numpy fastest
-    extend = flat.extend
+    # the rows packed one after the other into one preallocated buffer that numpy then takes as it is: a list of
+    # floats converted at the end cost ~0.4 µs a tick more (growing the list, a tuple a tick, the conversion)
+    buf = bytearray(ROW.size * n_ticks)
+    pack, size = ROW.pack_into, ROW.size
     faults = 0
     t0 = time.perf_counter()
     every = max(1, n_ticks // 100)
@@ -76,13 +80,13 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
             elif mon.implausible_fault and first_fault is None:
                 first_fault = (t_k, VERDICT_NAMES[verdict])
         drive.command(k, quantize_torque(tau1), quantize_torque(tau2))  # what decode(encode()) on the bus gives
-        extend((t_k, a, b, da, db, rec.q_ref[0], rec.q_ref[1], rec.dq_hat[0], rec.dq_hat[1], rec.s[0], rec.s[1],
-                plant.tau1, plant.tau2))
+        pack(buf, k * size, t_k, a, b, da, db, rec.q_ref[0], rec.q_ref[1], rec.dq_hat[0], rec.dq_hat[1], rec.s[0],
+             rec.s[1], plant.tau1, plant.tau2)
         if progress is not None and k % every == 0:
             progress(k / n_ticks)
     if progress is not None:
         progress(1.0)
-    series = np.array(flat, dtype=float).reshape(-1, len(COLUMNS))
+    series = np.frombuffer(buf, dtype=np.float64).reshape(n_ticks, len(COLUMNS))
     plaus = None
     if mon is not None:
         plaus = {"residual_max": list(mon.st.residual_max), "residual_limit": list(pp.residual_limit),
