@@ -7,7 +7,7 @@ beside the sweeps): (sweep wall x jobs / runs) - loop. This runs N (default 100)
 the same runs through both executors, interleaved round by round so that both see the same machine, and
 extrapolates linearly to 1000 (said in the output: the per-run cost does not depend on N, the parent holds no
 rows; start-up is measured apart and added once). It also samples the parent's RSS during the local sweep,
-to show it stays flat. Prints; asserts nothing.
+to show it stays flat. Prints; asserts nothing. The overhead's parts, stage by stage: bench_sweep_price.py.
 Usage: python benchmarks/bench_sweep.py [--runs N] [--rounds R] [--duration S] [--jobs J]
 """
 

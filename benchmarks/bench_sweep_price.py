@@ -3,7 +3,9 @@
 Why: a sweep of digital-1k on two cores is (runs x the worker's time per run) / 2 plus what is paid once, and only
 a breakdown says which part to cut. Each stage is timed in this process on the sweep's own functions (the
 worker's path, tools.sim.sweep.run_job), the once-per-sweep parts (imports, the pool, margins.png, the tables)
-apart. Per run: median of --runs runs (seeds 0.., m1, m2 +-20 %). Prints a table; asserts nothing. Run it from
+apart. Per run: median of --runs runs (seeds 0.., m1, m2 +-20 %). The in-process stages are CPU time of this
+process (time.process_time: a host this loaded preempts a wall-clock figure by 2x), the fresh processes' their
+own CPU (getrusage of the reaped child), the pool's round trip wall time. Prints a table; asserts nothing. Run it from
 another checkout (PYTHONPATH=that checkout) to price that one side by side.
 Usage: python benchmarks/bench_sweep_price.py [--runs N] [--duration S] [--rows R]
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import pickle
+import resource
 import statistics
 import subprocess
 import sys
@@ -28,11 +31,12 @@ SPREAD = {"m1": 0.2, "m2": 0.2}
 
 
 def _fresh_s(code: str) -> float:
-    """Wall time of a fresh interpreter running `code` (an import: what a process start pays)."""
+    """CPU time of a fresh interpreter running `code` (an import: what a process start pays)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)}
-    t0 = time.perf_counter()
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=ROOT)
-    return time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime
 
 
 def _noop(x: int) -> int:
@@ -43,8 +47,10 @@ def per_run(runs: int, duration: float) -> dict[str, list[float]]:
     """Seconds per stage of each run, on the worker's path."""
     import tools.sim.metrics
     import tools.sim.simulator_n as simulator_n
+    from firmware_py.core.controller import Controller
     from hil_contracts.scenario import scenario_from_text
     from hil_contracts.schema import read_yaml_text
+    from plant_emulator.emulator import EmulatedDrive
     from tools.sim import sweep
     from tools.sim.metrics import compute_metrics
     from tools.sim.simulator import simulate
@@ -55,9 +61,9 @@ def per_run(runs: int, duration: float) -> dict[str, list[float]]:
 
     def timed(fn):
         def call(*a, **kw):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             out = fn(*a, **kw)
-            inner.append(time.perf_counter() - t0)
+            inner.append(time.process_time() - t0)
             return out
         return call
 
@@ -65,25 +71,28 @@ def per_run(runs: int, duration: float) -> dict[str, list[float]]:
     st: dict[str, list[float]] = {k: [] for k in ("parse", "perturb", "build", "loop", "metrics", "run_job",
                                                   "job+row pickled", "rest")}
     for seed in range(runs):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         base = scenario_from_text(text, CONFIG)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         factors = sweep.draw_factors(seed, SPREAD)
         sc = sweep.perturbed(base.with_overrides(seed=seed, duration_s=duration), factors)
-        t2 = time.perf_counter()
+        t2 = time.process_time()
+        EmulatedDrive(sc.plant_model, sc.plant, sc.sensors, 1.0 / sc.controller.rate_hz, seed)
+        Controller(sc.controller)  # what simulate() builds before its loop (the monitor is a few attributes)
+        tb = time.process_time()
         res = simulate(sc)
-        t3 = time.perf_counter()
+        t3 = time.process_time()
         compute_metrics(res)
-        t4 = time.perf_counter()
+        t4 = time.process_time()
         job = sweep.make_job(seed, text, CONFIG, seed, factors, duration)
         inner.clear()
         row = sweep.run_job(job)
-        t5 = time.perf_counter()
+        t5 = time.process_time()
         st["rest"].append(t5 - t4 - sum(inner))
         pickle.loads(pickle.dumps(job))
         pickle.loads(pickle.dumps(row))
-        t6 = time.perf_counter()
-        for k, v in (("parse", t1 - t0), ("perturb", t2 - t1), ("build", t3 - t2 - res.wall_s), ("loop", res.wall_s),
+        t6 = time.process_time()
+        for k, v in (("parse", t1 - t0), ("perturb", t2 - t1), ("build", tb - t2), ("loop", t3 - tb - (tb - t2)),
                      ("metrics", t4 - t3), ("run_job", t5 - t4), ("job+row pickled", t6 - t5)):
             st[k].append(v)
     simulator_n.simulate_scenario, tools.sim.metrics.compute_metrics = sim_n, metrics_n
@@ -114,20 +123,20 @@ def once_per_sweep(rows: int) -> dict[str, float]:
     row = sweep.run_job(sweep.make_job(0, Path(CONFIG).read_text(), CONFIG, 0, {"m1": 1.1}, 0.05))
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         with sweep_out.RowLog(d / "rows.jsonl") as log:
             for r in range(rows):
                 log.append(r, {**row, "seed": r, "attempts": 1})
-        out["row appended to rows.jsonl (per run)"] = (time.perf_counter() - t0) / rows
+        out["row appended to rows.jsonl (per run)"] = (time.process_time() - t0) / rows
         res = sweep.Sweep(planned=rows, done=rows)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         sweep_out.finalise(d, {"configs": [CONFIG]}, res, sweep.summary, _no_figure)
-        out["sweep.csv + sweep.json + summary (per run)"] = (time.perf_counter() - t0) / rows
+        out["sweep.csv + sweep.json + summary (per run)"] = (time.process_time() - t0) / rows
         margins = {"digital-1k": {k: array("d", [0.1 + 1e-4 * i for i in range(rows)]) for k in sweep_out.MARGINS}}
         sweep_out.plot(d / "warm.png", margins, ["digital-1k"])  # the drawer's first figure warms matplotlib up
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         sweep_out.plot(d / "margins.png", margins, ["digital-1k"])
-        out["margins.png drawn (warm)"] = time.perf_counter() - t0
+        out["margins.png drawn (warm)"] = time.process_time() - t0
     return out
 
 
@@ -155,7 +164,7 @@ def main() -> None:
             ("scenario parsed and validated", med["parse"], "once per worker (cached), not per run"),
             ("seed, factors, overrides, perturbed plant", med["perturb"], ""),
             ("drive, controller and monitor built", med["build"], ""),
-            ("the loop (series to numpy included)", med["loop"], "simulate()'s own wall_s"),
+            ("the loop (series to numpy included)", med["loop"], "simulate() minus the builds"),
             ("metrics", med["metrics"], "compute_metrics on the series"),
             ("the rest of run_job (parse cached, overrides, row dict)", rest, "run_job minus its simulate and metrics"),
             ("job and row pickled and unpickled", med["job+row pickled"],
