@@ -1,9 +1,9 @@
 """The bus torque LSB (1 mN m) as arithmetic: decode(encode(tau)) without the frame, the one definition.
 
 Why a module of its own: it is compiled with the control core (firmware_py.core.implementation), so that the
-in-process simulator's loop calls it natively twice a tick. Through the interpreted codec that call was about a
-fifth of a 20 s digital-1k run (docs/benchmarks.md, the price of a sweep run). can_dbc.codec.quantize_torque
-is this function for any number a caller passes.
+in-process simulator's loop calls it natively twice a tick, not as a call into the interpreted codec (with the
+other loop cuts of issue 25 item 4: the loop 0.87-0.90x of its CPU before, docs/benchmarks.md).
+can_dbc.codec.quantize_torque is this function for any number a caller passes.
 """
 
 from __future__ import annotations

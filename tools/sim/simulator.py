@@ -54,7 +54,7 @@ def simulate(sc: Scenario, progress: Callable[[float], None] | None = None) -> S
     mon = EncoderMonitor(pp, c.model, c.rate_hz, enc.rad_per_count, c.torque_limit) if pp.enabled else None
     first_fault: tuple[float, str] | None = None
     # the rows packed one after the other into one preallocated buffer that numpy then takes as it is: a list of
-    # floats converted at the end cost ~0.4 µs a tick more (growing the list, a tuple a tick, the conversion)
+    # floats grown a tuple a tick and converted at the end cost ~0.25 µs a tick more (measured interpreted)
     buf = bytearray(ROW.size * n_ticks)
     pack, size = ROW.pack_into, ROW.size
     faults = 0
