@@ -151,7 +151,7 @@ def test_a_stuck_and_a_noisy_encoder_on_a_urdf_arm_are_caught(puma):
     assert kind == "implausible" and 400 <= k <= 410 and "joint 2" in why
 
 
-def test_auto_max_accel_grows_with_the_torque_limit_and_is_seeded(puma):
+def test_auto_max_accel_grows_with_the_torque_limit_and_is_deterministic(puma):
     from firmware_py.core.arm import make_model
 
     dyn = make_model("urdf", puma.nominal_spec())

@@ -14,15 +14,15 @@ and bit-identical to its goldens. This one loops over joints with the same formu
 
 The per-joint limits (max_speed, max_accel, residual_limit) are the joints' (controller_n.JointParams); the rest is
 the scenario's `plausibility:` section (core.params.PlausibilityParams without its two-link pairs). With
-max_accel unset, the bound is `margin` x the largest |[M^-1 (tau - h)]_j| over seeded random postures, every
-torque at its limit and every speed sign at max_speed (a grid, as the two-link bound uses, is 24^N postures).
+max_accel unset, the bound is `margin` x the largest |[M^-1 (tau - h)]_j| over quasi-random postures (a Halton
+sequence: deterministic, evenly spread, no random module in the pure core), every torque at its limit and every
+speed sign at max_speed (a grid, as the two-link bound uses, is 24^N postures).
 Pure: plain floats in, a verdict out; the firmware runs it on every accepted sample, the sim in report mode.
 """
 
 from __future__ import annotations
 
 import math
-import random
 from collections.abc import Sequence
 
 from firmware_py.core.arm import ArmDynamicsN
@@ -31,22 +31,33 @@ from firmware_py.core.observer import ExtendedStateObserver
 from firmware_py.core.params import ControllerParams, ObserverKind, ObserverParams, PlausibilityParams
 from firmware_py.core.plausibility import IMPLAUSIBLE, OK, RESIDUAL
 
-AUTO_POSTURES = 200        # seeded random postures of the max_accel bound
-AUTO_SPEED_CORNERS = 16    # speed-sign patterns per posture (all 2^N up to 4 joints, seeded ones beyond)
+AUTO_POSTURES = 200        # Halton postures of the max_accel bound
+AUTO_SPEED_CORNERS = 16    # speed-sign patterns per posture (all 2^N up to 4 joints, Halton ones beyond)
 RESIDUAL_FRACTION = 0.25   # residual_limit unset: this fraction of the joint's torque limit
+_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97, 101,
+           103, 107, 109, 113, 127, 131, 137, 139, 149, 151, 157, 163, 167, 173, 179, 181, 191, 193, 197, 199)
+
+
+def halton(i: int, dim: int) -> float:
+    """The i-th (i >= 1) point of the Halton sequence in dimension `dim` (base the dim-th prime), in [0, 1)."""
+    base, f, r = _PRIMES[dim % len(_PRIMES)], 1.0, 0.0
+    while i > 0:
+        f /= base
+        r += f * (i % base)
+        i //= base
+    return r
 
 
 def auto_max_accel_n(dyn: ArmDynamicsN, torque_limit: Sequence[float], v_max: Sequence[float],
-                     margin: float = 2.0, seed: int = 0) -> list[float]:
-    """A bound on |q''_j| the arm can reach (see the module docstring); deterministic for a seed."""
+                     margin: float = 2.0) -> list[float]:
+    """A bound on |q''_j| the arm can reach (see the module docstring); deterministic."""
     n = dyn.n
-    rng = random.Random(seed)
     corners = ([[(1.0 if (c >> i) & 1 else -1.0) for i in range(n)] for c in range(1 << n)]
                if (1 << n) <= AUTO_SPEED_CORNERS else
-               [[rng.choice((-1.0, 1.0)) for _ in range(n)] for _ in range(AUTO_SPEED_CORNERS)])
+               [[1.0 if halton(c + 1, n + i) < 0.5 else -1.0 for i in range(n)] for c in range(AUTO_SPEED_CORNERS)])
     best = [0.0] * n
-    for _ in range(AUTO_POSTURES):
-        q = [rng.uniform(-math.pi, math.pi) for _ in range(n)]
+    for p in range(1, AUTO_POSTURES + 1):
+        q = [math.pi * (2.0 * halton(p, j) - 1.0) for j in range(n)]
         g = dyn.inverse_mass(q)
         hmax = [0.0] * n
         for sgn in corners:
