@@ -1,6 +1,7 @@
 """The N-joint arm's controller over the bus (`python -m firmware_py.arm_node`): the per-joint BSM law
 (firmware_py.core.controller_n on the scenario's nominal URDF) behind the bsm-hil arm profile
-(can_dbc.arm_frames).
+(can_dbc.arm_frames); a scenario with a drive bus (`bus: {profile: odrive-cansimple | cia402}`) runs over its
+nodes instead (firmware_py.arm_drive_node).
 
 A tick runs when every encoder group of one sample has arrived (the emulator is the clock, in both timings);
 its index is the sample counter unwrapped, its time index x T, so lockstep is the sim's tick for tick. Never
@@ -22,6 +23,7 @@ import time
 import can
 
 from can_dbc import arm_frames
+from firmware_py.arm_law import LawTicks
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
@@ -36,9 +38,6 @@ from hil_contracts.arm_nodes import (
     send_all,
     write_log,
 )
-
-MAX_AGE_S = 0.002
-MAX_MISSED = 2
 
 
 class Samples:
@@ -88,21 +87,24 @@ def main(argv: list[str] | None = None) -> int:
         from hil_contracts.rt import setup_realtime
 
         info_rt = setup_realtime(80, args.cpu)
+    if sc.bus is not None:  # one ODrive axis or CiA 402 node per joint: the two-link drive IO for N axes
+        from firmware_py import arm_drive_node
+
+        return arm_drive_node.run(args, sc, bus, stop, info_rt)
     c, n = sc.controller, sc.n
     period = 1.0 / c.rate_hz
     rad_per_count = 2.0 * math.pi / sc.sensors.encoder_cpr
     ctrl = ControllerN(c, sc.joints, make_model("urdf", sc.nominal_spec()))
-    rec, lsb = ctrl.rec, c.torque_lsb
+    lsb = c.torque_lsb
     lay = frames(args, n)
     samples = Samples(n, lay)
-    rows: list[float] = []
     info = {"timing": args.timing, "realtime_setup": info_rt, "stale": 0, "lost": 0, "misses": 0, "fault": None,
             "operator_stop": None, "torque_sent": 0}
+    law = LawTicks(ctrl, n, period, args.timing == "realtime", info)
     print("ready", flush=True)
     enabled = args.dry_run  # a dry run needs no Enable: it runs the law from the first complete sample
     n_ticks = int(round(sc.run.duration_s * c.rate_hz)) + 1 if args.dry_run else None
-    k, last_c, missed_run, faulted, started, tx = -1, -1, 0, False, False, 0
-    realtime = args.timing == "realtime"
+    last_c, tx = -1, 0
     while not stop.flag:
         msg = bus.recv(0.1)
         if msg is None:
@@ -112,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         if msg.arbitration_id in OPERATOR_IDS:
             why = operator_stop(msg)
-            if why is not None and not faulted:  # zero torque, enabled flag clear, until the run ends (no fault:
-                faulted, info["operator_stop"] = True, f"{why} at tick {k}"  # the launcher's stop is a Disable)
+            if why is not None and not law.faulted:  # zero torque, enabled flag clear, until the run ends (no
+                law.faulted, info["operator_stop"] = True, f"{why} at tick {law.k}"  # fault: the launcher's Disable)
             continue
         got = samples.take(msg)
         if got is None:
@@ -124,41 +126,21 @@ def main(argv: list[str] | None = None) -> int:
         if gap == 0 or gap > 128:  # a repeat or an old sample
             info["stale"] += 1
             continue
-        info["lost"] += gap - 1
-        k, last_c = k + gap, cnt
-        run = missed_run + gap - 1  # misses in a row before this sample (a lost sample is one)
-        for _ in range(gap - 1 if started else 0):
-            ctrl.coast()
-        fresh = not (realtime and rx and time.time() - rx > MAX_AGE_S)
-        if not fresh:
-            info["stale"] += 1
-        missed_run = 0 if fresh else run + 1
-        if max(run, missed_run) > MAX_MISSED and not faulted:
-            faulted, info["fault"] = True, f"ENCODER_TIMEOUT at tick {k}"
-        if not fresh and not faulted:
-            info["misses"] += 1
-            if started:
-                ctrl.coast()
+        last_c = cnt
+        tau = law.sample(gap, rx, [x * rad_per_count for x in counts])
+        if tau is None:
             continue
-        q = [x * rad_per_count for x in counts]
-        if not started:
-            ctrl.reset(k * period, q)
-            started = True
-        tau = [0.0] * n if faulted else ctrl.update(k * period, q)
-        if rec.fault and not faulted:
-            faulted, info["fault"] = True, f"NONFINITE at tick {k}"
-            tau = [0.0] * n
-        send_all(bus, lay.encode_torques(tau, lsb, tx, cnt, 0 if faulted else arm_frames.FLAG_ENABLED), lay.fd)
+        flags = 0 if law.faulted else arm_frames.FLAG_ENABLED
+        send_all(bus, lay.encode_torques(tau, lsb, tx, cnt, flags), lay.fd)
         tx += 1
         info["torque_sent"] += 1
-        rows += [float(k), *rec.q_ref, *rec.dq_hat, *rec.s, *tau, float(faulted),
-                 (time.perf_counter() - t_work) * 1e6]
+        law.log(tau, t_work)
         if n_ticks is not None and info["torque_sent"] >= n_ticks:  # a dry run ends after its duration of ticks
             break
     info.update(samples.counts)
     if args.dry_run:
         info["dry_run"] = {"frames_not_sent": bus.would_send, "last": {hex(i): d.hex() for i, d in bus.last.items()}}
-    write_log(args.out, "controller", rows, 4 * n + 3, info)
+    write_log(args.out, "controller", law.rows, 4 * n + 3, info)
     bus.shutdown()
     return 0
 

@@ -204,16 +204,19 @@ class BusIO:
 
 
 def publish_axis_pair(io, index: int | None = None) -> None:  # noqa: ANN001 - a per-axis drive IO (OdriveBusIO, Cia402BusIO)
-    """Both axes' positions of one sample are in: publish them as one fresh sample, as old as its older half.
+    """Every axis' position of one sample is in (both of a two-link arm, N of an N-joint one): publish them as
+    one fresh sample, as old as its oldest part.
 
     Drive protocols with one frame per axis and no sample counter (ODrive CAN Simple) show a pair that never
     came only in the receive times, and the plausibility monitor must know how many periods passed. A SYNC
     master (CiA 402) knows better: the pair answers its SYNC number `index`."""
     if io.fresh:
         io.c.encoder_superseded += 1
-    io._new[0] = io._new[1] = False
-    io.positions = (io._pos[0], io._pos[1])
-    rx = min(io._t[0], io._t[1])
+    new = io._new
+    for j in range(len(new)):
+        new[j] = False
+    io.positions = tuple(io._pos)
+    rx = min(io._t)
     if index is not None:
         if io.sample_index >= 0:
             io.c.encoder_lost += max(0, index - io.sample_index - 1)
@@ -230,3 +233,8 @@ def publish_axis_pair(io, index: int | None = None) -> None:  # noqa: ANN001 - a
     io.rx_time = rx
     io.last_counter = io.sample_index & 0xFF
     io.fresh = True
+
+
+def node_list(nodes: tuple[int, ...]) -> str:
+    """'2 and 3' (the two-link events' wording, unchanged), or '2, 3, 4, 5' for N nodes."""
+    return f"{nodes[0]} and {nodes[1]}" if len(nodes) == 2 else ", ".join(map(str, nodes))

@@ -26,6 +26,7 @@ import time
 
 from can_dbc import cia402 as co
 from can_dbc import codec
+from firmware_py.bus_io import node_list
 
 _WAITING, _ENABLED, _FAULT = codec.STATE_WAITING_ENCODER, codec.STATE_ENABLED, codec.STATE_FAULT
 
@@ -54,10 +55,10 @@ class Cia402Error(Exception):
 
 
 class Cia402Management:
-    """Start-up, supervision and shut-down of the two drives (see the module docstring)."""
+    """Start-up, supervision and shut-down of the drives, one per joint (see the module docstring)."""
 
     def service(self, state: int) -> str | None:
-        """Start-up / shut-down / health of the two drives; a returned reason faults the Firmware."""
+        """Start-up / shut-down / health of the drives; a returned reason faults the Firmware."""
         if self.dry_run:
             return None
         if self._prev_state == _FAULT and state == _WAITING:
@@ -94,29 +95,31 @@ class Cia402Management:
                     return self._why_not(f"node {n} heartbeat shows NMT "
                                          f"{co.NMT_NAMES.get(self.hb_state[j], self.hb_state[j])}")
         if not self.ready:
-            for j in range(2):
+            for j in range(self.n_axes):
                 if self._tpdo_since_start[j]:
                     s = self.drive_state[j]
                     self.cw[j] = (co.CW_SWITCH_ON if s == co.READY_TO_SWITCH_ON else
                                   co.CW_ENABLE_OPERATION if s in (co.SWITCHED_ON, co.OPERATION_ENABLED) else
                                   co.CW_SHUTDOWN)
-            if all(self._tpdo_since_start[j] and self.drive_state[j] == co.OPERATION_ENABLED for j in range(2)):
+            if all(self._tpdo_since_start[j] and self.drive_state[j] == co.OPERATION_ENABLED
+                   for j in range(self.n_axes)):
                 self.ready = True
                 if self.lockstep:
                     # the first pair showing OPERATION ENABLED is sample 0 (the emulator's first latched)
                     self.sample_index = self.last_counter = 0
-                self.event(f"cia402: OPERATION ENABLED in CST on nodes {self.nodes[0]} and {self.nodes[1]}")
+                self.event(f"cia402: OPERATION ENABLED in CST on nodes {node_list(self.nodes)}")
             elif not self.lockstep and time.monotonic() - self._start_mono > self.cfg.startup_timeout_s:
                 return self._why_not(f"not OPERATION ENABLED {self.cfg.startup_timeout_s:g} s after start-up")
             return None
-        for j in range(2):
+        for j in range(self.n_axes):
             if self.drive_state[j] != co.OPERATION_ENABLED:
                 return self._why_not("left OPERATION ENABLED")
         return None
 
     def _why_not(self, what: str) -> str:
         parts = [f"node {n} {co.STATE_NAMES[self.drive_state[j]]} (statusword 0x{self.statusword[j]:04X})"
-                 for j, n in enumerate(self.nodes)]
+                 for j, n in enumerate(self.nodes)
+                 if self.n_axes == 2 or self.drive_state[j] != co.OPERATION_ENABLED]  # N: the nodes at fault
         return f"cia402: {what}: " + "; ".join(parts)
 
     # --- SDO (expedited client) --------------------------------------------------------------------
@@ -159,7 +162,7 @@ class Cia402Management:
 
     def _startup(self) -> None:
         self.ready = False
-        self._tpdo_since_start = [False, False]
+        self._tpdo_since_start = [False] * self.n_axes
         self.emcy.clear()
         for n in self.nodes:
             self._send(co.NMT_ID, co.encode_nmt(co.NMT_PREOP, n))
@@ -198,21 +201,21 @@ class Cia402Management:
             self.sdo(j, 0x6007, value=1)
         self._reset_allowed = False
         now = time.monotonic()
-        self.hb_mono = [now, now]
-        self.hb_stalled = [self.own_stalled_s, self.own_stalled_s]
-        self.hb_state = [-1, -1]
+        self.hb_mono = [now] * self.n_axes
+        self.hb_stalled = [self.own_stalled_s] * self.n_axes
+        self.hb_state = [-1] * self.n_axes
         self._send(co.HEARTBEAT_BASE + co.MASTER_ID, bytes((co.NMT_OPERATIONAL,)))
         for n in self.nodes:
             self._send(co.NMT_ID, co.encode_nmt(co.NMT_START, n))
-        self.cw = [co.CW_SHUTDOWN, co.CW_SHUTDOWN]
-        self._tpdo_n, self._sync0, self._pair_n = [0, 0], self.syncs, 0
-        self._send_rpdo(0, 0)
+        self.cw = [co.CW_SHUTDOWN] * self.n_axes
+        self._tpdo_n, self._sync0, self._pair_n = [0] * self.n_axes, self.syncs, 0
+        self._send_rpdo(*[0] * self.n_axes)
         if self.lockstep:
             self._send(co.SYNC_ID, b"")
         self.started = True
         self.reanchor = True  # the SDO exchange above blocked the loop for ~10 ms: not a stall of ours
         self._start_mono = time.monotonic()
-        self.event(f"cia402: start-up over SDO on nodes {self.nodes[0]}, {self.nodes[1]}: device type, CST, "
+        self.event(f"cia402: start-up over SDO on nodes {', '.join(map(str, self.nodes))}: device type, CST, "
                    f"cycle {period_us} us, rated torque {self.rated_mnm} mN m, max torque {list(self.max_permille)} "
                    f"per mille, heartbeat {HEARTBEAT_MS} ms, PDOs mapped -> NMT start -> shutdown / switch on / "
                    "enable operation")
@@ -238,12 +241,12 @@ class Cia402Management:
                        + ", ".join(f"0x{e >> 16:04X}" for e in entries) + f"; transmission type {ttype})")
 
     def _shutdown(self, why: str) -> None:
-        self.cw = [co.CW_DISABLE_OPERATION, co.CW_DISABLE_OPERATION]
+        self.cw = [co.CW_DISABLE_OPERATION] * self.n_axes
         if self.started:
-            self._send_rpdo(0, 0)
+            self._send_rpdo(*[0] * self.n_axes)
         for n in self.nodes:
             self._send(co.NMT_ID, co.encode_nmt(co.NMT_PREOP, n))
         self.started = False
         self.ready = False
         self.event(f"cia402: shut-down ({why}): zero torque + disable operation -> NMT pre-operational on nodes "
-                   f"{self.nodes[0]}, {self.nodes[1]}")
+                   f"{', '.join(map(str, self.nodes))}")

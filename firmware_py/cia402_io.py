@@ -1,4 +1,5 @@
-"""The controller as a CANopen CiA 402 master (profile `cia402`): two CST servo drives, one per joint.
+"""The controller as a CANopen CiA 402 master (profile `cia402`): CST servo drives, one per joint (two of a
+two-link arm; N of an N-joint one, firmware_py.arm_drive_node, with send_torques).
 
 The same DriveIO surface as firmware_py.bus_io.BusIO and firmware_py.profiles.OdriveBusIO. Here the controller
 is the bus's clock: it produces SYNC at the control rate; each drive answers with TPDO1 (statusword 0x6041,
@@ -76,7 +77,7 @@ class Cia402BusIO(Cia402Management):
 
     def __init__(self, bus: can.BusABC, counters: Any, cfg: Any, event: Callable[[str], None] | None = None,
                  dry_run: bool = False, period_s: float | None = None,
-                 torque_limit: tuple[float, float] = (32.767, 32.767)) -> None:
+                 torque_limit: tuple[float, ...] = (32.767, 32.767)) -> None:
         self.bus = bus
         self.recv = bus.recv
         self.send_frame = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
@@ -88,13 +89,14 @@ class Cia402BusIO(Cia402Management):
         self.event = event or (lambda text: None)
         self.dry_run = dry_run
         self.lockstep = False  # set by firmware_py.loops.LockstepTicks
+        na = self.n_axes = len(self.nodes)
         self.rad_per_incr = tuple(2.0 * math.pi * cfg.direction[j] / (cfg.gear_ratio[j] * cfg.encoder_increments)
-                                  for j in range(2))
-        self.motor_per_joint = tuple(cfg.direction[j] / cfg.gear_ratio[j] for j in range(2))
+                                  for j in range(na))
+        self.motor_per_joint = tuple(cfg.direction[j] / cfg.gear_ratio[j] for j in range(na))
         self.nm_per_permille = cfg.rated_torque_nm / 1000.0
         self.rated_mnm = round(cfg.rated_torque_nm * 1000.0)
         self.max_permille = tuple(min(0x7FFF, math.ceil(torque_limit[j] / cfg.gear_ratio[j] / self.nm_per_permille)
-                                      + 1) for j in range(2))
+                                      + 1) for j in range(na))
         self.od = co.load_eds(self.nodes[0])
         self._dispatch: dict[int, tuple[int, int]] = {}
         for j, n in enumerate(self.nodes):
@@ -112,15 +114,15 @@ class Cia402BusIO(Cia402Management):
         # from us, so they come through and a second master's are counted (our echoes are told by _sent)
         self.OWN_IDS = () if dry_run else (co.SYNC_ID, co.HEARTBEAT_BASE + co.MASTER_ID, *self._rpdo_id)
         self.RX_IDS = (*self._dispatch, codec.ENABLE_ID, codec.ESTOP_ID)  # SocketCAN: other masters' ids too
-        self._pos = [0, 0]
-        self._t = [0.0, 0.0]
-        self._new = [False, False]
-        self.positions = (0, 0)
-        self.statusword = [0, 0]
-        self.drive_state = [co.NOT_READY, co.NOT_READY]
-        self._tpdo_since_start = [False, False]
-        self.hb_state = [-1, -1]
-        self.hb_mono = [0.0, 0.0]
+        self._pos = [0] * na
+        self._t = [0.0] * na
+        self._new = [False] * na
+        self.positions = (0,) * na
+        self.statusword = [0] * na
+        self.drive_state = [co.NOT_READY] * na
+        self._tpdo_since_start = [False] * na
+        self.hb_state = [-1] * na
+        self.hb_mono = [0.0] * na
         # world clock: the controller's own stalls (it was descheduled; monotonic seconds in all, and the list
         # (epoch, s) for controller.json); a watch counts only the silence observed awake, so the stalled total at
         # each heartbeat is kept to subtract
@@ -130,15 +132,15 @@ class Cia402BusIO(Cia402Management):
         self.silent_cycles = 0     # world clock: SYNCs left unanswered for answer_wait_s awake
         self.reanchor = False      # a blocking step (start-up, shut-down over SDO/NMT) ran: the clock restarts
         self.stalls: list[tuple[float, float]] = []
-        self.hb_stalled = [0.0, 0.0]
-        self._tpdo_n = [0, 0]    # TPDO1s per drive since start-up, and our SYNC count then (world clock indexing)
+        self.hb_stalled = [0.0] * na
+        self._tpdo_n = [0] * na   # TPDO1s per drive since start-up, and our SYNC count then (world clock indexing)
         self._sync0 = 0
         self._pair_n = 0         # the newest SYNC (since start-up) both drives have answered
-        self._ring: list[list[tuple[int, float] | None]] = [[None] * 4, [None] * 4]  # (position, time) by count
+        self._ring: list[list[tuple[int, float] | None]] = [[None] * 4 for _ in range(na)]  # (position, time) by count
         self.emcy: list[tuple[int, int, int]] = []   # (node, error code, error register) not yet acted on
         self.other_master = 0                       # NMT/SYNC/RPDO/SDO frames of another master: ignored
-        self.cw = [co.CW_SHUTDOWN, co.CW_SHUTDOWN]
-        self.last_torque = (0, 0)                   # per mille of the last RPDO1 pair
+        self.cw = [co.CW_SHUTDOWN] * na
+        self.last_torque = (0,) * na                 # per mille of the last RPDO1 set
         self.syncs = 0                              # SYNCs sent in realtime (SYNC m latches sample m)
         self.sync_late = 0                          # of them sent late (SYNC_LATE): their samples not used
         self.tpdo_bad_length = 0                    # TPDO1s not the length of their mapping: rejected
@@ -242,7 +244,7 @@ class Cia402BusIO(Cia402Management):
         self._pos[j] = v[1]
         self._t[j] = t
         self._new[j] = True
-        if self._new[0] and self._new[1]:
+        if all(self._new):
             # realtime: the pair answers our newest SYNC (sample m is SYNC m, as the drive latched it)
             publish_axis_pair(self, None if self.lockstep or self.syncs == 0 else self.syncs - 1)
 
@@ -254,11 +256,12 @@ class Cia402BusIO(Cia402Management):
         if n <= self._pair_n:
             return
         self._pair_n = n
-        a, b = self._ring[0][n & 3], self._ring[1][n & 3]
-        if a is None or b is None:
+        got = [r[n & 3] for r in self._ring]
+        if any(g is None for g in got):
             return  # a drive's answer to that SYNC was rejected (bad length): no sample
-        (self._pos[0], self._t[0]), (self._pos[1], self._t[1]) = a, b
-        self._new[0] = self._new[1] = True
+        for j, (pos, t) in enumerate(got):
+            self._pos[j], self._t[j] = pos, t
+            self._new[j] = True
         publish_axis_pair(self, self._sync0 + n - 1)
 
     def drain(self) -> None:
@@ -277,9 +280,10 @@ class Cia402BusIO(Cia402Management):
         self.drain()
         if not self.started or self.lockstep:
             return
-        if self.fresh or self._new[0] or self._new[1]:
+        if self.fresh or any(self._new):
             self.c.encoder_stale += 1  # the last SYNC's answer came after its tick: not this cycle's sample
-            self.fresh = self._new[0] = self._new[1] = False
+            self.fresh = False
+            self._new[:] = [False] * self.n_axes
         self._send(co.SYNC_ID, b"")
         self.syncs += 1
         if self.world:
@@ -355,9 +359,11 @@ class Cia402BusIO(Cia402Management):
         if len(self.stalls) < 10_000:
             self.stalls.append((time.time() - (time.monotonic() - ended_mono) - seconds, seconds))
 
-    def q(self) -> tuple[float, float]:
+    def q(self) -> tuple[float, ...]:
         p, r = self.positions, self.rad_per_incr
-        return p[0] * r[0], p[1] * r[1]
+        if self.n_axes == 2:
+            return p[0] * r[0], p[1] * r[1]
+        return tuple(p[j] * r[j] for j in range(self.n_axes))
 
     # --- write() -------------------------------------------------------------------------------
     def send_torque(self, tau1: float, tau2: float, echo: int, enabled: bool) -> None:  # noqa: ARG002
@@ -373,10 +379,25 @@ class Cia402BusIO(Cia402Management):
         if self.lockstep and self.started:
             self._send(co.SYNC_ID, b"")
 
-    def _send_rpdo(self, p1: int, p2: int) -> None:
-        self._send(self._rpdo_id[0], co.encode_rpdo1(self.cw[0], p1))
-        self._send(self._rpdo_id[1], co.encode_rpdo1(self.cw[1], p2))
-        self.last_torque = (p1, p2)
+    def send_torques(self, tau: tuple[float, ...], enabled: bool) -> None:
+        """send_torque for N joints: RPDO1 per node (zero torque when not enabled); lockstep: then SYNC."""
+        if not self.started and not self.dry_run:
+            return
+        k, lsb = self.motor_per_joint, self.nm_per_permille
+        p = [0] * self.n_axes
+        if enabled:
+            for j in range(self.n_axes):
+                r = tau[j] * k[j] / lsb
+                p[j] = 32767 if r >= 32767.0 else -32767 if r <= -32767.0 else round(r)
+        self._send_rpdo(*p)
+        self.c.torque_sent += 1
+        if self.lockstep and self.started:
+            self._send(co.SYNC_ID, b"")
+
+    def _send_rpdo(self, *permille: int) -> None:
+        for j, p in enumerate(permille):
+            self._send(self._rpdo_id[j], co.encode_rpdo1(self.cw[j], p))
+        self.last_torque = permille
 
     def send_status(self, state: int, fault_bits: int, overruns: int, missed: int) -> None:  # noqa: ARG002
         """This master's heartbeat (the drives' consumer 0x1016 watches it); no CtrlStatus on a drive bus."""

@@ -33,7 +33,7 @@ import can
 from can_dbc import codec
 from can_dbc import odrive as od
 from can_dbc.udp_wire import fast_sender
-from firmware_py.bus_io import publish_axis_pair
+from firmware_py.bus_io import node_list, publish_axis_pair
 from firmware_py.operator_frames import handle_operator_frame
 
 FAULT_DRIVE = codec.FAULT_DRIVE  # CtrlStatus.FaultBits: the drive left closed loop, reported an error or never came up
@@ -45,9 +45,9 @@ _ENC, _HB, _OWN, _ERR = 0, 1, 2, 3
 
 
 class OdriveBusIO:
-    """Two ODrive axes (one per joint) over CAN Simple 0.6.x.
+    """ODrive axes (one per joint: two of a two-link arm, N of an N-joint one) over CAN Simple 0.6.x.
 
-    A tick's fresh sample needs a Get_Encoder_Estimates frame from BOTH axes newer than the last
+    A tick's fresh sample needs a Get_Encoder_Estimates frame from EVERY axis newer than the last
     complete pair. There is no CRC or counter: freshness is the frames' receive times (the
     Firmware's max_age check on the older of the two) and the heartbeats; replays and corruption
     that passes the CAN CRC cannot be detected (docs/deploy.md).
@@ -83,8 +83,9 @@ class OdriveBusIO:
         self.nodes = tuple(cfg.node_ids)
         self.event = event or (lambda text: None)
         self.dry_run = dry_run
-        self.rad_per_rev = tuple(od.TWO_PI * cfg.direction[j] / cfg.gear_ratio[j] for j in range(2))
-        self.motor_per_joint_nm = tuple(cfg.direction[j] / cfg.gear_ratio[j] for j in range(2))
+        na = self.n_axes = len(self.nodes)
+        self.rad_per_rev = tuple(od.TWO_PI * cfg.direction[j] / cfg.gear_ratio[j] for j in range(na))
+        self.motor_per_joint_nm = tuple(cfg.direction[j] / cfg.gear_ratio[j] for j in range(na))
         self._dispatch: dict[int, tuple[int, int]] = {}
         for j, n in enumerate(self.nodes):
             self._dispatch[od.arb_id(n, od.GET_ENCODER_ESTIMATES)] = (_ENC, j)
@@ -97,16 +98,16 @@ class OdriveBusIO:
         self.OWN_IDS = tuple(fid for fid, (kind, _) in self._dispatch.items() if kind == _OWN)
         self.RX_IDS = (*(fid for fid, (kind, _) in self._dispatch.items() if kind != _OWN), codec.ENABLE_ID,
                        codec.ESTOP_ID)
-        self._pos = [0.0, 0.0]
-        self._t = [0.0, 0.0]
-        self._new = [False, False]
-        self.positions = (0.0, 0.0)
-        self.hb_state = [od.AXIS_STATE_UNDEFINED, od.AXIS_STATE_UNDEFINED]
-        self.hb_error = [0, 0]
-        self.hb_result = [od.PROCEDURE_RESULT_SUCCESS, od.PROCEDURE_RESULT_SUCCESS]
-        self.get_error: list[tuple[int, int] | None] = [None, None]  # (Active_Errors, Disarm_Reason) answered
-        self._error_asked = [False, False]
-        self._hb_since_start = [False, False]
+        self._pos = [0.0] * na
+        self._t = [0.0] * na
+        self._new = [False] * na
+        self.positions = (0.0,) * na
+        self.hb_state = [od.AXIS_STATE_UNDEFINED] * na
+        self.hb_error = [0] * na
+        self.hb_result = [od.PROCEDURE_RESULT_SUCCESS] * na
+        self.get_error: list[tuple[int, int] | None] = [None] * na  # (Active_Errors, Disarm_Reason) answered
+        self._error_asked = [False] * na
+        self._hb_since_start = [False] * na
         # the same surface as runtime.BusIO
         self.last_counter = -1
         self.sample_index = -1
@@ -118,7 +119,7 @@ class OdriveBusIO:
         self.ready = dry_run
         self.started = False
         self._start_mono = 0.0
-        self.last_torque = (0.0, 0.0)   # motor-side N.m of the last Set_Input_Torque pair (sent or, dry, not)
+        self.last_torque = (0.0,) * na   # motor-side N.m of the last Set_Input_Torque set (sent or, dry, not)
 
     def use_world_clock(self) -> None:
         """The emulator on the world clock skips no sample (its own or the host's stall pauses the world), so a
@@ -173,9 +174,9 @@ class OdriveBusIO:
             reason = ",".join(od.error_names(ans[1])) or "none"
             self.event(f"odrive: node {self.nodes[j]} Get_Error: active errors {active}; disarm reason {reason}")
 
-    def ask_errors(self, axes: tuple[int, ...] = (0, 1)) -> None:
+    def ask_errors(self, axes: tuple[int, ...] | None = None) -> None:
         """RTR Get_Error (0x003) to these axes; the answers go to the event log (handle())."""
-        for j in axes:
+        for j in range(self.n_axes) if axes is None else axes:
             fid, dlc = od.remote(self.nodes[j], od.GET_ERROR)
             self._error_asked[j] = True
             try:
@@ -195,7 +196,7 @@ class OdriveBusIO:
         self._pos[j] = est[0]
         self._t[j] = msg.timestamp
         self._new[j] = True
-        if self._new[0] and self._new[1]:
+        if all(self._new):
             publish_axis_pair(self)
 
     def drain(self) -> None:
@@ -203,13 +204,15 @@ class OdriveBusIO:
         while (msg := recv(0.0)) is not None:
             self.handle(msg)
 
-    def q(self) -> tuple[float, float]:
+    def q(self) -> tuple[float, ...]:
         p, r = self.positions, self.rad_per_rev
-        return p[0] * r[0], p[1] * r[1]
+        if self.n_axes == 2:
+            return p[0] * r[0], p[1] * r[1]
+        return tuple(p[j] * r[j] for j in range(self.n_axes))
 
     # --- drive management ----------------------------------------------------------------------
     def service(self, state: int) -> str | None:
-        """Start-up / shut-down / health of the two axes; a returned reason faults the Firmware."""
+        """Start-up / shut-down / health of the axes; a returned reason faults the Firmware."""
         if self.dry_run:
             return None
         want = self.enable_wanted and state in (_WAITING, _ENABLED) and not self.estop
@@ -222,13 +225,13 @@ class OdriveBusIO:
             return None
         if not self.ready:
             if all(self._hb_since_start[j] and self.hb_state[j] == od.AXIS_STATE_CLOSED_LOOP_CONTROL
-                   and self.hb_error[j] == 0 for j in range(2)):
+                   and self.hb_error[j] == 0 for j in range(self.n_axes)):
                 self.ready = True
-                self.event(f"odrive: heartbeats show CLOSED_LOOP_CONTROL on nodes {self.nodes[0]} and {self.nodes[1]}")
+                self.event(f"odrive: heartbeats show CLOSED_LOOP_CONTROL on nodes {node_list(self.nodes)}")
             elif time.monotonic() - self._start_mono > self.cfg.startup_timeout_s:
                 return self._why_not(f"not in closed loop {self.cfg.startup_timeout_s:g} s after start-up")
             return None
-        for j in range(2):
+        for j in range(self.n_axes):
             if self.hb_state[j] != od.AXIS_STATE_CLOSED_LOOP_CONTROL or self.hb_error[j]:
                 return self._why_not("left closed loop")
         return None
@@ -249,10 +252,12 @@ class OdriveBusIO:
                 bad.append(j)
         if bad:
             self.ask_errors(tuple(bad))
+        if self.n_axes > 2 and bad:  # N axes: the ones at fault, by node (the full list would not read as one line)
+            parts = [parts[j] for j in bad]
         return f"odrive: {what}: " + "; ".join(parts)
 
     def _startup(self) -> None:
-        self._hb_since_start = [False, False]
+        self._hb_since_start = [False] * self.n_axes
         self.ready = False
         if self.absolute_position is not None:
             # optional: tell each axis where it is (Set_Absolute_Position), before closing the loop
@@ -268,21 +273,21 @@ class OdriveBusIO:
                        od.encode_set_controller_mode(od.CONTROL_MODE_TORQUE, od.INPUT_MODE_PASSTHROUGH))
         self.started = True
         self._start_mono = time.monotonic()
-        self.event(f"odrive: start-up sent to nodes {self.nodes[0]}, {self.nodes[1]}: Clear_Errors -> "
+        self.event(f"odrive: start-up sent to nodes {', '.join(map(str, self.nodes))}: Clear_Errors -> "
                    "Set_Axis_State CLOSED_LOOP_CONTROL -> Set_Controller_Mode TORQUE/PASSTHROUGH")
 
     def _shutdown(self, why: str) -> None:
         if why == "e-stop":
             for n in self.nodes:
                 self._send(od.arb_id(n, od.ESTOP), od.encode_estop())
-        for j in range(2):
+        for j in range(self.n_axes):
             self._send(self._torque_id[j], od.encode_set_input_torque(0.0))
         for n in self.nodes:
             self._send(od.arb_id(n, od.SET_AXIS_STATE), od.encode_set_axis_state(od.AXIS_STATE_IDLE))
         self.started = False
         self.ready = False
         self.event(f"odrive: shut-down ({why}): {'Estop -> ' if why == 'e-stop' else ''}zero torque -> "
-                   f"Set_Axis_State IDLE on nodes {self.nodes[0]}, {self.nodes[1]}")
+                   f"Set_Axis_State IDLE on nodes {', '.join(map(str, self.nodes))}")
 
     # --- write() -------------------------------------------------------------------------------
     def send_torque(self, tau1: float, tau2: float, echo: int, enabled: bool) -> None:  # noqa: ARG002
@@ -294,6 +299,17 @@ class OdriveBusIO:
         self._send(self._torque_id[0], od.encode_set_input_torque(m1))
         self._send(self._torque_id[1], od.encode_set_input_torque(m2))
         self.last_torque = (m1, m2)
+        self.c.torque_sent += 1
+
+    def send_torques(self, tau: tuple[float, ...], enabled: bool) -> None:
+        """send_torque for N joints: one Set_Input_Torque per axis (motor side), zero when not enabled."""
+        if not enabled and not self.started and not self.dry_run:
+            return
+        k = self.motor_per_joint_nm
+        m = tuple(tau[j] * k[j] if enabled else 0.0 for j in range(self.n_axes))
+        for j in range(self.n_axes):
+            self._send(self._torque_id[j], od.encode_set_input_torque(m[j]))
+        self.last_torque = m
         self.c.torque_sent += 1
 
     def send_status(self, state: int, fault_bits: int, overruns: int, missed: int) -> None:  # noqa: ARG002
