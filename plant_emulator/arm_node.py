@@ -77,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     args = node_args("plant_emulator.arm_node", argv)
     sc, bus = scenario_and_bus(args)
     stop = Stop()
+    if sc.bus is not None:  # one ODrive axis or CiA 402 node per joint: the two-link drive families for N axes
+        return _drive_bus(args, sc, bus, stop)
     c, n = sc.controller, sc.n
     period = 1.0 / c.rate_hz
     n_ticks = int(round(sc.run.duration_s * c.rate_hz)) + 1
@@ -108,6 +110,33 @@ def main(argv: list[str] | None = None) -> int:
         _realtime(bus, drive, answers, sc, period, rows, info, stop)
     info.update(answers.counts)
     write_log(args.out, "emulator", rows, 1 + 3 * n, info)
+    bus.shutdown()
+    print("done", flush=True)
+    return 0
+
+
+def _drive_bus(args, sc, bus, stop) -> int:  # noqa: ANN001
+    """The drive nodes of the scenario's bus around the true arm (plant_emulator.lockstep_n, .realtime_n)."""
+    from can_dbc.transport import filter_bus
+    from plant_emulator.realtime_n import RealtimeN
+
+    emu = RealtimeN(sc, bus)
+    rx_filter = filter_bus(bus, emu.profile.OWN_IDS, emu.profile.RX_IDS)
+    info: dict = {"timing": args.timing, "profile": str(sc.bus.profile), "rx_filter": rx_filter}
+    print("ready", flush=True)
+    if args.timing == "lockstep":
+        n_ticks = int(round(sc.run.duration_s * sc.controller.rate_hz)) + 1
+        done = emu.run(n_ticks, stall_timeout_s=10.0, stopped=lambda: stop.flag)
+        info.update(samples_sent=len(emu.rows) + (1 if emu.rows or done else 0), stale=0,
+                    watchdog_trips=0, completed=done)
+    else:
+        from hil_contracts.rt import setup_realtime
+
+        info["realtime_setup"] = setup_realtime(70 if args.cpu is not None else 80, args.cpu)
+        info.update(emu.run_realtime(lambda: stop.flag))
+    info.update(counters=emu.c.as_dict(), events=emu.events, drives=emu.profile.report(),
+                answers=emu.c.torque_ok)
+    write_log(args.out, "emulator", emu.rows, 1 + 3 * sc.n, info)
     bus.shutdown()
     print("done", flush=True)
     return 0

@@ -2,9 +2,9 @@
 (hil_contracts.arm_bus), around the N-joint plant (plant_emulator.plant_n), on any python-can bus.
 
 Why lockstep first: it is the deterministic rehearsal of the N-joint bus (sample 0 once every drive is armed,
-then each complete cycle of torque commands advances the plant exactly one control period), and it needs
-nothing of the realtime loop, which is two-joint (plant_emulator.realtime). What is not built yet: that
-realtime loop for N joints, and an N-joint controller on the bus (firmware_py drives two axes).
+then each complete cycle of torque commands advances the plant exactly one control period). The realtime loop
+for N joints is plant_emulator.realtime_n (this class's setup, the world clock); the controller on the bus is
+firmware_py.arm_drive_node. `rows` is the emulator's log, the sim's truth per sample (plant_emulator.arm_node).
 
 A drive family is the same module as for two joints (plant_emulator.cia402_drive, .odrive_drive): it sees a
 DriveHost (plant, send, event log, counters), sends each joint's sample with `send_counts(counts, k, dq)`, and
@@ -56,6 +56,8 @@ class LockstepN:
             raise ValueError(f"bus.profile: {sc.bus.profile} has no N-joint drive emulation (cia402, "
                              "odrive-cansimple)")
         self.torques: list[tuple[float, ...]] = []  # the cycle's torques as the drives applied them, per tick
+        self.rows: list[list[float]] = []  # per tick: t, q, dq at its sample, then the torque acting after it
+        self._row: list[float] = []
 
     def _send(self, fid: int, data: bytes) -> None:
         try:
@@ -68,18 +70,30 @@ class LockstepN:
 
     def _sample(self, k: int) -> None:
         counts, _ = self.drive.encoder_for_tick(k)
-        self.profile.send_counts(tuple(counts), k, tuple(self.drive.plant.dq.tolist()))
+        plant = self.drive.plant
+        self._row = [k * self.period, *plant.q.tolist(), *plant.dq.tolist()]
+        self.profile.send_counts(tuple(counts), k, tuple(plant.dq.tolist()))
+        if k and k % self.profile.lockstep_status_every == 0:
+            self.profile.send_status()  # the drives' heartbeats (ODrive's shows closed loop before sample 0)
 
-    def run(self, n_ticks: int, stall_timeout_s: float = 5.0) -> bool:
-        """Sample 0 once every drive is armed; then one period per complete cycle; False if stalled/stopped."""
+    def run(self, n_ticks: int, stall_timeout_s: float = 5.0, stopped: Any = None) -> bool:
+        """Sample 0 once every drive is armed; then one period per complete cycle; False if stalled/stopped
+        (`stopped()`: e.g. the process' SIGTERM)."""
         prof, recv = self.profile, self.bus.recv
         msg = None
-        while not self.stop and not prof.lockstep_armed(msg):
+
+        def halt() -> bool:
+            return self.stop or (stopped is not None and stopped())
+
+        while not halt() and not prof.lockstep_armed(msg):
             msg = recv(0.05)
+        if halt():
+            return False
         k = 0
+        self.profile.send_status()
         self._sample(0)
         last = time.monotonic()
-        while not self.stop and k < n_ticks:
+        while not halt() and k < n_ticks:
             msg = recv(0.05)
             if msg is None:
                 if time.monotonic() - last > stall_timeout_s:
@@ -91,6 +105,7 @@ class LockstepN:
                 continue
             self.drive.command(k, tau)
             self.torques.append(tuple(tau))
+            self.rows.append(self._row + self.drive.plant.tau.tolist())
             k += 1
             self._sample(k)
             last = time.monotonic()

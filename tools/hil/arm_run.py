@@ -24,20 +24,21 @@ import numpy as np
 from can_dbc import arm_frames, codec
 from can_dbc.bus_load import MAX_LOAD
 from can_dbc.transport import BusSpecError, open_bus, parse_bus_spec, send_only
+from tools.hil.arm_drive_bus import drive_layout
 
 ROOT = Path(__file__).resolve().parent.parent.parent
 
 
 def _layout(args: Any, sc: Any) -> Any:
-    return arm_frames.layout(sc.n, arm_frames.FD if getattr(args, "can_fd", False) else arm_frames.GROUPS)
+    return drive_layout(sc) or arm_frames.layout(sc.n, arm_frames.FD if getattr(args, "can_fd", False)
+                                                 else arm_frames.GROUPS)
 
 
 def refusal(sc: Any, timing: str, lay: Any = None) -> str | None:
-    """One line why this scenario cannot go over the bsm-hil arm profile, else None."""
-    profile = getattr(getattr(sc, "bus", None), "profile", "bsm-hil")
-    if profile != "bsm-hil":
-        return (f"bus.profile: {profile}: an N-joint arm runs over the bsm-hil profile only here "
-                "(ODrive and CiA 402 one node per joint: docs/arm.md)")
+    """One line why this scenario cannot go over its bus (the bsm-hil arm profile, or its drive nodes), else None."""
+    drives = drive_layout(sc)
+    if drives is not None:  # one ODrive axis / CiA 402 node per joint: the load of this run's rate (--ctrl-hz)
+        return drives.refusal(sc.controller.rate_hz)
     why = arm_frames.torque_range_problem([j.name for j in sc.joints], [j.torque_limit for j in sc.joints],
                                           sc.controller.torque_lsb)
     if why is None and timing == "realtime":
@@ -91,9 +92,10 @@ def run_arm(args: Any, sc: Any) -> int:
     say = (lambda *a: None) if args.quiet else print
     duration = sc.run.duration_s
     say(f"bsm-hil run: {sc.name}, {sc.n} joints, law {sc.controller.law}, {sc.controller.rate_hz:g} Hz, "
-        f"{args.timing}, bus {spec} (bsm-hil arm profile, "
-        + ("one CAN FD frame" if lay.fd else f"{lay.parts()} frame groups") + " each way, "
-        f"{lay.bus_load(sc.controller.rate_hz):.0%} of 1 Mbit/s), {duration:g} s")
+        f"{args.timing}, bus {spec} ("
+        + (lay.words(sc.controller.rate_hz) if hasattr(lay, "words") else "bsm-hil arm profile, "
+           + ("one CAN FD frame" if lay.fd else f"{lay.parts()} frame groups") + " each way, "
+           f"{lay.bus_load(sc.controller.rate_hz):.0%} of 1 Mbit/s") + f"), {duration:g} s")
     try:
         bus = open_bus(spec)
         send_only(bus)
@@ -164,7 +166,8 @@ def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay:
                      int(ctl[:, 4 * sc.n + 1].max()) if len(ctl) else 0, wall)
     summary = write_sim_outputs(out, {sc.controller.law: res}, plots=not args.no_plots)
     work = ctl[:, -1] if len(ctl) else np.zeros(1)
-    hil = {"bus": bus, "profile": "bsm-hil (N-joint, " + ("CAN FD)" if lay.fd else "groups)"),
+    hil = {"bus": bus, "profile": lay.label() if hasattr(lay, "label") else
+           "bsm-hil (N-joint, " + ("CAN FD)" if lay.fd else "groups)"),
            "timing": args.timing, "joints": sc.n, "frame_groups": lay.parts(),
            "bus_load_1mbit": lay.bus_load(sc.controller.rate_hz), "wall_s": wall,
            "ticks": int(len(ctl)), "samples": int(len(emu)),

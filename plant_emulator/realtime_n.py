@@ -1,0 +1,136 @@
+"""The emulated drive bus of an N-joint arm in realtime: one ODrive axis or one CiA 402 node per joint (the two-link
+drive families, plant_emulator.odrive_drive / .cia402_drive, through their frame-level surface) around the N-joint
+plant, on the world clock.
+
+- Before every drive is armed the plant is held: the drives answer the controller's start-up (ODrive: state and
+  mode commands, heartbeats; CiA 402: NMT, SDO, SYNC with TPDO1 carrying the statusword, the 402 state machine).
+- ODrive (a schedule): world t = 0 two periods after the last axis entered torque control; sample m is taken at
+  the schedule's instant (m T - delay_up - jitter) and each axis' Get_Encoder_Estimates goes out delay_up later.
+  A send later than min(T/4, 0.5 ms) pauses the world by its lateness (counted), as the bsm-hil arm node does.
+- CiA 402 (SYNC): the master is the clock. Sample 0 is the first SYNC after every node is OPERATION ENABLED (world
+  t = 0 at its kernel arrival); sample m is latched at SYNC m's arrival plus the jitter j_m and every node's TPDO1
+  goes out delay_up after that (plant_emulator.cia402_drive's rule).
+- A torque (Set_Input_Torque, RPDO1) acts delay_down after its frame's kernel arrival, saturated per drive; a drive
+  that disarms, faults or whose watchdog trips (ODrive's axis watchdog; CiA 402: the SYNC and heartbeat watches,
+  EMCY) takes its own torque off at once, the others keep theirs.
+
+Logged per sample (rows): t, q, dq (the truth at the sample) and the torque acting after it, as the bsm-hil arm node.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from can_dbc import odrive as od
+from plant_emulator.drive_host import OFF, SYNC, TORQUE
+from plant_emulator.lockstep_n import LockstepN
+
+SPIN_S = 60e-6  # wake this long before a send and spin the rest
+
+
+class RealtimeN(LockstepN):
+    """LockstepN's drives and plant, run on the world clock (see the module docstring)."""
+
+    def armed(self) -> bool:
+        prof = self.profile
+        if hasattr(prof, "enabled"):  # CiA 402: every node OPERATION ENABLED in CST
+            return all(prof.enabled())
+        return prof.both_closed_loop() and all(a.control_mode == od.CONTROL_MODE_TORQUE for a in prof.axes)  # ODrive
+
+    def run_realtime(self, stopped: Callable[[], bool]) -> dict:
+        sc, prof, plant, bus = self.sc, self.profile, self.drive.plant, self.bus
+        enc, sched, period = self.drive.encoder, self.drive.schedule, self.period
+        on_sync = getattr(prof, "samples_on_sync", False)
+        delay_up, delay_down = sc.sensors.delay_up_s, sc.sensors.delay_down_s
+        duration, pause_after = sc.run.duration_s, min(period / 4, 0.0005)
+        mono = time.monotonic
+        info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "world_pauses": 0, "world_paused_s": 0.0,
+                "max_send_late_us": 0.0, "armed_at_s": None}
+        base = mono()  # world w = mono() - base; a pause moves base on
+        epoch_off = time.time() - base
+        q0 = tuple(enc.to_counts(float(x)) for x in plant.q)
+        t0 = None        # world instant of the plant's t = 0
+        is_armed = False
+        m, t_m = 0, sched.sample_time(0)
+        next_status = 0.0
+        while not stopped() and not self.stop:
+            w = mono() - base
+            due = w + 0.25 * period
+            if t0 is not None and not on_sync:
+                due = min(due, t0 + t_m + delay_up - SPIN_S)
+            due = min(due, next_status, prof.watchdog_due())
+            msg = bus.recv(due - w if due > w else 0.0)
+            w = mono() - base
+            if msg is not None:
+                w_arr = min(w, msg.timestamp - (epoch_off + base)) if msg.timestamp else w
+                code = prof.frame(msg, w, w)
+                if code == SYNC:
+                    if t0 is None and is_armed:
+                        t0 = w_arr  # sample 0: the first SYNC once every node is enabled
+                    if t0 is None:
+                        prof.send_counts(q0, 0)  # the held arm (the TPDO1s carry the 402 statusword)
+                    else:
+                        t_s = w_arr - t0 + (m * period - delay_up - sched.sample_time(m))  # + jitter j_m
+                        if t_s > duration:
+                            break
+                        self._sync_sample(m, max(t_s, plant.t), t0 + t_s + delay_up, base, info)
+                        m += 1
+                elif code == TORQUE and t0 is not None:
+                    plant.schedule_torque(max(w_arr - t0 + delay_down, plant.t), prof.tau)
+                elif code == OFF:
+                    plant.torque_off()
+                    plant.schedule_torque(plant.t, prof.torque_kept())
+            if not is_armed and self.armed():
+                is_armed = True
+                info["armed_at_s"] = w
+                self.event("every drive armed: the world runs")
+                if not on_sync:
+                    t0 = w + 2 * period
+            if w >= next_status:
+                prof.send_status()
+                next_status = w + min(prof.status_every_s, 1.0)
+            if prof.check_watchdog(w, t0 is not None):
+                info["watchdog_trips"] += 1
+                plant.torque_off()
+                plant.schedule_torque(plant.t, prof.tau)
+            if t0 is not None and not on_sync and mono() - base >= t0 + t_m + delay_up - SPIN_S:
+                if t_m > duration:
+                    break
+                t_send = base + t0 + t_m + delay_up
+                while mono() < t_send:
+                    pass
+                late = mono() - t_send
+                info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
+                if late > pause_after:  # the emulator (or the host) was away: the world pauses, it does not jump
+                    base += late
+                    info["world_pauses"] += 1
+                    info["world_paused_s"] += late
+                if t_m > 0.0:
+                    plant.advance_to(t_m)
+                    counts = tuple(enc.to_counts(float(x)) for x in plant.q)
+                else:
+                    counts = q0
+                prof.send_counts(counts, m, tuple(plant.dq.tolist()))
+                self._log(max(t_m, 0.0), info)
+                m += 1
+                t_m = sched.sample_time(m)
+        prof.send_status()  # a last heartbeat: the controller's watch has its full time until the launcher's Disable
+        return info
+
+    def _sync_sample(self, m: int, t_s: float, w_send: float, base: float, info: dict) -> None:
+        """CiA 402: the plant at t_s latched as position actual; every node's TPDO1 at world w_send."""
+        plant, enc = self.drive.plant, self.drive.encoder
+        plant.advance_to(t_s)
+        counts = tuple(enc.to_counts(float(x)) for x in plant.q)
+        t_send = base + w_send
+        while time.monotonic() < t_send:
+            pass
+        info["max_send_late_us"] = max(info["max_send_late_us"], (time.monotonic() - t_send) * 1e6)
+        self.profile.send_counts(counts, m)
+        self._log(t_s, info)
+
+    def _log(self, t: float, info: dict) -> None:
+        p = self.drive.plant
+        info["samples_sent"] += 1
+        self.rows.append([t, *p.q.tolist(), *p.dq.tolist(), *p.tau.tolist()])
