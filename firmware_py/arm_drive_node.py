@@ -34,6 +34,8 @@ from hil_contracts.arm_nodes import write_log
 
 _WAITING, _ENABLED, _FAULT = codec.STATE_WAITING_ENCODER, codec.STATE_ENABLED, codec.STATE_FAULT
 MASTER_HB_S = 0.05  # CiA 402: this master's heartbeat period (the drives' consumer time is 100 ms)
+WORLD_DEAD_S = 0.05  # CiA 402, world clock: no answer to a SYNC for this long observed awake: a miss
+OWN_STALL_S = 0.0005  # a tick's wake-up later than this is our own stall (firmware_py.loops' figure)
 
 
 def drive_io(sc: Any, bus: Any, event: Any, period: float, dry_run: bool = False) -> Any:
@@ -62,6 +64,8 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
         io.lockstep = True
     elif not cia:
         io.use_world_clock()  # the emulator skips no sample (its stalls pause its world): the n-th set is sample n
+    else:  # world clock (emulation): the n-th answer of every node is SYNC n's; a late answer is a world pause
+        io.world, io.answer_wait_s = True, WORLD_DEAD_S
     info: dict[str, Any] = {"timing": args.timing, "profile": str(sc.bus.profile), "nodes": list(sc.bus.node_ids),
                             "realtime_setup": info_rt, "rx_filter": rx_filter, "stale": 0, "lost": 0, "misses": 0,
                             "fault": None, "operator_stop": None, "torque_sent": 0}
@@ -77,8 +81,14 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
                 from hil_contracts.rt import FixedRateClock
 
                 io.reanchor = False
-                clock = FixedRateClock(period, spin_s=100e-6)
-            io.cycle(clock.wait().deadline_ns)
+                clock = FixedRateClock(period, spin_s=0.0)
+            timing = clock.wait()
+            late_ns = timing.woke_ns - timing.deadline_ns + timing.missed * clock.period_ns
+            if late_ns > OWN_STALL_S * 1e9:  # our own stall: the world waited for our SYNC; its grid restarts here
+                io.own_stall(late_ns * 1e-9, timing.woke_ns * 1e-9)
+                clock.next_ns = timing.woke_ns + clock.period_ns
+            io.cycle(timing.deadline_ns)
+            clock.next_ns += io.world_wait_ns  # the answers came late (the world paused): the grid moves with it
         else:
             msg = io.recv(0.02)
             if msg is not None:
@@ -125,7 +135,7 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
             info["stale"] += 1
             continue
         last_index = index
-        tau = law.sample(gap, io.rx_time, list(io.q()))
+        tau = law.sample(gap, 0.0 if cia else io.rx_time, list(io.q()))  # CiA 402: the answer to our SYNC
         if tau is None:
             continue
         io.send_torques(tau, not law.faulted)

@@ -22,11 +22,14 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+from can_dbc import cia402 as co
 from can_dbc import odrive as od
 from plant_emulator.drive_host import OFF, SYNC, TORQUE
 from plant_emulator.lockstep_n import LockstepN
 
 SPIN_S = 60e-6  # wake this long before a send and spin the rest
+CATCH_UP_S = 200e-6  # while idle the plant is integrated towards now in steps of this much plant time
+BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
 
 
 class RealtimeN(LockstepN):
@@ -60,22 +63,45 @@ class RealtimeN(LockstepN):
             if t0 is not None and not on_sync:
                 due = min(due, t0 + t_m + delay_up - SPIN_S)
             due = min(due, next_status, prof.watchdog_due())
-            msg = bus.recv(due - w if due > w else 0.0)
-            w = mono() - base
+            behind = t0 is not None and w - t0 - plant.t > CATCH_UP_S
+            timeout = 0.0 if behind or due <= w else due - w
+            t_call = mono()
+            msg = bus.recv(timeout)
+            woke = mono()
+            arrival = min(woke, msg.timestamp - epoch_off) if msg is not None and msg.timestamp else woke
+            late = woke - max(t_call, min(t_call + timeout, arrival))
+            if late > pause_after and t0 is not None:  # our own (or the host's) stall: the world pauses
+                base += late
+                info["world_pauses"] += 1
+                info["world_paused_s"] += late
+            w = woke - base
+            if behind:  # integrate towards now in small steps while idle, so that a sample costs little at its
+                # instant (never past the next sample's grid instant; a torque acts delay_down after now or later)
+                plant.advance_to(min(w - t0, plant.t + CATCH_UP_S, t_m if not on_sync else m * period))
+            synced, in_sample = False, 0.0
             if msg is not None:
-                w_arr = min(w, msg.timestamp - (epoch_off + base)) if msg.timestamp else w
-                code = prof.frame(msg, w, w)
-                if code == SYNC:
-                    if t0 is None and is_armed:
-                        t0 = w_arr  # sample 0: the first SYNC once every node is enabled
-                    if t0 is None:
-                        prof.send_counts(q0, 0)  # the held arm (the TPDO1s carry the 402 statusword)
-                    else:
-                        t_s = w_arr - t0 + (m * period - delay_up - sched.sample_time(m))  # + jitter j_m
-                        if t_s > duration:
-                            break
-                        self._sync_sample(m, max(t_s, plant.t), t0 + t_s + delay_up, base, info)
-                        m += 1
+                if on_sync and is_armed and msg.arbitration_id == co.SYNC_ID:
+                    # world clock: SYNC m is world m T (sample 0 the first SYNC once every node is enabled); the
+                    # world is anchored at each SYNC's arrival, so neither process' stall is integrated as time
+                    t0, synced = 0.0, True
+                    base = arrival - m * period
+                    w = woke - base
+                w_arr = m * period if synced else min(w, arrival - base)
+                code = prof.frame(msg, w_arr if synced else w, w)
+                if code == SYNC and not synced:
+                    prof.send_counts(q0, 0)  # the held arm (the TPDO1s carry the 402 statusword)
+                elif code == SYNC:
+                    t_s = m * period + (m * period - delay_up - sched.sample_time(m))  # + the jitter j_m
+                    if t_s > duration:
+                        break
+                    t_in = mono()
+                    late = self._sync_sample(m, max(t_s, plant.t), base + t_s + delay_up, info)
+                    in_sample = mono() - t_in
+                    if late > pause_after:  # this process was away: the world pauses (until the next SYNC)
+                        base += late
+                        info["world_pauses"] += 1
+                        info["world_paused_s"] += late
+                    m += 1
                 elif code == TORQUE and t0 is not None:
                     plant.schedule_torque(max(w_arr - t0 + delay_down, plant.t), prof.tau)
                 elif code == OFF:
@@ -90,7 +116,13 @@ class RealtimeN(LockstepN):
             if w >= next_status:
                 prof.send_status()
                 next_status = w + min(prof.status_every_s, 1.0)
-            if prof.check_watchdog(w, t0 is not None):
+            busy = mono() - woke - in_sample  # a wake-up's work is ~0.2 ms (a catch-up step): longer is a stall
+            if busy > BUSY_STALL_S and t0 is not None:
+                base += busy
+                w -= busy
+                info["world_pauses"] += 1
+                info["world_paused_s"] += busy
+            if not synced and prof.check_watchdog(w, t0 is not None):  # (a backlog of SYNCs first)
                 info["watchdog_trips"] += 1
                 plant.torque_off()
                 plant.schedule_torque(plant.t, prof.tau)
@@ -118,17 +150,19 @@ class RealtimeN(LockstepN):
         prof.send_status()  # a last heartbeat: the controller's watch has its full time until the launcher's Disable
         return info
 
-    def _sync_sample(self, m: int, t_s: float, w_send: float, base: float, info: dict) -> None:
-        """CiA 402: the plant at t_s latched as position actual; every node's TPDO1 at world w_send."""
+    def _sync_sample(self, m: int, t_s: float, t_send: float, info: dict) -> float:
+        """CiA 402: the plant at t_s latched as position actual; every node's TPDO1 at monotonic t_send (or at once
+        when later); returns how late it went out."""
         plant, enc = self.drive.plant, self.drive.encoder
         plant.advance_to(t_s)
         counts = tuple(enc.to_counts(float(x)) for x in plant.q)
-        t_send = base + w_send
         while time.monotonic() < t_send:
             pass
-        info["max_send_late_us"] = max(info["max_send_late_us"], (time.monotonic() - t_send) * 1e6)
+        late = time.monotonic() - t_send
+        info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
         self.profile.send_counts(counts, m)
         self._log(t_s, info)
+        return late
 
     def _log(self, t: float, info: dict) -> None:
         p = self.drive.plant
