@@ -73,7 +73,7 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
     print("ready", flush=True)
     state, k0, last_index = _WAITING, None, -1
     clock = None
-    next_hb = 0.0
+    next_hb = next_feed = 0.0
     zeros = [0.0] * n
     while not stop.flag:
         if cia and realtime and io.started:  # the master's cycle: SYNC at the tick, then every node's TPDO1
@@ -90,7 +90,7 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
             io.cycle(timing.deadline_ns)
             clock.next_ns += io.world_wait_ns  # the answers came late (the world paused): the grid moves with it
         else:
-            msg = io.recv(0.02)
+            msg = io.recv(period if io.started else 0.02)
             if msg is not None:
                 io.handle(msg)
                 io.drain()
@@ -120,6 +120,9 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
         if state == _FAULT or not io.ready:
             if cia and io.started and (fresh or realtime):  # the controlwords of the 402 state machine (RPDO1)
                 io.send_torques(zeros, False)
+            elif io.started and realtime and time.monotonic() >= next_feed:  # ODrive: zero torque feeds the
+                io.send_torques(zeros, False)  # watchdog of the axes already in closed loop while others come up
+                next_feed = time.monotonic() + period
             continue
         if not fresh:
             continue  # a miss: nothing is sent (each drive holds its last torque; its watchdog watches)

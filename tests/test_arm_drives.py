@@ -1,0 +1,177 @@
+"""N-joint arms over the drive profiles, one node per joint (issue 24 item 4): ODrive CAN Simple (config/arm/
+puma-odrive.yaml, 3 axes) and CiA 402 (config/arm/ur5-cia402.yaml, 6 nodes), driven by firmware_py.arm_drive_node
+against plant_emulator.lockstep_n / .realtime_n. Lockstep is bit-identical to `bsm-hil sim`; the bus load is
+refused before anything starts; a node that never enables is named in one line."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import types
+import uuid
+
+import numpy as np
+import pytest
+import yaml
+
+from tests.helpers import CONFIG
+from tests.test_arm_bus import bsm, needs_netns
+
+pytest.importorskip("pinocchio")
+ARM = CONFIG / "arm"
+
+
+@needs_netns
+@pytest.mark.integration
+@pytest.mark.parametrize("name,n,profile", [("puma-odrive", 3, "odrive-cansimple"), ("ur5-cia402", 6, "cia402")])
+def test_lockstep_over_one_drive_node_per_joint_is_bit_identical_to_the_sim(tmp_path, name, n, profile):
+    from hil_contracts.scenario import load_scenario
+    from tools.hil.arm_run import series
+    from tools.sim.simulator_n import simulate_arm
+
+    r = bsm("run", "--config", str(ARM / f"{name}.yaml"), "--bus", "udp-netns", "--timing", "lockstep",
+            "--duration", "0.2", "--seed", "2", "--out", str(tmp_path), "--no-plots", "--quiet")
+    assert r.returncode == 0, r.stdout + r.stderr
+    over_bus = series(n, np.load(tmp_path / "controller" / "controller.npy"),
+                      np.load(tmp_path / "emulator" / "emulator.npy"))
+    in_process = simulate_arm(load_scenario(ARM / f"{name}.yaml").with_overrides(duration_s=0.2, seed=2)).series
+    assert over_bus.shape == in_process.shape == (101, 1 + 6 * n)
+    assert np.array_equal(over_bus, in_process)  # bit for bit, every column, every tick
+    hil = json.loads((tmp_path / "hil.json").read_text())
+    assert hil["profile"].startswith(profile) and hil["verdict"] == "HELD"
+    c = hil["controller"]
+    assert c["fault"] is None and c["lost"] == 0 and c["nodes"] == list(range(2, 2 + n))
+    texts = [t for _, t in c["events"]]
+    nodes = ", ".join(str(i) for i in range(2, 2 + n))
+    if profile == "cia402":
+        assert any(t.startswith(f"cia402: start-up over SDO on nodes {nodes}") for t in texts)
+        assert f"cia402: OPERATION ENABLED in CST on nodes {nodes}" in texts
+        assert c["drive_io"]["drive_state"] == ["OPERATION ENABLED"] * n
+    else:
+        assert f"odrive: heartbeats show CLOSED_LOOP_CONTROL on nodes {nodes}" in texts
+    assert any("shut-down (disable)" in t for t in texts)  # the launcher's Disable: zero torque, drives off
+
+
+@pytest.mark.parametrize("name,load", [("puma-odrive", "81%"), ("ur5-cia402", "133%")])
+def test_a_rate_the_drive_bus_cannot_carry_is_refused_in_one_line_with_the_ways_out(tmp_path, name, load):
+    r = bsm("run", "--config", str(ARM / f"{name}.yaml"), "--timing", "realtime", "--ctrl-hz", "1000",
+            "--bus", "udp-netns", "--out", str(tmp_path / "out"))
+    assert r.returncode == 2 and not (tmp_path / "out").exists()
+    line = r.stderr.strip().splitlines()[-1]
+    assert len(r.stderr.strip().splitlines()) == 1 and f"{load} of the 1 Mbit/s CAN bus" in line
+    assert "ways out: a lower controller.rate_hz" in line and "a second bus" in line
+
+
+@pytest.mark.parametrize("ids,why", [([2, 3, 3], "bus.node_ids: every joint needs its own node id"),
+                                     ([2, 3], "bus.node_ids: one entry per joint, 3 (got 2)"),
+                                     ([2, 3, 64], "bus.node_ids"),
+                                     ([2, 1, 4], "bus.node_ids[1]: must be in [2, ")])
+def test_node_ids_are_validated_in_one_line_naming_the_field(tmp_path, ids, why):
+    from hil_contracts.scenario import load_scenario
+    from hil_contracts.schema import ConfigError
+
+    raw = yaml.safe_load((ARM / "puma-odrive.yaml").read_text())
+    raw["model"]["urdf"] = str(ARM / raw["model"]["urdf"])
+    raw["bus"]["node_ids"] = ids
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError) as e:
+        load_scenario(path)
+    assert why in str(e.value) and "\n" not in str(e.value)
+
+
+class _Decoupled:
+    """n unit inertias without gravity: the emulator's arm when only the bus is under test (no plant runs)."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.joint_names = n, tuple(f"j{i}" for i in range(n))
+
+    def accel(self, q, dq, r):  # noqa: ANN001, ANN201, ARG002
+        return list(r)
+
+    def accel_array(self, q, dq, r):  # noqa: ANN001, ANN201, ARG002
+        return np.asarray(r, dtype=float)
+
+
+def _no_master_watch(node, watch_params):  # noqa: ANN001, ANN202
+    def wrapped() -> None:
+        watch_params()
+        node.hb_consumer_s = 0.0  # (the SYNC and master-heartbeat watches are tests/test_cia402.py's)
+
+    return wrapped
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("name,j,want", [
+    ("ur5-cia402", 3, "cia402: not OPERATION ENABLED 1 s after start-up: node 5 SWITCH ON DISABLED"),
+    ("puma-odrive", 1, "odrive: not in closed loop 1 s after start-up: node 3 IDLE")])
+def test_a_node_that_never_enables_is_named_in_one_line(tmp_path, capsys, name, j, want):
+    """The controller (firmware_py.arm_drive_node) against the emulated nodes (plant_emulator.realtime_n), both in
+    threads on a virtual bus: node j ignores every command (CiA 402: its controlwords; ODrive: every frame to its axis),
+    so it never enables; the start-up timeout faults the controller in one line naming that node alone."""
+    import can
+
+    from can_dbc import codec
+    from firmware_py import arm_drive_node
+    from hil_contracts.scenario import load_scenario
+    from plant_emulator.realtime_n import RealtimeN
+
+    sc = load_scenario(ARM / f"{name}.yaml")
+    done = threading.Event()
+    stop = types.SimpleNamespace(flag=False)
+    channel = f"never-enables-{uuid.uuid4().hex[:8]}"
+    ctl_bus, emu_bus, operator = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    try:
+        emu = RealtimeN(sc, emu_bus, arm=_Decoupled(sc.n))
+        if sc.bus.profile == "cia402":
+            emu.profile.nodes[j].on_controlword = lambda cw: None
+            for node in emu.profile.nodes:  # the two threads share one GIL: a gap there is not a lost master
+                node.sync_loss_cycles = 1000
+                node._watch_params = _no_master_watch(node, node._watch_params)
+        else:
+            prof = emu.profile  # its frames reach no axis (counted unknown): it stays IDLE
+            prof._axis_of = {fid: hit for fid, hit in prof._axis_of.items() if hit[0] != j}
+        th_e = threading.Thread(target=emu.run_realtime, args=(done.is_set,), daemon=True)
+        th_e.start()
+        args = types.SimpleNamespace(timing="realtime", dry_run=False, out=str(tmp_path))
+        th_c = threading.Thread(target=arm_drive_node.run, args=(args, sc, ctl_bus, stop, []), daemon=True)
+        th_c.start()
+        time.sleep(0.1)
+        operator.send(can.Message(arbitration_id=codec.ENABLE_ID, data=codec.encode_enable(codec.REQUEST_ENABLE, 0),
+                                  is_extended_id=False))
+        err, t_end = "", time.monotonic() + 60.0
+        while "firmware_py.arm_node: " not in err and time.monotonic() < t_end and th_c.is_alive():
+            time.sleep(0.05)
+            err += capsys.readouterr().err
+        stop.flag = True
+        done.set()
+        th_c.join(10.0)
+        th_e.join(10.0)
+    finally:
+        for b in (emu_bus, operator):
+            b.shutdown()
+    lines = [ln for ln in err.splitlines() if ln.startswith("firmware_py.arm_node: ")]
+    assert len(lines) == 1, err
+    assert want in lines[0]
+    others = [f"node {i} " for i in sc.bus.node_ids if i != sc.bus.node_ids[j]]
+    assert not any(o in lines[0] for o in others), lines[0]  # the one that never enabled, not the others
+    info = json.loads((tmp_path / "controller.json").read_text())
+    assert info["fault"] == lines[0].removeprefix("firmware_py.arm_node: ") and info["torque_sent"] == 0
+
+
+@needs_netns
+@pytest.mark.integration
+def test_realtime_smoke_over_three_odrive_axes(tmp_path):
+    """One short realtime run, asserting only what a host stall cannot flip: it ran, frames flowed both ways,
+    both logs were finalised and the verdict was judged (the verdict itself: docs/arm.md's measured runs)."""
+    r = bsm("run", "--no-fail", "--config", str(ARM / "puma-odrive.yaml"), "--bus", "udp-netns", "--timing",
+            "realtime", "--duration", "1.0", "--out", str(tmp_path), "--no-plots", "--quiet")
+    assert r.returncode == 0, r.stdout + r.stderr
+    hil = json.loads((tmp_path / "hil.json").read_text())
+    c, e = hil["controller"], hil["emulator"]
+    assert hil["timing"] == "realtime" and hil["verdict"] in ("HELD", "NOT HELD")
+    assert e["samples_sent"] > 0 and c["counters"]["encoder_ok"] >= 3  # estimates in, at the controller
+    assert c["torque_sent"] > 0 and e["counters"]["torque_ok"] > 0    # torques in, at the drives
+    assert any("heartbeats show CLOSED_LOOP_CONTROL on nodes 2, 3, 4" in t for _, t in c["events"])
+    assert (tmp_path / "metrics.json").exists() and (tmp_path / "timeseries.csv").exists()
