@@ -85,6 +85,22 @@ def test_the_can_fd_layout_round_trips_and_rejects_a_wrong_length_or_crc():
     assert lay.bus_load(1000.0) < arm_frames.layout(6).bus_load(1000.0) / 4
 
 
+def lockstep_and_sim(tmp_path, name: str, n: int, duration: float, seed: int, *extra: str):  # noqa: ANN001, ANN201
+    """`bsm-hil run --timing lockstep` of config/arm/NAME.yaml joined as the sim's series, and `sim`'s own."""
+    from hil_contracts.scenario import load_scenario
+    from tools.hil.arm_run import series
+    from tools.sim.simulator_n import simulate_arm
+
+    r = bsm("run", "--config", str(ARM / f"{name}.yaml"), "--bus", "udp-netns", "--timing", "lockstep",
+            "--duration", f"{duration:g}", "--seed", str(seed), "--out", str(tmp_path), "--no-plots", "--quiet",
+            *extra)
+    assert r.returncode == 0, r.stdout + r.stderr
+    over_bus = series(n, np.load(tmp_path / "controller" / "controller.npy"),
+                      np.load(tmp_path / "emulator" / "emulator.npy"))
+    sc = load_scenario(ARM / f"{name}.yaml").with_overrides(duration_s=duration, seed=seed)
+    return over_bus, simulate_arm(sc).series
+
+
 def test_realtime_refuses_a_rate_the_groups_do_not_fit_and_names_the_ways_out(tmp_path):
     r = bsm("run", "--config", str(ARM / "ur5-1k.yaml"), "--timing", "realtime", "--bus", "udp-netns",
             "--out", str(tmp_path))
@@ -97,17 +113,7 @@ def test_realtime_refuses_a_rate_the_groups_do_not_fit_and_names_the_ways_out(tm
 @pytest.mark.parametrize("name,n,fd", [("ur5-1k", 6, False), ("puma560-3dof-1k", 3, False), ("ur5-1k", 6, True)])
 def test_the_arm_in_lockstep_over_the_bus_is_bit_identical_to_the_sim(tmp_path, name, n, fd):
     """The 6-DOF arm, a 3-DOF one whose last group carries one joint, and the 6-DOF arm over CAN FD."""
-    from hil_contracts.scenario import load_scenario
-    from tools.hil.arm_run import series
-    from tools.sim.simulator_n import simulate_arm
-
-    r = bsm("run", "--config", str(ARM / f"{name}.yaml"), "--bus", "udp-netns", "--timing", "lockstep",
-            "--duration", "0.3", "--seed", "3", "--out", str(tmp_path), "--no-plots", "--quiet",
-            *(["--can-fd"] if fd else []))
-    assert r.returncode == 0, r.stdout + r.stderr
-    over_bus = series(n, np.load(tmp_path / "controller" / "controller.npy"),
-                      np.load(tmp_path / "emulator" / "emulator.npy"))
-    in_process = simulate_arm(load_scenario(ARM / f"{name}.yaml").with_overrides(duration_s=0.3, seed=3)).series
+    over_bus, in_process = lockstep_and_sim(tmp_path, name, n, 0.3, 3, *(["--can-fd"] if fd else []))
     assert over_bus.shape == in_process.shape == (301, 1 + 6 * n)
     assert np.array_equal(over_bus, in_process)  # bit for bit, every column, every tick
     hil = json.loads((tmp_path / "hil.json").read_text())

@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from tests.helpers import CONFIG
-from tests.test_arm_bus import bsm, needs_netns
+from tests.test_arm_bus import bsm, lockstep_and_sim, needs_netns
 
 pytest.importorskip("pinocchio")
 ARM = CONFIG / "arm"
@@ -26,16 +26,7 @@ ARM = CONFIG / "arm"
 @pytest.mark.integration
 @pytest.mark.parametrize("name,n,profile", [("puma-odrive", 3, "odrive-cansimple"), ("ur5-cia402", 6, "cia402")])
 def test_lockstep_over_one_drive_node_per_joint_is_bit_identical_to_the_sim(tmp_path, name, n, profile):
-    from hil_contracts.scenario import load_scenario
-    from tools.hil.arm_run import series
-    from tools.sim.simulator_n import simulate_arm
-
-    r = bsm("run", "--config", str(ARM / f"{name}.yaml"), "--bus", "udp-netns", "--timing", "lockstep",
-            "--duration", "0.2", "--seed", "2", "--out", str(tmp_path), "--no-plots", "--quiet")
-    assert r.returncode == 0, r.stdout + r.stderr
-    over_bus = series(n, np.load(tmp_path / "controller" / "controller.npy"),
-                      np.load(tmp_path / "emulator" / "emulator.npy"))
-    in_process = simulate_arm(load_scenario(ARM / f"{name}.yaml").with_overrides(duration_s=0.2, seed=2)).series
+    over_bus, in_process = lockstep_and_sim(tmp_path, name, n, 0.2, 2)
     assert over_bus.shape == in_process.shape == (101, 1 + 6 * n)
     assert np.array_equal(over_bus, in_process)  # bit for bit, every column, every tick
     hil = json.loads((tmp_path / "hil.json").read_text())
