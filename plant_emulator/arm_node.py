@@ -123,6 +123,10 @@ def _drive_bus(args, sc, bus, stop) -> int:  # noqa: ANN001
     emu = RealtimeN(sc, bus)
     rx_filter = filter_bus(bus, emu.profile.OWN_IDS, emu.profile.RX_IDS)
     info: dict = {"timing": args.timing, "profile": str(sc.bus.profile), "rx_filter": rx_filter}
+    if args.timing == "realtime":  # before "ready": mlockall takes 0.1-0.3 s, and the drives must answer the
+        from hil_contracts.rt import setup_realtime  # controller's start-up (SDO: 0.2 s each) from the Enable on
+
+        info["realtime_setup"] = setup_realtime(70 if args.cpu is not None else 80, args.cpu)
     print("ready", flush=True)
     if args.timing == "lockstep":
         n_ticks = int(round(sc.run.duration_s * sc.controller.rate_hz)) + 1
@@ -130,9 +134,6 @@ def _drive_bus(args, sc, bus, stop) -> int:  # noqa: ANN001
         info.update(samples_sent=len(emu.rows) + (1 if emu.rows or done else 0), stale=0,
                     watchdog_trips=0, completed=done)
     else:
-        from hil_contracts.rt import setup_realtime
-
-        info["realtime_setup"] = setup_realtime(70 if args.cpu is not None else 80, args.cpu)
         info.update(emu.run_realtime(lambda: stop.flag))
     info.update(counters=emu.c.as_dict(), events=emu.events, drives=emu.profile.report(),
                 answers=emu.c.torque_ok)

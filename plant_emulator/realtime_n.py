@@ -8,7 +8,7 @@ plant, on the world clock.
   the schedule's instant (m T - delay_up - jitter) and each axis' Get_Encoder_Estimates goes out delay_up later.
   A send later than min(T/4, 0.5 ms) pauses the world by its lateness (counted), as the bsm-hil arm node does.
 - CiA 402 (SYNC): the master is the clock. Sample 0 is the first SYNC after every node is OPERATION ENABLED (world
-  t = 0 at its kernel arrival); sample m is latched at SYNC m's arrival plus the jitter j_m and every node's TPDO1
+  t = 0 when it is read); sample m is latched at world m T plus the jitter j_m and every node's TPDO1
   goes out delay_up after that (plant_emulator.cia402_drive's rule).
 - A torque (Set_Input_Torque, RPDO1) acts delay_down after its frame's kernel arrival, saturated per drive; a drive
   that disarms, faults or whose watchdog trips (ODrive's axis watchdog; CiA 402: the SYNC and heartbeat watches,
@@ -81,10 +81,11 @@ class RealtimeN(LockstepN):
             synced, in_sample = False, 0.0
             if msg is not None:
                 if on_sync and is_armed and msg.arbitration_id == co.SYNC_ID:
-                    # world clock: SYNC m is world m T (sample 0 the first SYNC once every node is enabled); the
-                    # world is anchored at each SYNC's arrival, so neither process' stall is integrated as time
+                    # world clock: SYNC m is world m T (sample 0 the first SYNC once every node is enabled), anchored
+                    # when it is read: neither process' stall, nor the time a SYNC queued while this process was
+                    # busy (a loaded host), is integrated as time, nor seen by the SYNC watch as a lost master
                     t0, synced = 0.0, True
-                    base = arrival - m * period
+                    base = woke - m * period
                     w = woke - base
                 w_arr = m * period if synced else min(w, arrival - base)
                 code = prof.frame(msg, w_arr if synced else w, w)

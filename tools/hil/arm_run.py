@@ -162,6 +162,9 @@ def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay:
     except (OSError, ValueError) as e:
         print(f"bsm-hil: the processes left no log ({e})", file=sys.stderr)
         return 1
+    if len(emu) == 0:  # the drives never armed (a drive bus' start-up failed): nothing ran to judge
+        print(f"bsm-hil: the emulator took no sample (controller fault: {info_c.get('fault')})", file=sys.stderr)
+        return 1
     res = SimResultN(sc, series(sc.n, ctl, emu), tuple(0 for _ in range(sc.n)),
                      int(ctl[:, 4 * sc.n + 1].max()) if len(ctl) else 0, wall)
     summary = write_sim_outputs(out, {sc.controller.law: res}, plots=not args.no_plots)
