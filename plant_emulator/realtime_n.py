@@ -28,7 +28,6 @@ from plant_emulator.drive_host import OFF, SYNC, TORQUE
 from plant_emulator.lockstep_n import LockstepN
 
 SPIN_S = 60e-6  # wake this long before a send and spin the rest
-CATCH_UP_S = 200e-6  # while idle the plant is integrated towards now in steps of this much plant time
 BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
 
 
@@ -56,15 +55,14 @@ class RealtimeN(LockstepN):
         t0 = None        # world instant of the plant's t = 0
         is_armed = False
         m, t_m = 0, sched.sample_time(0)
-        next_status = 0.0
+        next_status = last_check = 0.0
         while not stopped() and not self.stop:
             w = mono() - base
             due = w + 0.25 * period
             if t0 is not None and not on_sync:
                 due = min(due, t0 + t_m + delay_up - SPIN_S)
             due = min(due, next_status, prof.watchdog_due())
-            behind = t0 is not None and w - t0 - plant.t > CATCH_UP_S
-            timeout = 0.0 if behind or due <= w else due - w
+            timeout = 0.0 if due <= w else due - w
             t_call = mono()
             msg = bus.recv(timeout)
             woke = mono()
@@ -75,9 +73,6 @@ class RealtimeN(LockstepN):
                 info["world_pauses"] += 1
                 info["world_paused_s"] += late
             w = woke - base
-            if behind:  # integrate towards now in small steps while idle, so that a sample costs little at its
-                # instant (never past the next sample's grid instant; a torque acts delay_down after now or later)
-                plant.advance_to(min(w - t0, plant.t + CATCH_UP_S, t_m if not on_sync else m * period))
             synced, in_sample = False, 0.0
             if msg is not None:
                 if on_sync and is_armed and msg.arbitration_id == co.SYNC_ID:
@@ -117,13 +112,18 @@ class RealtimeN(LockstepN):
             if w >= next_status:
                 prof.send_status()
                 next_status = w + min(prof.status_every_s, 1.0)
-            busy = mono() - woke - in_sample  # a wake-up's work is ~0.2 ms (a catch-up step): longer is a stall
+            busy = mono() - woke - in_sample  # a wake-up's work (a frame, a send) is tens of us: longer is a stall
             if busy > BUSY_STALL_S and t0 is not None:
                 base += busy
                 w -= busy
                 info["world_pauses"] += 1
                 info["world_paused_s"] += busy
-            if not synced and prof.check_watchdog(w, t0 is not None):  # (a backlog of SYNCs first)
+            check = msg is None or w - last_check >= period
+            if check:
+                last_check = w
+            if check and prof.check_watchdog(w, t0 is not None):
+                # the watches once the backlog is read (at least once a period): frames that queued while this
+                # process was busy are not a silence of the controller
                 info["watchdog_trips"] += 1
                 plant.torque_off()
                 plant.schedule_torque(plant.t, prof.tau)
