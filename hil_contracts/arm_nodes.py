@@ -2,8 +2,10 @@
 line, the scenario with the launcher's overrides, the bus, the SIGTERM that ends them, and their log.
 
 Why apart from the two-link processes: those are unrolled for two joints on their hot path and carry the
-drive profiles, the world clock and the injections; the N-joint nodes speak only the bsm-hil arm profile
-(can_dbc.arm_frames), lockstep and realtime (docs/arm.md says what they leave out).
+drive profiles, the world clock and the injections; the N-joint nodes speak the bsm-hil arm profile
+(can_dbc.arm_frames) or, for a scenario with a drive bus, one ODrive axis / CiA 402 node per joint
+(firmware_py.arm_drive_node, plant_emulator.realtime_n), lockstep and realtime (docs/arm.md says what they leave
+out).
 """
 
 from __future__ import annotations

@@ -13,6 +13,11 @@ plant, on the world clock.
 - A torque (Set_Input_Torque, RPDO1) acts delay_down after its frame's kernel arrival, saturated per drive; a drive
   that disarms, faults or whose watchdog trips (ODrive's axis watchdog; CiA 402: the SYNC and heartbeat watches,
   EMCY) takes its own torque off at once, the others keep theirs.
+- World pauses (counted in world_pauses / world_paused_s): a wake-up later than min(T/4, 0.5 ms), a wake-up that
+  worked longer than 1 ms, a send later than that. On CiA 402 a TPDO1 sent late because the plant took long to
+  integrate its period counts too (the 6-DOF arm: ~1 ms per 2 ms period), and lasts until the next SYNC anchors
+  the world again. The plant is integrated only at a sample (an idle catch-up loop at SCHED_FIFO starved the
+  controller on a shared 2-vCPU host: 3 of 3 ODrive runs NOT HELD, against HELD without it).
 
 Logged per sample (rows): t, q, dq (the truth at the sample) and the torque acting after it, as the bsm-hil arm node.
 """
