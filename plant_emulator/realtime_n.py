@@ -15,9 +15,10 @@ plant, on the world clock.
   EMCY) takes its own torque off at once, the others keep theirs.
 - World pauses (counted in world_pauses / world_paused_s): a wake-up later than min(T/4, 0.5 ms), a wake-up that
   worked longer than 1 ms, a send later than that. On CiA 402 a TPDO1 sent late because the plant took long to
-  integrate its period counts too (the 6-DOF arm: ~1 ms per 2 ms period), and lasts until the next SYNC anchors
-  the world again. The plant is integrated only at a sample (an idle catch-up loop at SCHED_FIFO starved the
-  controller on a shared 2-vCPU host: 3 of 3 ODrive runs NOT HELD, against HELD without it).
+  integrate counts too, and lasts until the next SYNC anchors the world again. CiA 402 integrates each period
+  once the cycle's last RPDO1 is in (nothing acts on the arm before the next SYNC); ODrive at the sample. No idle
+  catch-up loop: one at SCHED_FIFO starved the controller on a shared 2-vCPU host (3 of 3 ODrive runs NOT HELD,
+  against HELD without it).
 
 Logged per sample (rows): t, q, dq (the truth at the sample) and the torque acting after it, as the bsm-hil arm node.
 """
@@ -58,7 +59,7 @@ class RealtimeN(LockstepN):
         epoch_off = time.time() - base
         q0 = tuple(enc.to_counts(float(x)) for x in plant.q)
         t0 = None        # world instant of the plant's t = 0
-        is_armed = False
+        is_armed = synced_once = False
         m, t_m = 0, sched.sample_time(0)
         next_status = last_check = 0.0
         while not stopped() and not self.stop:
@@ -84,10 +85,11 @@ class RealtimeN(LockstepN):
                     # world clock: SYNC m is world m T (sample 0 the first SYNC once every node is enabled), anchored
                     # when it is read: neither process' stall, nor the time a SYNC queued while this process was
                     # busy (a loaded host), is integrated as time, nor seen by the SYNC watch as a lost master
-                    t0, synced = 0.0, True
+                    t0, synced, synced_once = 0.0, True, True
                     base = woke - m * period
                     w = woke - base
                 w_arr = m * period if synced else min(w, arrival - base)
+                cycles = prof.c.torque_ok
                 code = prof.frame(msg, w_arr if synced else w, w)
                 if code == SYNC and not synced:
                     prof.send_counts(q0, 0)  # the held arm (the TPDO1s carry the 402 statusword)
@@ -105,6 +107,11 @@ class RealtimeN(LockstepN):
                     m += 1
                 elif code == TORQUE and t0 is not None:
                     plant.schedule_torque(max(w_arr - t0 + delay_down, plant.t), prof.tau)
+                    if on_sync and prof.c.torque_ok > cycles and synced_once:
+                        # the cycle's last RPDO1: nothing acts on the arm before the next SYNC, world m T on the
+                        # grid, so the period is integrated now, while the bus is idle (the TPDO1s then go out
+                        # delay_up after the SYNC, not after a period's integration: ~1 ms for the 6-DOF arm)
+                        plant.advance_to(max(plant.t, m * period))
                 elif code == OFF:
                     plant.torque_off()
                     plant.schedule_torque(plant.t, prof.torque_kept())
