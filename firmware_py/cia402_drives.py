@@ -31,6 +31,7 @@ from firmware_py.bus_io import node_list
 _WAITING, _ENABLED, _FAULT = codec.STATE_WAITING_ENCODER, codec.STATE_ENABLED, codec.STATE_FAULT
 
 SDO_TIMEOUT_S = 0.2      # one expedited transfer (CiA 301 leaves it to the application)
+LOCKSTEP_SDO_TIMEOUT_S = 5.0  # lockstep has no time: only a dead emulator (a loaded CI host may stall it 0.2 s)
 HEARTBEAT_MS = 50        # the drives' producer time 0x1017
 HEARTBEAT_LOST = 3       # producer periods without a heartbeat: the drive is lost
 MASTER_HB_MS = 100       # the drives' consumer time 0x1016 for this master's heartbeat (sent with the status)
@@ -138,12 +139,13 @@ class Cia402Management:
         self._sdo_wait, self._sdo_reply = (j, index, sub), None
         try:
             self._send(co.SDO_RX_BASE + n, struct.pack("<BHB4s", cmd, index, sub, payload))
-            deadline = time.monotonic() + SDO_TIMEOUT_S
+            wait = LOCKSTEP_SDO_TIMEOUT_S if self.lockstep else SDO_TIMEOUT_S
+            deadline = time.monotonic() + wait
             while self._sdo_reply is None:
                 left = deadline - time.monotonic()
                 msg = self.recv(left) if left > 0 else None
                 if msg is None:
-                    raise Cia402Error(f"cia402: node {n}: SDO {what} {name}: no answer in {SDO_TIMEOUT_S:g} s")
+                    raise Cia402Error(f"cia402: node {n}: SDO {what} {name}: no answer in {wait:g} s")
                 self.handle(msg)
             reply = self._sdo_reply
         finally:
