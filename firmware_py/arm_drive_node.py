@@ -75,6 +75,7 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
     clock = None
     next_hb = next_feed = 0.0
     zeros = [0.0] * n
+    n_dry = int(round(sc.run.duration_s * c.rate_hz)) + 1
     while not stop.flag:
         if cia and realtime and io.started:  # the master's cycle: SYNC at the tick, then every node's TPDO1
             if clock is None or io.reanchor:  # (again after the blocking SDO start-up)
@@ -144,6 +145,8 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
         io.send_torques(tau, not law.faulted)
         info["torque_sent"] += 1
         law.log(tau, t_work)
+        if args.dry_run and info["torque_sent"] >= n_dry:  # a dry run ends after its duration of ticks
+            break
     if io.started:
         io.enable_wanted = False
         io.service(_WAITING)  # the drives off before the log: zero torque, IDLE / disable operation
