@@ -110,8 +110,11 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
         why = io.service(state)
         if why is not None and state != _FAULT:
             state = _FAULT
-            law.fault(why)
-            print(f"firmware_py.arm_node: {why}", file=sys.stderr, flush=True)
+            if law.k >= n_dry - 1:  # after the run's last tick (the emulator has ended: its heartbeats stop)
+                events.append((time.time(), f"after the run's end: {why}"))
+            else:
+                law.fault(why)
+                print(f"firmware_py.arm_node: {why}", file=sys.stderr, flush=True)
             io.service(_FAULT)  # shut the drives down now: zero torque first
         if cia and io.started and time.monotonic() >= next_hb:
             io.send_status(state, 0, 0, 0)  # the master's heartbeat (the nodes' consumer 0x1016 watches it)

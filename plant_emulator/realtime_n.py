@@ -34,6 +34,7 @@ from plant_emulator.drive_host import OFF, SYNC, TORQUE
 from plant_emulator.lockstep_n import LockstepN
 
 SPIN_S = 60e-6  # wake this long before a send and spin the rest
+HEARTBEAT_S = 0.05  # CiA 402: every node's heartbeat at least this often (its producer time, set by the master)
 BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
 
 
@@ -67,7 +68,7 @@ class RealtimeN(LockstepN):
             due = w + 0.25 * period
             if t0 is not None and not on_sync:
                 due = min(due, t0 + t_m + delay_up - SPIN_S)
-            due = min(due, next_status, prof.watchdog_due())
+            due = min(due, next_status - base, prof.watchdog_due())
             timeout = 0.0 if due <= w else due - w
             t_call = mono()
             msg = bus.recv(timeout)
@@ -111,7 +112,9 @@ class RealtimeN(LockstepN):
                         # the cycle's last RPDO1: nothing acts on the arm before the next SYNC, world m T on the
                         # grid, so the period is integrated now, while the bus is idle (the TPDO1s then go out
                         # delay_up after the SYNC, not after a period's integration: ~1 ms for the 6-DOF arm)
+                        t_in = mono()
                         plant.advance_to(max(plant.t, m * period))
+                        in_sample = mono() - t_in
                 elif code == OFF:
                     plant.torque_off()
                     plant.schedule_torque(plant.t, prof.torque_kept())
@@ -121,18 +124,18 @@ class RealtimeN(LockstepN):
                 self.event("every drive armed: the world runs")
                 if not on_sync:
                     t0 = w + 2 * period
-            if w >= next_status:
+            if woke >= next_status:  # heartbeats on the wall clock (the master's watch is: 3 x 50 ms awake)
                 prof.send_status()
-                next_status = w + min(prof.status_every_s, 1.0)
+                next_status = woke + min(prof.status_every_s, HEARTBEAT_S)
             busy = mono() - woke - in_sample  # a wake-up's work (a frame, a send) is tens of us: longer is a stall
             if busy > BUSY_STALL_S and t0 is not None:
                 base += busy
                 w -= busy
                 info["world_pauses"] += 1
                 info["world_paused_s"] += busy
-            check = msg is None or w - last_check >= period
+            check = msg is None or woke - last_check >= period
             if check:
-                last_check = w
+                last_check = woke
             if check and prof.check_watchdog(w, t0 is not None):
                 # the watches once the backlog is read (at least once a period): frames that queued while this
                 # process was busy are not a silence of the controller
