@@ -34,6 +34,7 @@ from plant_emulator.drive_host import OFF, SYNC, TORQUE
 from plant_emulator.lockstep_n import LockstepN
 
 SPIN_S = 60e-6  # wake this long before a send and spin the rest
+NO_SYNC_END_S = 2.0  # CiA 402: the world is the master's SYNC; none for this long (wall) after the first: it ended
 HEARTBEAT_S = 0.05  # CiA 402: every node's heartbeat at least this often (its producer time, set by the master)
 BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
 
@@ -62,7 +63,7 @@ class RealtimeN(LockstepN):
         t0 = None        # world instant of the plant's t = 0
         is_armed = synced_once = False
         m, t_m = 0, sched.sample_time(0)
-        next_status = last_check = 0.0
+        next_status = last_check = last_sync = 0.0
         while not stopped() and not self.stop:
             w = mono() - base
             due = w + 0.25 * period
@@ -82,6 +83,8 @@ class RealtimeN(LockstepN):
             w = woke - base
             synced, in_sample = False, 0.0
             if msg is not None:
+                if on_sync and msg.arbitration_id == co.SYNC_ID:
+                    last_sync = woke
                 if on_sync and is_armed and msg.arbitration_id == co.SYNC_ID:
                     # world clock: SYNC m is world m T (sample 0 the first SYNC once every node is enabled), anchored
                     # when it is read: neither process' stall, nor the time a SYNC queued while this process was
@@ -118,6 +121,9 @@ class RealtimeN(LockstepN):
                 elif code == OFF:
                     plant.torque_off()
                     plant.schedule_torque(plant.t, prof.torque_kept())
+            if t0 is not None and on_sync and woke - last_sync > NO_SYNC_END_S:  # the master stopped (a fault, a
+                self.event(f"no SYNC for {NO_SYNC_END_S:g} s: the run ends")  # shut-down): its world ended there
+                break
             if not is_armed and self.armed():
                 is_armed = True
                 info["armed_at_s"] = w

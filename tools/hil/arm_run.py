@@ -110,6 +110,8 @@ def run_arm(args: Any, sc: Any) -> int:
         t0 = time.monotonic()
         bus.send(_operator(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0)))
         span = duration + 10.0 if args.timing == "realtime" else max(60.0, 40 * duration + 30)
+        if args.timing == "realtime" and hasattr(lay, "words"):  # a drive bus on the world clock may run slower
+            span = 2.0 * duration + 10.0  # than the wall (its pauses: hil.json wall_s, world_paused_s)
         while procs[1].poll() is None:  # the emulator ends by itself once the world covered the duration
             if procs[0].poll() is not None:  # the controller died: E-stop first (the drives zero their torque)
                 bus.send(_operator(codec.ESTOP_ID, codec.encode_estop(codec.Source.OPERATOR, 0, 0)))
