@@ -63,7 +63,7 @@ class RealtimeN(LockstepN):
         t0 = None        # world instant of the plant's t = 0
         is_armed = synced_once = False
         m, t_m = 0, sched.sample_time(0)
-        next_status = last_check = last_sync = 0.0
+        next_status = last_check = last_sync = last_apply = 0.0
         while not stopped() and not self.stop:
             w = mono() - base
             due = w + 0.25 * period
@@ -110,7 +110,10 @@ class RealtimeN(LockstepN):
                         info["world_paused_s"] += late
                     m += 1
                 elif code == TORQUE and t0 is not None:
-                    plant.schedule_torque(max(w_arr - t0 + delay_down, plant.t), prof.tau)
+                    # never before a torque already queued: a frame read after a world pause has an arrival
+                    # earlier than the pause's end, and must not be overridden by an older one still queued
+                    last_apply = max(w_arr - t0 + delay_down, plant.t, last_apply)
+                    plant.schedule_torque(last_apply, prof.tau)
                     if on_sync and prof.c.torque_ok > cycles and synced_once:
                         # the cycle's last RPDO1: nothing acts on the arm before the next SYNC, world m T on the
                         # grid, so the period is integrated now, while the bus is idle (the TPDO1s then go out
