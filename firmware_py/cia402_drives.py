@@ -26,10 +26,12 @@ import time
 
 from can_dbc import cia402 as co
 from can_dbc import codec
+from firmware_py.bus_io import node_list
 
 _WAITING, _ENABLED, _FAULT = codec.STATE_WAITING_ENCODER, codec.STATE_ENABLED, codec.STATE_FAULT
 
 SDO_TIMEOUT_S = 0.2      # one expedited transfer (CiA 301 leaves it to the application)
+LOCKSTEP_SDO_TIMEOUT_S = 5.0  # lockstep has no time: only a dead emulator (a loaded CI host may stall it 0.2 s)
 HEARTBEAT_MS = 50        # the drives' producer time 0x1017
 HEARTBEAT_LOST = 3       # producer periods without a heartbeat: the drive is lost
 MASTER_HB_MS = 100       # the drives' consumer time 0x1016 for this master's heartbeat (sent with the status)
@@ -54,10 +56,10 @@ class Cia402Error(Exception):
 
 
 class Cia402Management:
-    """Start-up, supervision and shut-down of the two drives (see the module docstring)."""
+    """Start-up, supervision and shut-down of the drives, one per joint (see the module docstring)."""
 
     def service(self, state: int) -> str | None:
-        """Start-up / shut-down / health of the two drives; a returned reason faults the Firmware."""
+        """Start-up / shut-down / health of the drives; a returned reason faults the Firmware."""
         if self.dry_run:
             return None
         if self._prev_state == _FAULT and state == _WAITING:
@@ -94,29 +96,31 @@ class Cia402Management:
                     return self._why_not(f"node {n} heartbeat shows NMT "
                                          f"{co.NMT_NAMES.get(self.hb_state[j], self.hb_state[j])}")
         if not self.ready:
-            for j in range(2):
+            for j in range(self.n_axes):
                 if self._tpdo_since_start[j]:
                     s = self.drive_state[j]
                     self.cw[j] = (co.CW_SWITCH_ON if s == co.READY_TO_SWITCH_ON else
                                   co.CW_ENABLE_OPERATION if s in (co.SWITCHED_ON, co.OPERATION_ENABLED) else
                                   co.CW_SHUTDOWN)
-            if all(self._tpdo_since_start[j] and self.drive_state[j] == co.OPERATION_ENABLED for j in range(2)):
+            if all(self._tpdo_since_start[j] and self.drive_state[j] == co.OPERATION_ENABLED
+                   for j in range(self.n_axes)):
                 self.ready = True
                 if self.lockstep:
                     # the first pair showing OPERATION ENABLED is sample 0 (the emulator's first latched)
                     self.sample_index = self.last_counter = 0
-                self.event(f"cia402: OPERATION ENABLED in CST on nodes {self.nodes[0]} and {self.nodes[1]}")
+                self.event(f"cia402: OPERATION ENABLED in CST on nodes {node_list(self.nodes)}")
             elif not self.lockstep and time.monotonic() - self._start_mono > self.cfg.startup_timeout_s:
                 return self._why_not(f"not OPERATION ENABLED {self.cfg.startup_timeout_s:g} s after start-up")
             return None
-        for j in range(2):
+        for j in range(self.n_axes):
             if self.drive_state[j] != co.OPERATION_ENABLED:
                 return self._why_not("left OPERATION ENABLED")
         return None
 
     def _why_not(self, what: str) -> str:
         parts = [f"node {n} {co.STATE_NAMES[self.drive_state[j]]} (statusword 0x{self.statusword[j]:04X})"
-                 for j, n in enumerate(self.nodes)]
+                 for j, n in enumerate(self.nodes)
+                 if self.n_axes == 2 or self.drive_state[j] != co.OPERATION_ENABLED]  # N: the nodes at fault
         return f"cia402: {what}: " + "; ".join(parts)
 
     # --- SDO (expedited client) --------------------------------------------------------------------
@@ -135,12 +139,13 @@ class Cia402Management:
         self._sdo_wait, self._sdo_reply = (j, index, sub), None
         try:
             self._send(co.SDO_RX_BASE + n, struct.pack("<BHB4s", cmd, index, sub, payload))
-            deadline = time.monotonic() + SDO_TIMEOUT_S
+            wait = LOCKSTEP_SDO_TIMEOUT_S if self.lockstep else SDO_TIMEOUT_S
+            deadline = time.monotonic() + wait
             while self._sdo_reply is None:
                 left = deadline - time.monotonic()
                 msg = self.recv(left) if left > 0 else None
                 if msg is None:
-                    raise Cia402Error(f"cia402: node {n}: SDO {what} {name}: no answer in {SDO_TIMEOUT_S:g} s")
+                    raise Cia402Error(f"cia402: node {n}: SDO {what} {name}: no answer in {wait:g} s")
                 self.handle(msg)
             reply = self._sdo_reply
         finally:
@@ -159,7 +164,7 @@ class Cia402Management:
 
     def _startup(self) -> None:
         self.ready = False
-        self._tpdo_since_start = [False, False]
+        self._tpdo_since_start = [False] * self.n_axes
         self.emcy.clear()
         for n in self.nodes:
             self._send(co.NMT_ID, co.encode_nmt(co.NMT_PREOP, n))
@@ -198,21 +203,21 @@ class Cia402Management:
             self.sdo(j, 0x6007, value=1)
         self._reset_allowed = False
         now = time.monotonic()
-        self.hb_mono = [now, now]
-        self.hb_stalled = [self.own_stalled_s, self.own_stalled_s]
-        self.hb_state = [-1, -1]
+        self.hb_mono = [now] * self.n_axes
+        self.hb_stalled = [self.own_stalled_s] * self.n_axes
+        self.hb_state = [-1] * self.n_axes
         self._send(co.HEARTBEAT_BASE + co.MASTER_ID, bytes((co.NMT_OPERATIONAL,)))
         for n in self.nodes:
             self._send(co.NMT_ID, co.encode_nmt(co.NMT_START, n))
-        self.cw = [co.CW_SHUTDOWN, co.CW_SHUTDOWN]
-        self._tpdo_n, self._sync0, self._pair_n = [0, 0], self.syncs, 0
-        self._send_rpdo(0, 0)
+        self.cw = [co.CW_SHUTDOWN] * self.n_axes
+        self._tpdo_n, self._sync0, self._pair_n = [0] * self.n_axes, self.syncs, 0
+        self._send_rpdo(*[0] * self.n_axes)
         if self.lockstep:
             self._send(co.SYNC_ID, b"")
         self.started = True
         self.reanchor = True  # the SDO exchange above blocked the loop for ~10 ms: not a stall of ours
         self._start_mono = time.monotonic()
-        self.event(f"cia402: start-up over SDO on nodes {self.nodes[0]}, {self.nodes[1]}: device type, CST, "
+        self.event(f"cia402: start-up over SDO on nodes {', '.join(map(str, self.nodes))}: device type, CST, "
                    f"cycle {period_us} us, rated torque {self.rated_mnm} mN m, max torque {list(self.max_permille)} "
                    f"per mille, heartbeat {HEARTBEAT_MS} ms, PDOs mapped -> NMT start -> shutdown / switch on / "
                    "enable operation")
@@ -238,12 +243,12 @@ class Cia402Management:
                        + ", ".join(f"0x{e >> 16:04X}" for e in entries) + f"; transmission type {ttype})")
 
     def _shutdown(self, why: str) -> None:
-        self.cw = [co.CW_DISABLE_OPERATION, co.CW_DISABLE_OPERATION]
+        self.cw = [co.CW_DISABLE_OPERATION] * self.n_axes
         if self.started:
-            self._send_rpdo(0, 0)
+            self._send_rpdo(*[0] * self.n_axes)
         for n in self.nodes:
             self._send(co.NMT_ID, co.encode_nmt(co.NMT_PREOP, n))
         self.started = False
         self.ready = False
         self.event(f"cia402: shut-down ({why}): zero torque + disable operation -> NMT pre-operational on nodes "
-                   f"{self.nodes[0]}, {self.nodes[1]}")
+                   f"{', '.join(map(str, self.nodes))}")

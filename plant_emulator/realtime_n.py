@@ -1,0 +1,195 @@
+"""The emulated drive bus of an N-joint arm in realtime: one ODrive axis or one CiA 402 node per joint (the two-link
+drive families, plant_emulator.odrive_drive / .cia402_drive, through their frame-level surface) around the N-joint
+plant, on the world clock.
+
+- Before every drive is armed the plant is held: the drives answer the controller's start-up (ODrive: state and
+  mode commands, heartbeats; CiA 402: NMT, SDO, SYNC with TPDO1 carrying the statusword, the 402 state machine).
+- ODrive (a schedule): world t = 0 two periods after the last axis entered torque control; sample m is taken at
+  the schedule's instant (m T - delay_up - jitter) and each axis' Get_Encoder_Estimates goes out delay_up later.
+  A send later than min(T/4, 0.5 ms) pauses the world by its lateness (counted), as the bsm-hil arm node does.
+- CiA 402 (SYNC): the master is the clock. Sample 0 is the first SYNC after every node is OPERATION ENABLED (world
+  t = 0 when it is read); sample m is latched at world m T plus the jitter j_m and every node's TPDO1
+  goes out delay_up after that (plant_emulator.cia402_drive's rule).
+- A torque (Set_Input_Torque, RPDO1) acts delay_down after its frame's kernel arrival, saturated per drive; a drive
+  that disarms, faults or whose watchdog trips (ODrive's axis watchdog; CiA 402: the SYNC and heartbeat watches,
+  EMCY) takes its own torque off at once, the others keep theirs.
+- World pauses (counted in world_pauses / world_paused_s): a wake-up later than min(T/4, 0.5 ms), a wake-up that
+  worked longer than 1 ms, a send later than that. On CiA 402 a TPDO1 sent late because the plant took long to
+  integrate counts too, and lasts until the next SYNC anchors the world again. CiA 402 integrates each period
+  once the cycle's last RPDO1 is in (nothing acts on the arm before the next SYNC); ODrive at the sample. No idle
+  catch-up loop: one at SCHED_FIFO starved the controller on a shared 2-vCPU host (3 of 3 ODrive runs NOT HELD,
+  against HELD without it).
+
+Logged per sample (rows): t, q, dq (the truth at the sample) and the torque acting after it, as the bsm-hil arm node.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from can_dbc import cia402 as co
+from can_dbc import odrive as od
+from plant_emulator.drive_host import OFF, SYNC, TORQUE
+from plant_emulator.lockstep_n import LockstepN
+
+SPIN_S = 60e-6  # wake this long before a send and spin the rest
+NO_SYNC_END_S = 2.0  # CiA 402: the world is the master's SYNC; none for this long (wall) after the first: it ended
+HEARTBEAT_S = 0.05  # CiA 402: every node's heartbeat at least this often (its producer time, set by the master)
+BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
+
+
+class RealtimeN(LockstepN):
+    """LockstepN's drives and plant, run on the world clock (see the module docstring)."""
+
+    def armed(self) -> bool:
+        prof = self.profile
+        if hasattr(prof, "enabled"):  # CiA 402: every node OPERATION ENABLED in CST
+            return all(prof.enabled())
+        return prof.both_closed_loop() and all(a.control_mode == od.CONTROL_MODE_TORQUE for a in prof.axes)  # ODrive
+
+    def run_realtime(self, stopped: Callable[[], bool]) -> dict:
+        sc, prof, plant, bus = self.sc, self.profile, self.drive.plant, self.bus
+        enc, sched, period = self.drive.encoder, self.drive.schedule, self.period
+        on_sync = getattr(prof, "samples_on_sync", False)
+        delay_up, delay_down = sc.sensors.delay_up_s, sc.sensors.delay_down_s
+        duration, pause_after = sc.run.duration_s, min(period / 4, 0.0005)
+        mono = time.monotonic
+        info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "world_pauses": 0, "world_paused_s": 0.0,
+                "max_send_late_us": 0.0, "armed_at_s": None}
+        base = mono()  # world w = mono() - base; a pause moves base on
+        epoch_off = time.time() - base
+        q0 = tuple(enc.to_counts(float(x)) for x in plant.q)
+        t0 = None        # world instant of the plant's t = 0
+        is_armed = synced_once = False
+        m, t_m = 0, sched.sample_time(0)
+        next_status = last_check = last_sync = last_apply = 0.0
+        while not stopped() and not self.stop:
+            w = mono() - base
+            due = w + 0.25 * period
+            if t0 is not None and not on_sync:
+                due = min(due, t0 + t_m + delay_up - SPIN_S)
+            due = min(due, next_status - base, prof.watchdog_due())
+            timeout = 0.0 if due <= w else due - w
+            t_call = mono()
+            msg = bus.recv(timeout)
+            woke = mono()
+            arrival = min(woke, msg.timestamp - epoch_off) if msg is not None and msg.timestamp else woke
+            late = woke - max(t_call, min(t_call + timeout, arrival))
+            if late > pause_after and t0 is not None:  # our own (or the host's) stall: the world pauses
+                base += late
+                info["world_pauses"] += 1
+                info["world_paused_s"] += late
+            w = woke - base
+            synced, in_sample = False, 0.0
+            if msg is not None:
+                if on_sync and msg.arbitration_id == co.SYNC_ID:
+                    last_sync = woke
+                if on_sync and is_armed and msg.arbitration_id == co.SYNC_ID:
+                    # world clock: SYNC m is world m T (sample 0 the first SYNC once every node is enabled), anchored
+                    # when it is read: neither process' stall, nor the time a SYNC queued while this process was
+                    # busy (a loaded host), is integrated as time, nor seen by the SYNC watch as a lost master
+                    t0, synced, synced_once = 0.0, True, True
+                    base = woke - m * period
+                    w = woke - base
+                w_arr = m * period if synced else min(w, arrival - base)
+                cycles = prof.c.torque_ok
+                code = prof.frame(msg, w_arr if synced else w, w)
+                if code == SYNC and not synced:
+                    prof.send_counts(q0, 0)  # the held arm (the TPDO1s carry the 402 statusword)
+                elif code == SYNC:
+                    t_s = m * period + (m * period - delay_up - sched.sample_time(m))  # + the jitter j_m
+                    if t_s > duration:
+                        break
+                    t_in = mono()
+                    late = self._sync_sample(m, max(t_s, plant.t), base + t_s + delay_up, info)
+                    in_sample = mono() - t_in
+                    if late > pause_after:  # this process was away: the world pauses (until the next SYNC)
+                        base += late
+                        info["world_pauses"] += 1
+                        info["world_paused_s"] += late
+                    m += 1
+                elif code == TORQUE and t0 is not None:
+                    # never before a torque already queued: a frame read after a world pause has an arrival
+                    # earlier than the pause's end, and must not be overridden by an older one still queued
+                    last_apply = max(w_arr - t0 + delay_down, plant.t, last_apply)
+                    plant.schedule_torque(last_apply, prof.tau)
+                    if on_sync and prof.c.torque_ok > cycles and synced_once:
+                        # the cycle's last RPDO1: nothing acts on the arm before the next SYNC, world m T on the
+                        # grid, so the period is integrated now, while the bus is idle (the TPDO1s then go out
+                        # delay_up after the SYNC, not after a period's integration: ~1 ms for the 6-DOF arm)
+                        t_in = mono()
+                        plant.advance_to(max(plant.t, m * period))
+                        in_sample = mono() - t_in
+                elif code == OFF:
+                    plant.torque_off()
+                    plant.schedule_torque(plant.t, prof.torque_kept())
+            if t0 is not None and on_sync and woke - last_sync > NO_SYNC_END_S:  # the master stopped (a fault, a
+                self.event(f"no SYNC for {NO_SYNC_END_S:g} s: the run ends")  # shut-down): its world ended there
+                break
+            if not is_armed and self.armed():
+                is_armed = True
+                info["armed_at_s"] = w
+                self.event("every drive armed: the world runs")
+                if not on_sync:
+                    t0 = w + 2 * period
+            if woke >= next_status:  # heartbeats on the wall clock (the master's watch is: 3 x 50 ms awake)
+                prof.send_status()
+                next_status = woke + min(prof.status_every_s, HEARTBEAT_S)
+            busy = mono() - woke - in_sample  # a wake-up's work (a frame, a send) is tens of us: longer is a stall
+            if busy > BUSY_STALL_S and t0 is not None:
+                base += busy
+                w -= busy
+                info["world_pauses"] += 1
+                info["world_paused_s"] += busy
+            check = msg is None or woke - last_check >= period
+            if check:
+                last_check = woke
+            if check and prof.check_watchdog(w, t0 is not None):
+                # the watches once the backlog is read (at least once a period): frames that queued while this
+                # process was busy are not a silence of the controller
+                info["watchdog_trips"] += 1
+                plant.torque_off()
+                plant.schedule_torque(plant.t, prof.tau)
+            if t0 is not None and not on_sync and mono() - base >= t0 + t_m + delay_up - SPIN_S:
+                if t_m > duration:
+                    break
+                t_send = base + t0 + t_m + delay_up
+                while mono() < t_send:
+                    pass
+                late = mono() - t_send
+                info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
+                if late > pause_after:  # the emulator (or the host) was away: the world pauses, it does not jump
+                    base += late
+                    info["world_pauses"] += 1
+                    info["world_paused_s"] += late
+                if t_m > 0.0:
+                    plant.advance_to(t_m)
+                    counts = tuple(enc.to_counts(float(x)) for x in plant.q)
+                else:
+                    counts = q0
+                prof.send_counts(counts, m, tuple(plant.dq.tolist()))
+                self._log(max(t_m, 0.0), info)
+                m += 1
+                t_m = sched.sample_time(m)
+        prof.send_status()  # a last heartbeat: the controller's watch has its full time until the launcher's Disable
+        return info
+
+    def _sync_sample(self, m: int, t_s: float, t_send: float, info: dict) -> float:
+        """CiA 402: the plant at t_s latched as position actual; every node's TPDO1 at monotonic t_send (or at once
+        when later); returns how late it went out."""
+        plant, enc = self.drive.plant, self.drive.encoder
+        plant.advance_to(t_s)
+        counts = tuple(enc.to_counts(float(x)) for x in plant.q)
+        while time.monotonic() < t_send:
+            pass
+        late = time.monotonic() - t_send
+        info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
+        self.profile.send_counts(counts, m)
+        self._log(t_s, info)
+        return late
+
+    def _log(self, t: float, info: dict) -> None:
+        p = self.drive.plant
+        info["samples_sent"] += 1
+        self.rows.append([t, *p.q.tolist(), *p.dq.tolist(), *p.tau.tolist()])
