@@ -26,7 +26,7 @@ from typing import Any
 
 from can_dbc import codec
 from can_dbc.transport import filter_bus
-from firmware_py.arm_law import LawTicks
+from firmware_py.arm_law import law_for
 from firmware_py.bus_io import Counters
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
@@ -69,7 +69,7 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
     info: dict[str, Any] = {"timing": args.timing, "profile": str(sc.bus.profile), "nodes": list(sc.bus.node_ids),
                             "realtime_setup": info_rt, "rx_filter": rx_filter, "stale": 0, "lost": 0, "misses": 0,
                             "fault": None, "operator_stop": None, "torque_sent": 0}
-    law = LawTicks(ControllerN(c, sc.joints, make_model("urdf", sc.nominal_spec())), n, period, realtime, info)
+    law = law_for(sc, ControllerN(c, sc.joints, make_model("urdf", sc.nominal_spec())), realtime, info, args.dry_run)
     print("ready", flush=True)
     state, k0, last_index = _WAITING, None, -1
     clock = None
@@ -154,6 +154,7 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
         io.enable_wanted = False
         io.service(_WAITING)  # the drives off before the log: zero torque, IDLE / disable operation
     info.update(events=events, counters=io.c.as_dict(), drive_io=io.report() if hasattr(io, "report") else {})
+    info["plausibility"] = law.plausibility_report()
     write_log(args.out, "controller", law.rows, 4 * n + 3, info)
     bus.shutdown()
     return 0

@@ -2,6 +2,10 @@
 bsm-hil arm profile, firmware_py.arm_drive_node over ODrive or CiA 402 nodes): a lost or stale sample is a miss
 (the observer coasts, nothing is sent); more than MAX_MISSED in a row, or a non-finite torque: FAULT, zero torque
 until the run ends. Logged per tick: k, q*, q'-hat, s, tau per joint, the fault flag and the tick's work.
+With the encoder plausibility monitor (firmware_py.core.plausibility_n, docs/safety.md) every fresh sample is
+checked before the law may use it: an implausible one is a miss, `max_implausible` within `window` fault
+(ENCODER_IMPLAUSIBLE); the model residual over a joint's limit for `residual_hold` samples faults
+(MODEL_RESIDUAL), except in a dry run (nothing is sent, so the arm cannot follow the torque: only logged).
 
 Why one object: the two nodes differ only in how a sample arrives (groups with a counter, or one frame per node
 with no counter); the policy that keeps the torque never stale and the log the sim's must not drift apart.
@@ -9,8 +13,11 @@ with no counter); the policy that keeps the torque never stale and the log the s
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
+
+from firmware_py.core.plausibility import OK, RESIDUAL
 
 MAX_AGE_S = 0.002  # realtime: a sample older than this at the tick (its oldest frame's kernel stamp) is not used
 MAX_MISSED = 2
@@ -19,11 +26,25 @@ MAX_MISSED = 2
 class LawTicks:
     """The per-joint law (firmware_py.core.controller_n.ControllerN) ticked on samples; counts and the log."""
 
-    def __init__(self, ctrl: Any, n: int, period: float, realtime: bool, info: dict[str, Any]) -> None:
+    def __init__(self, ctrl: Any, n: int, period: float, realtime: bool, info: dict[str, Any],
+                 monitor: Any = None, judge_residual: bool = True) -> None:
         self.ctrl, self.n, self.period, self.realtime = ctrl, n, period, realtime
         self.info = info  # stale, lost, misses, fault: the node's controller.json counters
         self.k, self.missed_run, self.faulted, self.started = -1, 0, False, False
         self.rows: list[float] = []
+        self.mon, self.judge_residual = monitor, judge_residual  # plausibility_n.EncoderMonitorN or None
+        info.setdefault("implausible", 0)
+
+    def _coast(self) -> None:
+        self.ctrl.coast()
+        if self.mon is not None:
+            self.mon.coast()
+
+    def plausibility_report(self) -> dict[str, Any] | None:
+        """controller.json "plausibility": what the monitor saw (None without one)."""
+        m = self.mon
+        return None if m is None else {"residual_max": list(m.residual_max), "residual_limit": list(m.lim),
+                                       "implausible_samples": m.implausible, "max_accel": list(m.amax)}
 
     def sample(self, gap: int, rx: float, q: list[float]) -> list[float] | None:
         """Sample k + gap (gap - 1 lost in between) received at epoch `rx`, angles q: the torques to send (zeros
@@ -34,7 +55,7 @@ class LawTicks:
         k = self.k
         run = self.missed_run + gap - 1  # misses in a row before this sample (a lost sample is one)
         for _ in range(gap - 1 if self.started else 0):
-            ctrl.coast()
+            self._coast()
         fresh = not (self.realtime and rx and time.time() - rx > MAX_AGE_S)
         if not fresh:
             info["stale"] += 1
@@ -44,14 +65,28 @@ class LawTicks:
         if not fresh and not self.faulted:
             info["misses"] += 1
             if self.started:
-                ctrl.coast()
+                self._coast()
             return None
+        mon = self.mon
         if not self.started:
             ctrl.reset(k * self.period, q)
+            if mon is not None:
+                mon.reset(q, ctrl.obs.x2, k)
             self.started = True
+        elif mon is not None and not self.faulted and mon.check(k, q) != OK:
+            info["implausible"] += 1
+            if mon.implausible_fault:
+                self.fault(f"ENCODER_IMPLAUSIBLE at tick {k}: {mon.why}")
+                return [0.0] * self.n
+            info["misses"] += 1   # rejected: the law never sees it (the observer coasts, nothing is sent)
+            self._coast()
+            return None
         tau = [0.0] * self.n if self.faulted else ctrl.update(k * self.period, q)
         if ctrl.rec.fault and not self.faulted:
             self.fault(f"NONFINITE at tick {k}")
+            tau = [0.0] * self.n
+        if mon is not None and not self.faulted and mon.step(q, tau) == RESIDUAL and self.judge_residual:
+            self.fault(f"MODEL_RESIDUAL at tick {k}: {mon.why}")
             tau = [0.0] * self.n
         return tau
 
@@ -65,3 +100,12 @@ class LawTicks:
         rec = self.ctrl.rec
         self.rows += [float(self.k), *rec.q_ref, *rec.dq_hat, *rec.s, *tau, float(self.faulted),
                       (time.perf_counter() - t_work) * 1e6]
+
+
+def law_for(sc: Any, ctrl: Any, realtime: bool, info: dict[str, Any], dry_run: bool = False) -> LawTicks:
+    """The scenario's tick policy with its encoder monitor (the law's own nominal arm; the encoder's resolution):
+    the one construction both N-joint nodes use."""
+    from firmware_py.core.plausibility_n import monitor_for
+
+    mon = monitor_for(sc.controller, sc.joints, ctrl.dyn, 2.0 * math.pi / sc.sensors.encoder_cpr)
+    return LawTicks(ctrl, sc.n, 1.0 / sc.controller.rate_hz, realtime, info, mon, judge_residual=not dry_run)

@@ -23,7 +23,7 @@ import time
 import can
 
 from can_dbc import arm_frames
-from firmware_py.arm_law import LawTicks
+from firmware_py.arm_law import law_for
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
@@ -92,7 +92,6 @@ def main(argv: list[str] | None = None) -> int:
 
         return arm_drive_node.run(args, sc, bus, stop, info_rt)
     c, n = sc.controller, sc.n
-    period = 1.0 / c.rate_hz
     rad_per_count = 2.0 * math.pi / sc.sensors.encoder_cpr
     ctrl = ControllerN(c, sc.joints, make_model("urdf", sc.nominal_spec()))
     lsb = c.torque_lsb
@@ -100,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     samples = Samples(n, lay)
     info = {"timing": args.timing, "realtime_setup": info_rt, "stale": 0, "lost": 0, "misses": 0, "fault": None,
             "operator_stop": None, "torque_sent": 0}
-    law = LawTicks(ctrl, n, period, args.timing == "realtime", info)
+    law = law_for(sc, ctrl, args.timing == "realtime", info, args.dry_run)
     print("ready", flush=True)
     enabled = args.dry_run  # a dry run needs no Enable: it runs the law from the first complete sample
     n_ticks = int(round(sc.run.duration_s * c.rate_hz)) + 1 if args.dry_run else None
@@ -140,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     info.update(samples.counts)
     if args.dry_run:
         info["dry_run"] = {"frames_not_sent": bus.would_send, "last": {hex(i): d.hex() for i, d in bus.last.items()}}
+    info["plausibility"] = law.plausibility_report()
     write_log(args.out, "controller", law.rows, 4 * n + 3, info)
     bus.shutdown()
     return 0

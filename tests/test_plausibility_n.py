@@ -92,44 +92,34 @@ def test_a_healthy_urdf_arm_with_20pct_link_errors_does_not_trip_it(puma, mass):
 
 
 def _closed_loop(sc, seconds: float, tamper):
-    """simulate_arm's loop (the same parts in the same order) with the firmware's use of the monitor: an
-    implausible sample is a miss (the law coasts), `tamper(k, q) -> q` alters the measured positions; the first
-    fault (tick, verdict, why) or (None, None, residual_max)."""
+    """The N-joint firmware's tick policy (firmware_py.arm_law, with the scenario's monitor) against the in-process
+    plant, one sample per tick in sim order; `tamper(k, q) -> q` alters the measured positions. The fault (tick,
+    its line) or (None, the residual maxima)."""
+    from firmware_py.arm_law import law_for
     from firmware_py.core.controller_n import ControllerN
     from plant_emulator.plant_n import EmulatedDriveN
     from tools.sim.simulator_n import models
 
     c = sc.controller
     nominal, true = models(sc)
-    period = 1.0 / c.rate_hz
     drive = EmulatedDriveN(true, [pl.disturbance for pl in sc.joint_plant], sc.plant.rate_hz,
                            [p.q0 for p in sc.joint_plant], [p.dq0 for p in sc.joint_plant],
-                           [jp.torque_limit for jp in sc.joints], sc.sensors, period, sc.run.seed)
-    ctrl = ControllerN(c, sc.joints, nominal)
-    mon = monitor_for(c, sc.joints, nominal, drive.encoder.to_rad(1) - drive.encoder.to_rad(0))
+                           [jp.torque_limit for jp in sc.joints], sc.sensors, 1.0 / c.rate_hz, sc.run.seed)
+    info = {"stale": 0, "lost": 0, "misses": 0, "fault": None}
+    law = law_for(sc, ControllerN(c, sc.joints, nominal), False, info)
     for k in range(int(seconds * c.rate_hz)):
         counts, _ = drive.encoder_for_tick(k)
-        q = tamper(k, [drive.encoder.to_rad(x) for x in counts])
-        if k == 0:
-            ctrl.reset(0.0, q)
-            mon.reset(q, ctrl.obs.x2, 0)
-            continue
-        if mon.check(k, q) != OK:
-            if mon.implausible_fault:
-                return k, "implausible", mon.why
-            ctrl.coast()
-            mon.coast()
-            continue
-        tau = ctrl.update(k * period, q)
-        if mon.step(q, tau) == RESIDUAL:
-            return k, "residual", mon.why
-        drive.command(k, tau)
-    return None, None, mon.residual_max
+        tau = law.sample(1, 0.0, tamper(k, [drive.encoder.to_rad(x) for x in counts]))
+        if info["fault"] is not None:
+            return k, info["fault"]
+        if tau is not None:
+            drive.command(k, tau)
+    return None, law.plausibility_report()
 
 
 def test_a_stuck_and_a_noisy_encoder_on_a_urdf_arm_are_caught(puma):
-    k, kind, why = _closed_loop(puma, 0.8, lambda k, q: q)
-    assert kind is None, why                                      # untampered: no fault
+    k, why = _closed_loop(puma, 0.8, lambda k, q: q)
+    assert k is None, why                                         # untampered: no fault
     held: list[float] = []
 
     def stuck(k, q):                                              # joint 1 frozen from 0.3 s (it moves there)
@@ -137,18 +127,18 @@ def test_a_stuck_and_a_noisy_encoder_on_a_urdf_arm_are_caught(puma):
             held.append(q[0])
         return [held[0], *q[1:]] if k >= 300 else q
 
-    k, kind, why = _closed_loop(puma, 0.8, stuck)
-    print("stuck:", k, kind, why)
-    assert kind == "residual" and 300 < k <= 360 and "joint 1" in why
+    k, why = _closed_loop(puma, 0.8, stuck)
+    print("stuck:", k, why)
+    assert why.startswith("MODEL_RESIDUAL") and 300 < k <= 360 and "joint 1" in why
     rng = np.random.default_rng(5)
     dq = 2.0 * math.pi / puma.sensors.encoder_cpr
 
     def noisy(k, q):                                              # +-200 counts on joint 2 from 0.4 s
         return [q[0], q[1] + int(rng.integers(-200, 201)) * dq, *q[2:]] if 400 <= k < 450 else q
 
-    k, kind, why = _closed_loop(puma, 0.8, noisy)
-    print("noise:", k, kind, why)
-    assert kind == "implausible" and 400 <= k <= 410 and "joint 2" in why
+    k, why = _closed_loop(puma, 0.8, noisy)
+    print("noise:", k, why)
+    assert why.startswith("ENCODER_IMPLAUSIBLE") and 400 <= k <= 410 and "joint 2" in why
 
 
 def test_auto_max_accel_grows_with_the_torque_limit_and_is_deterministic(puma):
