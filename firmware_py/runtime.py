@@ -213,7 +213,7 @@ class Firmware:
             # after 0.2 s disabled faulted on "200 encoder samples missed", each forged Enable added its gap)
             self.last_law_index = -1
             self._start_q = (q1, q2)
-            self._reanchors = 2 if getattr(io, "count_pairs", False) else 0
+            self._reanchors = 2 if (getattr(io, "count_pairs", False) or self.world) else 0
             self._enter(ENABLED, "enabled on a fresh encoder sample")
         elif fresh and self.state != ENABLED:
             self._idle_sample = (io.sample_index, *io.q())  # the arm's motion while the law is off (re-enable)
@@ -318,12 +318,15 @@ class Firmware:
         return True
 
     def _reanchor(self, io, mon) -> None:  # noqa: ANN001 - the drive IO and the monitor (or None)
-        """The law starts again on this sample, which repeats the start sample to the last bit: in emulation with
-        no sample number on the torque (ODrive CAN Simple on the world clock: `count_pairs`) the plant starts on
-        our first torque, and this pair was latched before that torque arrived (a stall of ours at the start).
-        Its t = 0 is then this sample's, so the law's is too; a discrete alternative at the start otherwise
-        (measured: the observer's velocity 0.90 -> 0.24 rad/s, the torque saturated 2 ms in, |D2| 1.31 of its
-        bound). At most twice a start, and never on a real drive (the wall clock, no `count_pairs`)."""
+        """The law starts again on this sample, which repeats the start sample to the last bit: in emulation
+        (the world clock: ODrive CAN Simple, `count_pairs`, or the bsm-hil profile) the plant is held still until
+        our first torque, and this sample was sent before that torque arrived (a stall of ours at the start); the
+        plant's t = 0 is then this sample's (plant_emulator.realtime starts it at the newest sample sent), so the
+        law's is too. A discrete alternative at the start otherwise (ODrive, measured: the observer's velocity
+        0.90 -> 0.24 rad/s, the torque saturated 2 ms in, |D2| 1.31 of its bound; digital-1k in a CI run: one
+        sample rejected as implausible 2 ms in, true |D2| 1.26 of its bound). At most twice a start, and never on
+        a real drive (the wall clock). A healthy start does not repeat a sample: the arm starts moving (digital-1k
+        about 20 counts a period)."""
         q1, q2 = io.q()
         self._reanchors -= 1
         self.ctrl.reset(0.0, q1, q2)

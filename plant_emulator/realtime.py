@@ -198,9 +198,20 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
             if code == TORQUE:
                 if not host.started and prof.start_ok:
                     # t = 0 of the plant is the instant the controller's first sample describes (sampled + delay_up),
-                    # as in the in-process sim: the first torque then acts after the real latency of the loop
-                    origin = start_plant(min(w, prof.ref_instant + d_up), now, "the first enabled torque frame",
-                                         prof.applied_index if prof.applied_index >= 0 else host.m_last)
+                    # as in the in-process sim: the first torque then acts after the real latency of the loop.
+                    # If samples after that one already went out at rest (the first torque came late: a stall at
+                    # the start), the plant starts at the newest of them: what the controller saw stays one motion
+                    # (from the older one, the next sample would jump by the periods in between; the controller's
+                    # law restarts on a repeat of its start sample, Firmware._reanchor)
+                    m0, at, why = prof.applied_index, min(w, prof.ref_instant + d_up), "the first enabled torque frame"
+                    if m0 < 0:
+                        m0 = host.m_last
+                    elif m0 < host.m_last:
+                        at = min(w, host.sample_world[host.m_last & 0xFF] + d_up)
+                        why += (f" (it answered sample {m0}; {host.m_last - m0} later sample(s) went out at rest: "
+                                f"started at sample {host.m_last})")
+                        m0 = host.m_last
+                    origin = start_plant(at, now, why, m0)
                 if host.started:
                     if arrival + d_down > cycle_end:
                         arrival = cycle_end - d_down  # world clock: past the next SYNC's instant is not world time

@@ -12,6 +12,7 @@ law starts on the same sample state whichever way the Enable and a sample meet."
 
 from __future__ import annotations
 
+import re
 import threading
 
 import can
@@ -29,8 +30,9 @@ def sc():
     return load_scenario(CONFIG / "digital-1k.yaml").with_overrides(seed=7)
 
 
-def _instants_after_start(sc, pre: int, n: int = 30) -> np.ndarray:
-    """The plant time of the n samples after the start, with `pre` samples sent before the first torque frame."""
+def _instants_after_start(sc, pre: int, n: int = 30, late: int = 0, events: list | None = None) -> np.ndarray:
+    """The plant time of the n samples after the start, with `pre` samples sent before the first torque frame;
+    `late`: that first torque (answering sample pre + 1) comes only after `late` more samples went out."""
     from plant_emulator.process import TRUTH_COLUMNS, make_emulator
 
     with virtual_bus_pair("start") as (emu_bus, host):
@@ -38,6 +40,7 @@ def _instants_after_start(sc, pre: int, n: int = 30) -> np.ndarray:
         th = threading.Thread(target=emu.run_realtime, kwargs={"duration_s": 0.02 + (pre + n) * 1e-3}, daemon=True)
         th.start()
         seen = sent = 0
+        first = None
         while th.is_alive():
             m = host.recv(0.02)
             if m is None or m.arbitration_id != codec.ENCODER_ID:
@@ -45,6 +48,12 @@ def _instants_after_start(sc, pre: int, n: int = 30) -> np.ndarray:
             seen += 1
             if seen > pre:  # the controller answers from the (pre + 1)-th sample on
                 counter = codec.decode_encoder_checked(m.data)[1][2]
+                if seen == pre + 1:
+                    first = counter
+                if seen <= pre + 1 + late:
+                    if seen < pre + 1 + late:
+                        continue
+                    counter = first  # the first answer, late: it echoes the sample it answers
                 host.send(can.Message(arbitration_id=codec.TORQUE_ID, is_extended_id=False,
                                       data=codec.encode_torque(0.5, 0.2, sent & 0xFF, counter, 1)))
                 sent += 1
@@ -52,6 +61,8 @@ def _instants_after_start(sc, pre: int, n: int = 30) -> np.ndarray:
     rows = np.frombuffer(emu.truth, dtype=float, count=emu.rows * len(TRUTH_COLUMNS)).reshape(emu.rows, -1)
     t = rows[:, TRUTH_COLUMNS.index("t")]
     assert any("plant started" in text for _, text in emu.events), emu.events
+    if events is not None:
+        events.extend(text for _, text in emu.events)
     after = t[t > 0.0]
     assert len(after) >= n, (pre, len(after))
     return after[:n]
@@ -74,6 +85,19 @@ def test_the_plant_start_is_the_same_however_many_samples_came_before_the_first_
     # jittered (not on the bare period grid), and the same jitter sequence from the start in every case
     assert np.ptp(np.diff(a)) > 1e-6
     assert _aligned(a, b) and _aligned(a, c), np.column_stack([a, b, c])[:6]
+
+
+def test_a_late_first_torque_starts_the_plant_at_the_newest_sample_sent_at_rest(sc):
+    """The first torque answers sample m0 but comes after 3 more samples went out at rest (a stall of the controller
+    at the start): the plant starts at the newest of them, so the stream the controller sees has no jump (from m0,
+    the next sample would have moved by four periods at once: a CI run's digital-1k rejected it as implausible and
+    ended VIOLATED); the instants after the start are the same sequence as an answer in time."""
+    ev: list[str] = []
+    late = _instants_after_start(sc, 4, late=3, events=ev)
+    start = next(t for t in ev if "plant started" in t)
+    got = re.search(r"(\d+) later sample\(s\) went out at rest", start)
+    assert got and int(got.group(1)) >= 3, start  # (more on a loaded host: the stand-in itself was late)
+    assert _aligned(late, _instants_after_start(sc, 4)), late[:4]
 
 
 def test_the_law_starts_on_the_same_state_whether_the_enable_comes_between_samples_or_with_one(sc):
@@ -99,3 +123,26 @@ def test_the_law_starts_on_the_same_state_whether_the_enable_comes_between_sampl
             out.append((taus, tuple(fw.ctrl.obs.x2), fw.k, fw.counters.misses))
     assert out[0] == out[1] and out[0][2] == 5 and out[0][3] == 0, out
     assert len(out[0][0]) == 5 and out[0][0][0] != (0.0, 0.0)  # the law ran on each of the five samples
+
+
+def test_a_sample_repeating_the_start_sample_restarts_the_law_on_the_world_clock_only(sc):
+    """The controller's side of a late first torque (bsm-hil profile): the next sample repeats the start sample bit
+    for bit (the plant had not started). On the world clock (emulation) the law restarts on it (k = 0 again: the
+    same first torque), as the plant now starts there; at most twice, never once the arm moves. On the strict
+    wall clock (a real drive) nothing is restarted."""
+    def enc(c1: int, c2: int, k: int) -> can.Message:
+        return can.Message(arbitration_id=codec.ENCODER_ID, is_extended_id=False, data=codec.encode_encoder(c1, c2, k))
+
+    for world in (True, False):
+        with firmware_on_virtual_bus(sc.controller, sc.sensors.encoder_cpr) as (fw, peer, step):
+            fw.world = world
+            peer.send(can.Message(arbitration_id=codec.ENABLE_ID, is_extended_id=False,
+                                  data=codec.encode_enable(codec.REQUEST_ENABLE, 0)))
+            step()
+            taus = []
+            for k, (c1, c2) in enumerate([(626, 313), (626, 313), (626, 313), (626, 313), (645, 334), (645, 334)]):
+                peer.send(enc(c1, c2, k))
+                taus += [codec.decode_torque(m.data)[:2] for m in step() if m.arbitration_id == codec.TORQUE_ID]
+            restarts = sum("the law restarted" in t for _, t in fw.events)
+            assert restarts == (2 if world else 0), fw.events   # twice at most, and not on a repeat after motion
+            assert (taus[1] == taus[0] and taus[2] == taus[0]) == world, taus
