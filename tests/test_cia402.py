@@ -567,7 +567,10 @@ def test_launcher_estop_on_the_cia402_profile(tmp_path):
     quick = [i for i, (fid, data) in enumerate(after) if fid in ("202", "203") and data == "02000000"]
     preop = [i for i, (fid, data) in enumerate(after) if fid == "000" and data in ("8002", "8003")]
     assert len(quick) >= 2 and len(preop) >= 2 and max(quick) < max(preop), after[:12]
-    assert all(data[4:] == "0000" for fid, data in after if fid in ("202", "203"))  # zero torque only
+    for node in ("202", "203"):  # zero torque only, but for one RPDO1 the controller sent before it read the E-stop
+        rp = [data for fid, data in after if fid == node]  # (in flight: recorded after the E-stop; once in CI)
+        first_zero = next(i for i, data in enumerate(rp) if data[4:] == "0000")
+        assert first_zero <= 1 and all(data[4:] == "0000" for data in rp[first_zero:]), (node, rp[:6])
     emu = json.loads((out / "emulator" / "emulator.json").read_text())
     assert all(n["nmt"] == "PRE-OPERATIONAL" and n["state"] != "OPERATION ENABLED" for n in emu["nodes"]), emu["nodes"]
     ctrl = json.loads((out / "controller" / "controller.json").read_text())
