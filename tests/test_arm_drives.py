@@ -171,3 +171,25 @@ def test_realtime_smoke_over_three_odrive_axes(tmp_path):
     assert c["torque_sent"] > 0 and e["counters"]["torque_ok"] > 0    # torques in, at the drives
     assert any("heartbeats show CLOSED_LOOP_CONTROL on nodes 2, 3, 4" in t for _, t in c["events"])
     assert (tmp_path / "metrics.json").exists() and (tmp_path / "timeseries.csv").exists()
+
+
+@needs_netns
+def test_a_drive_bus_arm_recording_keeps_its_frames_raw_and_analyze_refuses_it_in_one_line(tmp_path):
+    """An arm over ODrive nodes is recorded (every frame raw on /can/rx, exported as candump lines) with its bus
+    profile in the "arm" record; analyze reads an arm's frames on the bsm-hil arm profile only and says so in one
+    line (it printed 0 samples and 6402 % of the bus for such a file before)."""
+    from mcap.reader import make_reader
+
+    out = tmp_path / "run"
+    r = bsm("run", "--config", str(ARM / "puma-odrive.yaml"), "--timing", "lockstep", "--duration", "0.1",
+            "--out", str(out), "--no-plots")
+    assert r.returncode == 0, r.stdout + r.stderr
+    with open(out / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+    assert meta["arm"]["bus_profile"] == "odrive-cansimple" and "/can/rx" in topics
+    a = bsm("analyze", str(out / "run.mcap"), "--out", str(tmp_path / "an"))
+    assert a.returncode == 2 and a.stderr.count("\n") == 1 and "odrive-cansimple nodes" in a.stderr, a.stderr
+    e = bsm("export", str(out / "run.mcap"), "--format", "log", "-o", str(tmp_path / "bus.log"))
+    assert e.returncode == 0 and (tmp_path / "bus.log").read_text().count("\n") > 100, e.stderr

@@ -25,6 +25,12 @@ from tools.recording.decoder import FrameDecoder
 from tools.recording.format import DECODED_PREFIX, decoded_schema
 
 ARM_META = "arm"  # the metadata record's name
+BSM_HIL = "bsm-hil"  # the arm profile these groups are (an arm over ODrive / CiA 402 nodes records raw frames)
+
+
+def arm_profile(meta: dict[str, dict[str, str]]) -> str | None:
+    """The bus profile of an N-joint arm recording (None: not an arm recording; before the key: bsm-hil)."""
+    return meta[ARM_META].get("bus_profile", BSM_HIL) if ARM_META in meta else None
 
 
 def arm_metadata(sc: Any, fd: bool) -> dict[str, str]:
@@ -37,7 +43,8 @@ def arm_metadata(sc: Any, fd: bool) -> dict[str, str]:
             "kb2": json.dumps([j.kb2 for j in js]), "ks": json.dumps([j.ks for j in js]),
             "torque_limit": json.dumps([j.torque_limit for j in js]),
             "reference": json.dumps([[j.ref_amp, j.ref_omega, j.ref_phase, j.ref_offset] for j in js]),
-            "delay_up_s": repr(sc.sensors.delay_up_s), "delay_down_s": repr(sc.sensors.delay_down_s)}
+            "delay_up_s": repr(sc.sensors.delay_up_s), "delay_down_s": repr(sc.sensors.delay_down_s),
+            "bus_profile": str(getattr(getattr(sc, "bus", None), "profile", None) or BSM_HIL)}
 
 
 class ArmInfo:
@@ -147,5 +154,6 @@ class ArmFrameDecoder:
 
 
 def decoder_for(meta: dict[str, dict[str, str]], default: Any) -> Any:
-    """The arm decoder when the recording's metadata describes an arm, else `default` (the two-link one)."""
-    return ArmFrameDecoder(ArmInfo(meta[ARM_META])) if ARM_META in meta else default
+    """The arm decoder when the recording's metadata describes an arm on the bsm-hil arm profile, else `default`
+    (the two-link one; an arm over drive nodes: its frames raw on /can/rx)."""
+    return ArmFrameDecoder(ArmInfo(meta[ARM_META])) if arm_profile(meta) == BSM_HIL else default
