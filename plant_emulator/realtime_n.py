@@ -64,6 +64,7 @@ class RealtimeN(LockstepN):
         is_armed = synced_once = False
         m, t_m = 0, sched.sample_time(0)
         next_status = last_check = last_sync = last_apply = 0.0
+        usual: float | None = None  # a sample's usual work (integration and sends) [s], a running mean
         while not stopped() and not self.stop:
             w = mono() - base
             due = w + 0.25 * period
@@ -163,6 +164,7 @@ class RealtimeN(LockstepN):
                     base += late
                     info["world_pauses"] += 1
                     info["world_paused_s"] += late
+                t_work = mono()
                 if t_m > 0.0:
                     plant.advance_to(t_m)
                     counts = tuple(enc.to_counts(float(x)) for x in plant.q)
@@ -170,6 +172,16 @@ class RealtimeN(LockstepN):
                     counts = q0
                 prof.send_counts(counts, m, tuple(plant.dq.tolist()))
                 self._log(max(t_m, 0.0), info)
+                # the period's integration and the sends take their usual time; far longer, the process was away
+                # (a 20 ms stall of the whole host here, uncounted, let one ODrive axis' 20 ms watchdog see the
+                # silence as world time while the other axes, read first, were fed): the excess is a world pause
+                spent = mono() - t_work
+                if usual is not None and spent > 3.0 * usual + BUSY_STALL_S and t0 is not None:
+                    base += spent - usual
+                    info["world_pauses"] += 1
+                    info["world_paused_s"] += spent - usual
+                else:
+                    usual = spent if usual is None else 0.9 * usual + 0.1 * spent
                 m += 1
                 t_m = sched.sample_time(m)
         prof.send_status()  # a last heartbeat: the controller's watch has its full time until the launcher's Disable
