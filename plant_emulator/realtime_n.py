@@ -36,6 +36,7 @@ from plant_emulator.lockstep_n import LockstepN
 SPIN_S = 60e-6  # wake this long before a send and spin the rest
 NO_SYNC_END_S = 2.0  # CiA 402: the world is the master's SYNC; none for this long (wall) after the first: it ended
 HEARTBEAT_S = 0.05  # CiA 402: every node's heartbeat at least this often (its producer time, set by the master)
+USUAL_LEARN = 8  # samples whose work is learnt before a long one counts as a world pause
 BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
 
 
@@ -64,7 +65,7 @@ class RealtimeN(LockstepN):
         is_armed = synced_once = False
         m, t_m = 0, sched.sample_time(0)
         next_status = last_check = last_sync = last_apply = 0.0
-        usual: float | None = None  # a sample's usual work (integration and sends) [s], a running mean
+        usual, n_usual = 0.0, 0  # a sample's usual work (integration and sends) [s], a running mean, and its count
         while not stopped() and not self.stop:
             w = mono() - base
             due = w + 0.25 * period
@@ -175,13 +176,16 @@ class RealtimeN(LockstepN):
                 # the period's integration and the sends take their usual time; far longer, the process was away
                 # (a 20 ms stall of the whole host here, uncounted, let one ODrive axis' 20 ms watchdog see the
                 # silence as world time while the other axes, read first, were fed): the excess is a world pause
+                # (learnt on integrating samples only: the held arm's sends before the start take a fraction of it)
                 spent = mono() - t_work
-                if usual is not None and spent > 3.0 * usual + BUSY_STALL_S and t0 is not None:
-                    base += spent - usual
-                    info["world_pauses"] += 1
-                    info["world_paused_s"] += spent - usual
-                else:
-                    usual = spent if usual is None else 0.9 * usual + 0.1 * spent
+                if t_m > 0.0 and t0 is not None:
+                    if n_usual >= USUAL_LEARN and spent > 3.0 * usual + BUSY_STALL_S:
+                        base += spent - usual
+                        info["world_pauses"] += 1
+                        info["world_paused_s"] += spent - usual
+                    else:
+                        usual = spent if n_usual == 0 else 0.9 * usual + 0.1 * spent
+                        n_usual += 1
                 m += 1
                 t_m = sched.sample_time(m)
         prof.send_status()  # a last heartbeat: the controller's watch has its full time until the launcher's Disable
