@@ -124,6 +124,8 @@ def test_a_node_that_never_enables_is_named_in_one_line(tmp_path, capsys, monkey
         else:
             prof = emu.profile  # its frames reach no axis (counted unknown): it stays IDLE
             prof._axis_of = {fid: hit for fid, hit in prof._axis_of.items() if hit[0] != j}
+            for ax in prof.axes:  # the two threads share one GIL: a 20 ms gap in the feed is not a lost controller
+                ax.watchdog_s = 10.0  # (once in ~6 runs the armed axes' watchdogs expired and were named too)
         th_e = threading.Thread(target=emu.run_realtime, args=(done.is_set,), daemon=True)
         th_e.start()
         args = types.SimpleNamespace(timing="realtime", dry_run=False, out=str(tmp_path))

@@ -57,7 +57,8 @@ def test_on_the_two_link_arm_it_is_the_two_link_monitor_exactly():
         else:
             two.coast()
             many.coast()
-        assert two.implausible_fault == many.implausible_fault if two.st.implausible else True
+        if two.st.implausible:  # (the fault test reads the ring of implausible indices: none yet, nothing to read)
+            assert two.implausible_fault == many.implausible_fault, k
         seen.add(a)
     assert {OK, IMPLAUSIBLE, RESIDUAL} <= seen  # the stream exercised every verdict
     assert many.residual_max == two.st.residual_max and many.implausible == two.st.implausible
