@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from firmware_py.core.dynamics import ArmDynamics
 from firmware_py.core.observer import KalmanObserver, make_observer
 from firmware_py.core.params import ControllerParams, HMode, InputMap, Law, ObserverInput, Switching
-from firmware_py.core.predictor import Timeline
+from firmware_py.core.predictor import Timeline, TimelineState
 from firmware_py.core.reference import Reference
 
 # the modes the tick branches on, by their index here (Controller.__init__ resolves each once)
@@ -108,7 +108,7 @@ class Controller:
         self._kf = self.obs if isinstance(self.obs, KalmanObserver) else None
         self._tl = (Timeline(self.dyn, self.dt, dg.sample_delay_s, dg.actuator_delay_s)
                     if self._kf is not None else None)
-        self._x = [0.0] * 10
+        self._x = TimelineState()
         self._fresh = False
         c = dg.surface_saturation  # saturated surface: (linear half-width, saturation level) per joint
         self._sat = tuple((dg.surface_linear * c * b / r, c * b / r) for r, b in zip(p.rho, p.kb2, strict=True)) \
@@ -191,15 +191,11 @@ class Controller:
         else:
             obs.correct(0, q1)
             obs.correct(1, q2)
-        x[0], x[1] = obs.x1
-        x[2], x[3] = obs.x2
-        x[4], x[5] = obs.d
-        x[6], x[7] = obs.dd
-        x[8], x[9] = obs.ddd
+        self._load_state(obs, x)
         tl.propagate(x, -tl.du, 0.0, -1)  # the estimate at the tick time (what is logged)
-        rec.q_hat[0], rec.q_hat[1], rec.dq_hat[0], rec.dq_hat[1] = x[0], x[1], x[2], x[3]
+        rec.q_hat[0], rec.q_hat[1], rec.dq_hat[0], rec.dq_hat[1] = x.q1, x.q2, x.v1, x.v2
         tl.propagate(x, 0.0, tl.dd, -1)
-        qp1, qp2, vp1, vp2, dp1, dp2 = x[0], x[1], x[2], x[3], x[4], x[5]
+        qp1, qp2, vp1, vp2, dp1, dp2 = x.q1, x.q2, x.v1, x.v2, x.d1, x.d2
         r = self.ref.at(t + tl.dd)
         xnorm2 = qp1 * qp1 + qp2 * qp2 + vp1 * vp1 + vp2 * vp2
         h, xi = self._h0 + self._h1 * xnorm2, self._xi0 + self._xi1 * xnorm2
@@ -228,19 +224,24 @@ class Controller:
         self._time_update(tau1, tau2)
         return tau1, tau2
 
+    @staticmethod
+    def _load_state(obs: KalmanObserver, x: TimelineState) -> None:
+        """The observer's estimate at its sample instant, as the timeline's start state."""
+        x.q1, x.q2 = obs.x1[0], obs.x1[1]
+        x.v1, x.v2 = obs.x2[0], obs.x2[1]
+        x.d1, x.d2 = obs.d[0], obs.d[1]
+        x.e1, x.e2 = obs.dd[0], obs.dd[1]
+        x.g1, x.g2 = obs.ddd[0], obs.ddd[1]
+
     def _time_update(self, tau1: float, tau2: float) -> None:
         """Kalman path: send tau into the timeline and move the observer to the next sample instant."""
         obs, tl, x = self._kf, self._tl, self._x
         assert obs is not None and tl is not None  # the Kalman path is bound only with both
         tl.push(tau1, tau2)
-        x[0], x[1] = obs.x1
-        x[2], x[3] = obs.x2
-        x[4], x[5] = obs.d
-        x[6], x[7] = obs.dd
-        x[8], x[9] = obs.ddd
+        self._load_state(obs, x)
         tl.propagate(x, -tl.du, self.dt - tl.du, 0)
-        obs.x1[0], obs.x1[1], obs.x2[0], obs.x2[1], obs.d[0], obs.d[1] = x[0], x[1], x[2], x[3], x[4], x[5]
-        obs.dd[0], obs.dd[1] = x[6], x[7]
+        obs.x1[0], obs.x1[1], obs.x2[0], obs.x2[1], obs.d[0], obs.d[1] = x.q1, x.q2, x.v1, x.v2, x.d1, x.d2
+        obs.dd[0], obs.dd[1] = x.e1, x.e2
 
     def coast(self) -> None:
         """A tick without a measurement: propagate the observer one period on its model alone

@@ -15,7 +15,10 @@ Per piece of length h with torque tau (times relative to the current tick k T):
     d += h d' + h^2/2 d'';  d' += h d''      (d'' only with eso_order 3)
 which is the exact transition of the Kalman observer's integrator chain for a constant model
 term, so the gain of firmware_py.core.observer.kalman_gain matches what is propagated.
-Plain floats; the ring is bounded; nothing allocates beyond a few tuples per tick.
+Plain floats; the ring is bounded; nothing allocates beyond a few tuples per tick. The state is a
+`TimelineState` of ten typed float fields rather than a list: compiled, a list stores every float as a
+boxed object (an allocation per store, an unboxing per load, ~18 of each per piece), the fields are C
+doubles (the same values: only where they are kept changes).
 """
 
 from __future__ import annotations
@@ -24,6 +27,16 @@ import math
 from collections import deque
 
 from firmware_py.core.dynamics import ArmDynamics
+
+
+class TimelineState:
+    """The propagated state (q1, q2, v1, v2, d1, d2, d'1, d'2, d''1, d''2) as typed fields."""
+
+    __slots__ = ("q1", "q2", "v1", "v2", "d1", "d2", "e1", "e2", "g1", "g2")
+
+    def __init__(self) -> None:
+        self.q1 = self.q2 = self.v1 = self.v2 = self.d1 = self.d2 = 0.0
+        self.e1 = self.e2 = self.g1 = self.g2 = 0.0
 
 
 class Timeline:
@@ -50,7 +63,7 @@ class Timeline:
         """The torque sent at the current tick (ring[0] is then the current tick's torque)."""
         self.ring.appendleft((tau1, tau2))
 
-    def propagate(self, x: list[float], t0: float, t1: float, newest: int) -> None:
+    def propagate(self, x: TimelineState, t0: float, t1: float, newest: int) -> None:
         """Advance state x in place from t0 to t1 (relative to the current tick's time).
 
         `newest` is the tick offset of ring[0]: 0 after the current tick's push, -1 before it (then the
@@ -65,18 +78,19 @@ class Timeline:
             h = t_end - t
             idx = i + newest
             tau1, tau2 = ring[idx if idx <= last else last] if idx >= 0 else ring[0]
-            q1, q2, v1, v2, d1, d2, e1, e2, g1, g2 = x
+            q1, q2, v1, v2, d1, d2 = x.q1, x.q2, x.v1, x.v2, x.d1, x.d2
+            e1, e2, g1, g2 = x.e1, x.e2, x.g1, x.g2
             f1, f2 = dyn.accel(q1, q2, v1, v2, tau1, tau2)
             a1, a2 = f1 + d1, f2 + d2
             h2 = 0.5 * h * h
             h3 = h2 * h / 3.0
             h4 = 0.25 * h3 * h
-            x[0] = q1 + h * v1 + h2 * a1 + h3 * e1 + h4 * g1
-            x[1] = q2 + h * v2 + h2 * a2 + h3 * e2 + h4 * g2
-            x[2] = v1 + h * a1 + h2 * e1 + h3 * g1
-            x[3] = v2 + h * a2 + h2 * e2 + h3 * g2
-            x[4] = d1 + h * e1 + h2 * g1
-            x[5] = d2 + h * e2 + h2 * g2
-            x[6] = e1 + h * g1
-            x[7] = e2 + h * g2
+            x.q1 = q1 + h * v1 + h2 * a1 + h3 * e1 + h4 * g1
+            x.q2 = q2 + h * v2 + h2 * a2 + h3 * e2 + h4 * g2
+            x.v1 = v1 + h * a1 + h2 * e1 + h3 * g1
+            x.v2 = v2 + h * a2 + h2 * e2 + h3 * g2
+            x.d1 = d1 + h * e1 + h2 * g1
+            x.d2 = d2 + h * e2 + h2 * g2
+            x.e1 = e1 + h * g1
+            x.e2 = e2 + h * g2
             t = t_end
