@@ -24,6 +24,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from firmware_py.core.dynamics import ArmDynamics
+from firmware_py.core.numeric import finite
 from firmware_py.core.observer import KalmanObserver, make_observer
 from firmware_py.core.params import ControllerParams, HMode, InputMap, Law, ObserverInput, Switching
 from firmware_py.core.predictor import Timeline, TimelineState
@@ -57,6 +58,15 @@ class TickRecord:
     fault: bool = False
 
 
+def _fit_factor(alpha: float, tau: float, du: float, lim: float) -> float:
+    """The scale of one joint's switching part that brings tau inside +-lim (alpha if it fits already)."""
+    if abs(tau) > lim and du != 0.0:
+        base = tau - du  # the torque without the switching part
+        bound = lim if du > 0.0 else -lim
+        alpha = min(alpha, max(0.0, (bound - base) / du))
+    return alpha
+
+
 class Controller:
     """Observer + BSM/SMC law for the two-link arm."""
 
@@ -73,15 +83,17 @@ class Controller:
         self.dyn = ArmDynamics(p.model)
         self.rec = TickRecord()
         self.barrier_hits = [0, 0]
-        self._ks = p.ks
+        # per-joint constants as lists, not tuples: compiled, a fixed-length tuple read at a variable index j is
+        # boxed whole first (a tuple and two floats allocated per read); a list read is a borrowed item
+        self._ks: list[float] = [float(k) for k in p.ks]
         # the law's constants as plain floats of this object: compiled, a read is a C struct read instead of an
         # attribute lookup on the (interpreted) params dataclass, four dozen times a tick
         self._qmax, self._zeta_max = float(p.measurement_abs_max), float(p.zeta_max)
         self._h0, self._h1, self._xi0, self._xi1 = float(p.h0), float(p.h1), float(p.xi0), float(p.xi1)
-        self._rho = (float(p.rho[0]), float(p.rho[1]))
-        self._eps = (float(p.epsilon[0]), float(p.epsilon[1]))
-        self._smc = (float(p.smc_gain[0]), float(p.smc_gain[1]))
-        self._tlim = (float(p.torque_limit[0]), float(p.torque_limit[1]))
+        self._rho: list[float] = [float(p.rho[0]), float(p.rho[1])]
+        self._eps: list[float] = [float(p.epsilon[0]), float(p.epsilon[1])]
+        self._smc: list[float] = [float(p.smc_gain[0]), float(p.smc_gain[1])]
+        self._tlim: list[float] = [float(p.torque_limit[0]), float(p.torque_limit[1])]
         # every mode is resolved here, once, to a boolean or a small int the tick branches on, never a string.
         # Not stored bound methods: compiled, an int branch is a C branch with unboxed floats, while calling a
         # stored callable goes through the interpreter's call protocol.
@@ -93,11 +105,11 @@ class Controller:
         self._lsb = p.torque_lsb
         dg = p.digital
         self._implicit = Switching(dg.switching) is Switching.IMPLICIT
-        self._inv_nt = tuple(1.0 / (dg.implicit_horizon * f * self.dt) for f in dg.horizon_factor)
+        self._inv_nt: list[float] = [1.0 / (dg.implicit_horizon * f * self.dt) for f in dg.horizon_factor]
         self._ff = dg.disturbance_ff
         self._delay = dg.delay_compensation_s
         self._cap = dg.gain_cap
-        self._floor = tuple(dg.gain_floor)
+        self._floor: list[float] = [float(g) for g in dg.gain_floor]
         self._scale = dg.actuator_scaling
         ticks = dg.observer_input_delay_s / self.dt
         self._in_delay = (int(ticks), ticks - int(ticks)) if ticks > 0.0 else None
@@ -164,7 +176,7 @@ class Controller:
             tau1 -= m11 * obs.d[0] + m12 * obs.d[1]
             tau2 -= m12 * obs.d[0] + m22 * obs.d[1]
         rec.tau_cmd[0], rec.tau_cmd[1] = tau1, tau2
-        fault = not (math.isfinite(tau1) and math.isfinite(tau2))
+        fault = not (finite(tau1) and finite(tau2))
         if fault:
             tau1 = tau2 = 0.0
         else:
@@ -212,7 +224,7 @@ class Controller:
             m11, m12, m22 = self.dyn.mass_matrix(qp2)
             tau1, tau2 = tau1 - m11 * dp1 - m12 * dp2, tau2 - m12 * dp1 - m22 * dp2
         rec.tau_cmd[0], rec.tau_cmd[1] = tau1, tau2
-        fault = not (math.isfinite(tau1) and math.isfinite(tau2))
+        fault = not (finite(tau1) and finite(tau2))
         tau1, tau2 = (0.0, 0.0) if fault else (self._limit(tau1, 0), self._limit(tau2, 1))
         rec.t, rec.fault = t, fault
         rec.q[0], rec.q[1] = q1, q2
@@ -340,12 +352,9 @@ class Controller:
             du1, du2 = m11 * u1 + m12 * u2, m12 * u1 + m22 * u2
         else:
             du1, du2 = u1, u2
-        alpha = 1.0
-        for tau, du, lim in ((tau1, du1, self._tlim[0]), (tau2, du2, self._tlim[1])):
-            if abs(tau) > lim and du != 0.0:
-                base = tau - du  # the torque without the switching part
-                bound = lim if du > 0.0 else -lim
-                alpha = min(alpha, max(0.0, (bound - base) / du))
+        # joint 1, then joint 2 (written out: compiled, a loop over a tuple of tuples is generic iteration)
+        alpha = _fit_factor(1.0, tau1, du1, self._tlim[0])
+        alpha = _fit_factor(alpha, tau2, du2, self._tlim[1])
         if alpha < 1.0:
             tau1 -= (1.0 - alpha) * du1
             tau2 -= (1.0 - alpha) * du2

@@ -10,6 +10,7 @@ from __future__ import annotations
 # numpy integers that its callers may pass (a compiled `int` parameter takes exactly int); only its torque
 # LSB arithmetic (can_dbc.lsb), which the codec calls with a float it converted itself.
 COMPILED_MODULES = (
+    "firmware_py.core.numeric",
     "firmware_py.core.dynamics",
     "firmware_py.core.reference",
     "firmware_py.core.observer",

@@ -69,9 +69,9 @@ class SuperTwistingObserver(Observer):
         e = self.x1[j] - q
         sgn = 1.0 if e > 0.0 else (-1.0 if e < 0.0 else 0.0)
         lam2 = self.lam2[j]
-        self.x1[j] += dt * (self.x2[j] - self.lam1[j] * math.sqrt(abs(e)) * sgn)
-        self.x2[j] += dt * (f - lam2 * sgn)
-        self.d[j] += self._filt * (-lam2 * sgn - self.d[j])
+        self.x1[j] = self.x1[j] + dt * (self.x2[j] - self.lam1[j] * math.sqrt(abs(e)) * sgn)
+        self.x2[j] = self.x2[j] + dt * (f - lam2 * sgn)
+        self.d[j] = self.d[j] + self._filt * (-lam2 * sgn - self.d[j])
         seq = self.seq[j] + self._filt * (sgn - self.seq[j])
         self.seq[j] = seq
         d = abs(seq) - self._alpha
@@ -124,7 +124,7 @@ class ExtendedStateObserver(Observer):
         dt = self.dt
         e = q - self.x1[j]
         x2, d, dd = self.x2[j], self.d[j], self.dd[j]
-        self.x1[j] += dt * (x2 + self._b1 * e)
+        self.x1[j] = self.x1[j] + dt * (x2 + self._b1 * e)
         self.x2[j] = x2 + dt * (f + d + self._b2 * e)
         self.d[j] = d + dt * (dd + self._b3 * e)
         self.dd[j] = dd + dt * self._b4 * e
@@ -217,22 +217,25 @@ class KalmanObserver(Observer):
             self.i[j] = i + 1
         else:
             m = self.m
-        e = q - self.x1[j]
-        self.x1[j] += m[0] * e
-        self.x2[j] += m[1] * e
-        self.d[j] += m[2] * e
-        self.dd[j] += m[3] * e
-        self.ddd[j] += m[4] * e
+        # x[j] = x[j] + ..., not x[j] += ...: compiled, the augmented form on a list item is a generic boxed
+        # addition (PyNumber_InPlaceAdd); this one is a native double addition, the same value
+        x1, x2, d, dd, ddd = self.x1, self.x2, self.d, self.dd, self.ddd
+        e = q - x1[j]
+        x1[j] = x1[j] + m[0] * e
+        x2[j] = x2[j] + m[1] * e
+        d[j] = d[j] + m[2] * e
+        dd[j] = dd[j] + m[3] * e
+        ddd[j] = ddd[j] + m[4] * e
 
     def update(self, j: int, q: float, f: float) -> None:
         """Correct, then one period with a constant known acceleration f (the generic interface)."""
         self.correct(j, q)
         dt = self.dt
         a, dd, d3 = f + self.d[j], self.dd[j], self.ddd[j]
-        self.x1[j] += dt * self.x2[j] + dt * dt * (0.5 * a + dt * (dd / 6.0 + dt * d3 / 24.0))
-        self.x2[j] += dt * a + dt * dt * (0.5 * dd + dt * d3 / 6.0)
-        self.d[j] += dt * dd + 0.5 * dt * dt * d3
-        self.dd[j] += dt * d3
+        self.x1[j] = self.x1[j] + (dt * self.x2[j] + dt * dt * (0.5 * a + dt * (dd / 6.0 + dt * d3 / 24.0)))
+        self.x2[j] = self.x2[j] + (dt * a + dt * dt * (0.5 * dd + dt * d3 / 6.0))
+        self.d[j] = self.d[j] + (dt * dd + 0.5 * dt * dt * d3)
+        self.dd[j] = self.dd[j] + dt * d3
 
 
 def make_observer(p: ObserverParams, dt: float, n: int = 2) -> Observer:

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 from firmware_py.core.dynamics import ArmDynamics
 from firmware_py.core.model import ArmModel
+from firmware_py.core.numeric import finite
 from firmware_py.core.observer import ExtendedStateObserver
 from firmware_py.core.params import ObserverKind, ObserverParams, PlausibilityParams
 
@@ -77,22 +78,30 @@ class EncoderMonitor:
     """Plausibility of the measured joint positions (see the module docstring)."""
 
     __slots__ = ("p", "dt", "dq", "vmax", "amax", "lim", "dyn", "eso", "st", "_qa", "_qb", "_ia", "_ib",
-                 "_recent", "_tau", "why", "_armed_at", "_n", "_tol_speed0", "_tol_acc0")
+                 "_recent", "_tau", "why", "_armed_at", "_n", "_tol_speed0", "_tol_acc0",
+                 "_jitter2", "_hold")
 
     def __init__(self, p: PlausibilityParams, model: ArmModel, rate_hz: float, rad_per_count: float,
                  torque_limit: tuple[float, float]) -> None:
         self.p = p
         self.dt = 1.0 / rate_hz
         self.dq = rad_per_count
-        self.vmax = p.max_speed
-        self.amax = p.max_accel if p.max_accel is not None else auto_max_accel(model, torque_limit, p.max_speed)
+        # lists, not tuples: compiled, a fixed-length tuple read at a variable index j is first boxed whole
+        # (a tuple and two floats allocated per read); a list read is a borrowed item, unboxed
+        self.vmax: list[float] = list(p.max_speed)
+        self.amax: list[float] = list(p.max_accel if p.max_accel is not None
+                                      else auto_max_accel(model, torque_limit, p.max_speed))
         self.lim = p.residual_limit
         self.dyn = ArmDynamics(model)
         self.eso = ExtendedStateObserver(ObserverParams(kind=ObserverKind.ESO, eso_bandwidth=p.residual_bandwidth,
                                                         eso_order=1), self.dt)
         T, J = self.dt, p.sample_jitter_s
-        self._tol_speed0 = tuple(2.0 * self.dq + 2.0 * J * v for v in self.vmax)
-        self._tol_acc0 = tuple(a * T * T + 3.0 * self.dq for a in self.amax)
+        self._tol_speed0: list[float] = [2.0 * self.dq + 2.0 * J * v for v in self.vmax]
+        self._tol_acc0: list[float] = [a * T * T + 3.0 * self.dq for a in self.amax]
+        # the config struct stays interpreted: a read of its field a tick is a generic attribute lookup (~1 k
+        # instructions compiled); 2 J is the product the tolerance starts with, so the value is the same double
+        self._jitter2: float = 2.0 * J
+        self._hold: int = p.residual_hold
         self.st = MonitorState()
         self.why = ""  # what the last implausible sample broke (a string only on that rare path)
         self._recent = [-(1 << 40)] * p.max_implausible  # indices of the latest implausible samples (ring)
@@ -143,7 +152,7 @@ class EncoderMonitor:
             # at most 2 J v; v from the residual observer (filtered: noise does not widen the tolerance)
             v = abs(self.eso.x2[j])
             v = v if v < self.vmax[j] else self.vmax[j]
-            tol = self._tol_acc0[j] + 2.0 * self.p.sample_jitter_s * (v + self.amax[j] * T)
+            tol = self._tol_acc0[j] + self._jitter2 * (v + self.amax[j] * T)
             d2 = abs(q - 2.0 * qa + self._qb[j])
             if d2 > tol:
                 self.why = (f"joint {j + 1} second difference {d2 * 1e3:.2f} mrad: over max_accel "
@@ -195,9 +204,9 @@ class EncoderMonitor:
             mx[0] = a1
         if a2 > mx[1]:
             mx[1] = a2
-        if a1 > self.lim[0] or a2 > self.lim[1] or not (math.isfinite(r1) and math.isfinite(r2)):
+        if a1 > self.lim[0] or a2 > self.lim[1] or not (finite(r1) and finite(r2)):
             st.over_in_row += 1
-            if st.over_in_row >= self.p.residual_hold:
+            if st.over_in_row >= self._hold:
                 return RESIDUAL
         else:
             st.over_in_row = 0
