@@ -8,7 +8,6 @@ zero-order hold and transport delays are exact instead of being rounded to the g
 from __future__ import annotations
 
 import math
-from collections import deque
 
 from firmware_py.core.dynamics import ArmDynamics
 from hil_contracts.scenario import Sinusoid
@@ -43,7 +42,7 @@ class ArmPlant:
     """True plant state and its integration; torque saturation is the drive's, applied here."""
 
     __slots__ = ("dyn", "xi", "h", "n", "t", "a", "b", "da", "db", "tau1", "tau2",
-                 "limit1", "limit2", "_torque_queue", "_xi_t", "_xi1", "_xi2")
+                 "limit1", "limit2", "_qt", "_q1", "_q2", "_qh", "_xi_t", "_xi1", "_xi2")
 
     def __init__(self, dyn: ArmDynamics, xi: Disturbance, rate_hz: float,
                  q0: tuple[float, float], dq0: tuple[float, float],
@@ -57,7 +56,12 @@ class ArmPlant:
         self.da, self.db = float(dq0[0]), float(dq0[1])
         self.tau1 = self.tau2 = 0.0
         self.limit1, self.limit2 = float(torque_limit[0]), float(torque_limit[1])
-        self._torque_queue: deque[tuple[float, float, float]] = deque()
+        # the torques on their way, a FIFO of parallel lists read from index _qh: compiled, a deque is a generic
+        # object (its truth test, [0] and popleft are interpreter calls, ~10 a tick) and its tuples boxed
+        self._qt: list[float] = []
+        self._q1: list[float] = []
+        self._q2: list[float] = []
+        self._qh = 0
         # the disturbance at the end of the last step, kept for the next one's start: xi is a function of t
         # alone, so where the next step starts at that very double it is the same value (a third of the
         # sinusoids of a step, evaluated once instead of twice)
@@ -75,11 +79,16 @@ class ArmPlant:
         if t_apply <= self.t:
             self.tau1, self.tau2 = tau1, tau2
         else:
-            self._torque_queue.append((t_apply, tau1, tau2))
+            self._qt.append(t_apply)
+            self._q1.append(tau1)
+            self._q2.append(tau2)
 
     def torque_off(self) -> None:
         """Zero torque from now on: every torque still on its way is dropped (e-stop, watchdog trip)."""
-        self._torque_queue.clear()
+        self._qt.clear()
+        self._q1.clear()
+        self._q2.clear()
+        self._qh = 0
         self.tau1 = self.tau2 = 0.0
 
     def _rk4(self, t: float, dt: float) -> None:
@@ -113,7 +122,7 @@ class ArmPlant:
     def advance_to(self, t_end: float) -> None:
         """Integrate to t_end on the fixed grid, splitting steps at queued torque changes."""
         h = self.h
-        queue = self._torque_queue
+        qt, qh = self._qt, self._qh
         eps = 1e-9 * h
         t, n = self.t, self.n
         while t_end - t > eps:
@@ -122,13 +131,20 @@ class ArmPlant:
                 n += 1
                 continue
             t_next = t_grid if t_grid < t_end else t_end
-            if queue and queue[0][0] < t_next:
-                t_next = queue[0][0]
+            if qh < len(qt) and qt[qh] < t_next:
+                t_next = qt[qh]
             if t_next > t:
                 self._rk4(t, t_next - t)
                 t = t_next
             if t_next == t_grid:
                 n += 1
-            while queue and queue[0][0] <= t:
-                _, self.tau1, self.tau2 = queue.popleft()
+            while qh < len(qt) and qt[qh] <= t:
+                self.tau1, self.tau2 = self._q1[qh], self._q2[qh]
+                qh += 1
+        if qh and (qh == len(qt) or qh >= 64):  # drop what was applied: the lists hold only the torques in flight
+            del qt[:qh]
+            del self._q1[:qh]
+            del self._q2[:qh]
+            qh = 0
+        self._qh = qh
         self.t, self.n = t, n

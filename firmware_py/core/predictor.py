@@ -24,7 +24,6 @@ doubles (the same values: only where they are kept changes).
 from __future__ import annotations
 
 import math
-from collections import deque
 
 from firmware_py.core.dynamics import ArmDynamics
 
@@ -44,7 +43,7 @@ class Timeline:
 
     State layout: (q1, q2, v1, v2, d1, d2, d'1, d'2, d''1, d''2)."""
 
-    __slots__ = ("dt", "du", "dd", "dyn", "ring")
+    __slots__ = ("dt", "du", "dd", "dyn", "_r1", "_r2", "_head", "_n")
 
     def __init__(self, dyn: ArmDynamics, dt: float, sample_delay: float, actuator_delay: float) -> None:
         self.dyn = dyn
@@ -52,24 +51,31 @@ class Timeline:
         self.du = sample_delay
         self.dd = actuator_delay
         n = int(math.ceil((sample_delay + actuator_delay) / dt)) + 3
-        self.ring: deque[tuple[float, float]] = deque([(0.0, 0.0)] * n, maxlen=n)
+        # the ring as two float lists and a head index (ring[k] = (_r1, _r2)[(_head + k) % n], ring[0] the newest):
+        # compiled, a deque is a generic object whose appendleft and [k] are interpreter calls on boxed tuples
+        self._n = n
+        self._r1: list[float] = [0.0] * n
+        self._r2: list[float] = [0.0] * n
+        self._head = 0
 
     def reset(self) -> None:
         """Nothing was sent before the first tick: zero torque acts."""
-        n = self.ring.maxlen or 1
-        self.ring.extend([(0.0, 0.0)] * n)
+        for k in range(self._n):
+            self._r1[k] = self._r2[k] = 0.0
 
     def push(self, tau1: float, tau2: float) -> None:
         """The torque sent at the current tick (ring[0] is then the current tick's torque)."""
-        self.ring.appendleft((tau1, tau2))
+        h = self._head - 1 if self._head > 0 else self._n - 1
+        self._r1[h], self._r2[h] = tau1, tau2
+        self._head = h
 
     def propagate(self, x: TimelineState, t0: float, t1: float, newest: int) -> None:
         """Advance state x in place from t0 to t1 (relative to the current tick's time).
 
         `newest` is the tick offset of ring[0]: 0 after the current tick's push, -1 before it (then the
         current tick's own torque is not known and t1 must not pass Dd)."""
-        dt, dd, ring = self.dt, self.dd, self.ring
-        last = len(ring) - 1
+        dt, dd, r1, r2, head, n = self.dt, self.dd, self._r1, self._r2, self._head, self._n
+        last = n - 1
         dyn = self.dyn  # dyn.accel called directly: a native call when compiled
         t = t0
         while t1 - t > 1e-12:
@@ -77,7 +83,8 @@ class Timeline:
             t_end = min(t1, dd - (i - 1) * dt)
             h = t_end - t
             idx = i + newest
-            tau1, tau2 = ring[idx if idx <= last else last] if idx >= 0 else ring[0]
+            k = (head + (idx if idx <= last else last)) % n if idx >= 0 else head
+            tau1, tau2 = r1[k], r2[k]
             q1, q2, v1, v2, d1, d2 = x.q1, x.q2, x.v1, x.v2, x.d1, x.d2
             e1, e2, g1, g2 = x.e1, x.e2, x.g1, x.g2
             f1, f2 = dyn.accel(q1, q2, v1, v2, tau1, tau2)
