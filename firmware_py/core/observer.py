@@ -173,6 +173,22 @@ def kalman_gain(n: int, dt: float, r: float, sw: float, p0: tuple[float, ...] | 
     return [[g[i] / dt ** i for i in range(n)] for g in out]
 
 
+# kalman_gain's results by their arguments: a sweep builds a controller per run with the same observer
+# parameters (the model is perturbed, the gains are not), and the Riccati iteration is ~13 M instructions (~3 ms),
+# about 2 % of a 20 s run. A pure function's memo (the callers copy the rows they keep); bounded.
+_GAINS: dict[tuple[int, float, float, float, tuple[float, ...] | None], list[list[float]]] = {}
+
+
+def _kalman_gain_once(n: int, dt: float, r: float, sw: float, p0: tuple[float, ...] | None) -> list[list[float]]:
+    key = (n, dt, r, sw, p0)
+    gains = _GAINS.get(key)
+    if gains is None:
+        if len(_GAINS) >= 64:
+            _GAINS.clear()
+        gains = _GAINS[key] = kalman_gain(n, dt, r, sw, p0)
+    return gains
+
+
 class KalmanObserver(Observer):
     """Kalman-type extended-state observer per joint (digital law, round 2; docs/digital.md).
 
@@ -194,7 +210,7 @@ class KalmanObserver(Observer):
         lsb = 2.0 * math.pi / p.encoder_cpr
         p0 = None if p.kalman_init_sd is None else (lsb / math.sqrt(12.0),) + tuple(p.kalman_init_sd)[: self.n - 1]
         pad = [0.0] * (5 - self.n)
-        self.gains = [g + pad for g in kalman_gain(self.n, dt, lsb * lsb / 12.0, p.kalman_rate_noise, p0)]
+        self.gains = [g + pad for g in _kalman_gain_once(self.n, dt, lsb * lsb / 12.0, p.kalman_rate_noise, p0)]
         self.m = self.gains[-1]  # steady state
         self.lam1 = [self.m[0], self.m[0]]  # reported in the lambda fields of the logs
         self.lam2 = [self.m[1], self.m[1]]
