@@ -251,12 +251,15 @@ class UrdfArm(ArmDynamicsN):
         self.n = model.nv
         self.joint_names = chain.joints
         self._zero = np.zeros(self.n)
+        # np.triu's own masks, made once: triu(m) is where(mask, m, 0), and building the mask (tri, arange, outer)
+        # was most of a call's ~50 us, three times a tick in the N-joint law
+        ones = np.ones((self.n, self.n), dtype=bool)
+        self._upper, self._strict = np.triu(ones), np.triu(ones, 1)
 
     def _sym(self, m: Any) -> list[Vec]:
-        """Pinocchio fills only the upper triangle of M and M^-1."""
-        np = self.np
-        full = np.triu(m) + np.triu(m, 1).T
-        return full.tolist()
+        """Pinocchio fills only the upper triangle of M and M^-1: triu(m) + triu(m, 1)^T, the same sums."""
+        where = self.np.where
+        return (where(self._upper, m, 0.0) + where(self._strict, m, 0.0).T).tolist()
 
     def _q(self, q: Sequence[float]) -> Any:
         return self.np.asarray(q, dtype=float)
