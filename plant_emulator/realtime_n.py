@@ -13,9 +13,15 @@ plant, on the world clock.
 - A torque (Set_Input_Torque, RPDO1) acts delay_down after its frame's kernel arrival, saturated per drive; a drive
   that disarms, faults or whose watchdog trips (ODrive's axis watchdog; CiA 402: the SYNC and heartbeat watches,
   EMCY) takes its own torque off at once, the others keep theirs.
-- World pauses (counted in world_pauses / world_paused_s): a wake-up later than min(T/4, 0.5 ms), a wake-up that
-  worked longer than 1 ms, a send later than that. On CiA 402 a TPDO1 sent late because the plant took long to
-  integrate counts too, and lasts until the next SYNC anchors the world again. CiA 402 integrates each period
+- World pauses (plant_emulator.world_clock, the two-link emulator's clock and rule; counted in world_pauses /
+  world_paused_s): whenever this loop finds itself later than min(T/4, 0.5 ms) past an instant it had scheduled
+  (its wake-up, the next sample's send, a drive's watchdog deadline), the excess was not world time. The
+  scheduled instants are judged before the watchdogs are, so a stall of the whole host anywhere in the loop (a
+  sample's integration and sends, a frame's handling) pauses the world before any watchdog can see it as a
+  silence of the controller; a controller that really is silent leaves the emulator asleep until the deadline,
+  on time, and trips it. Also a wake-up that worked longer than 1 ms (its sample apart). On CiA 402 a TPDO1 sent
+  late because the plant took long to integrate counts too, and lasts until the next SYNC anchors the world
+  again. CiA 402 integrates each period
   once the cycle's last RPDO1 is in (nothing acts on the arm before the next SYNC); ODrive at the sample. No idle
   catch-up loop: one at SCHED_FIFO starved the controller on a shared 2-vCPU host (3 of 3 ODrive runs NOT HELD,
   against HELD without it).
@@ -25,6 +31,7 @@ Logged per sample (rows): t, q, dq (the truth at the sample) and the torque acti
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -32,11 +39,11 @@ from can_dbc import cia402 as co
 from can_dbc import odrive as od
 from plant_emulator.drive_host import OFF, SYNC, TORQUE
 from plant_emulator.lockstep_n import LockstepN
+from plant_emulator.world_clock import WorldClock
 
 SPIN_S = 60e-6  # wake this long before a send and spin the rest
 NO_SYNC_END_S = 2.0  # CiA 402: the world is the master's SYNC; none for this long (wall) after the first: it ended
 HEARTBEAT_S = 0.05  # CiA 402: every node's heartbeat at least this often (its producer time, set by the master)
-USUAL_LEARN = 8  # samples whose work is learnt before a long one counts as a world pause
 BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
 
 
@@ -56,33 +63,28 @@ class RealtimeN(LockstepN):
         delay_up, delay_down = sc.sensors.delay_up_s, sc.sensors.delay_down_s
         duration, pause_after = sc.run.duration_s, min(period / 4, 0.0005)
         mono = time.monotonic
-        info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "world_pauses": 0, "world_paused_s": 0.0,
-                "max_send_late_us": 0.0, "armed_at_s": None}
-        base = mono()  # world w = mono() - base; a pause moves base on
-        epoch_off = time.time() - base
+        info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "max_send_late_us": 0.0, "armed_at_s": None}
+        clock = WorldClock(mono(), pause_after)  # world w = clock.world(mono()); a pause moves it back
+        world = clock.world
         q0 = tuple(enc.to_counts(float(x)) for x in plant.q)
         t0 = None        # world instant of the plant's t = 0
         is_armed = synced_once = False
         m, t_m = 0, sched.sample_time(0)
         next_status = last_check = last_sync = last_apply = 0.0
-        usual, n_usual = 0.0, 0  # a sample's usual work (integration and sends) [s], a running mean, and its count
         while not stopped() and not self.stop:
-            w = mono() - base
+            w = world(mono())
             due = w + 0.25 * period
             if t0 is not None and not on_sync:
                 due = min(due, t0 + t_m + delay_up - SPIN_S)
-            due = min(due, next_status - base, prof.watchdog_due())
+            due = min(due, world(next_status), prof.watchdog_due())
             timeout = 0.0 if due <= w else due - w
             t_call = mono()
             msg = bus.recv(timeout)
             woke = mono()
-            arrival = min(woke, msg.timestamp - epoch_off) if msg is not None and msg.timestamp else woke
-            late = woke - max(t_call, min(t_call + timeout, arrival))
-            if late > pause_after and t0 is not None:  # our own (or the host's) stall: the world pauses
-                base += late
-                info["world_pauses"] += 1
-                info["world_paused_s"] += late
-            w = woke - base
+            arrival = clock.arrival_mono(msg.timestamp, woke) if msg is not None else woke
+            if t0 is not None:  # woken later than asked (or than the frame came): our own (or the host's) stall
+                clock.check(woke, max(t_call, min(t_call + timeout, arrival)))
+            w = world(woke)
             synced, in_sample = False, 0.0
             if msg is not None:
                 if on_sync and msg.arbitration_id == co.SYNC_ID:
@@ -92,9 +94,9 @@ class RealtimeN(LockstepN):
                     # when it is read: neither process' stall, nor the time a SYNC queued while this process was
                     # busy (a loaded host), is integrated as time, nor seen by the SYNC watch as a lost master
                     t0, synced, synced_once = 0.0, True, True
-                    base = woke - m * period
-                    w = woke - base
-                w_arr = m * period if synced else min(w, arrival - base)
+                    clock.anchor(woke, m * period)
+                    w = world(woke)
+                w_arr = m * period if synced else min(w, world(arrival))
                 cycles = prof.c.torque_ok
                 code = prof.frame(msg, w_arr if synced else w, w)
                 if code == SYNC and not synced:
@@ -104,12 +106,10 @@ class RealtimeN(LockstepN):
                     if t_s > duration:
                         break
                     t_in = mono()
-                    late = self._sync_sample(m, max(t_s, plant.t), base + t_s + delay_up, info)
+                    t_send = clock.mono(t_s + delay_up)
+                    late = self._sync_sample(m, max(t_s, plant.t), t_send, info)
                     in_sample = mono() - t_in
-                    if late > pause_after:  # this process was away: the world pauses (until the next SYNC)
-                        base += late
-                        info["world_pauses"] += 1
-                        info["world_paused_s"] += late
+                    clock.check(t_send + late, t_send)  # this process was away: the world pauses (to the next SYNC)
                     m += 1
                 elif code == TORQUE and t0 is not None:
                     # never before a torque already queued: a frame read after a world pause has an arrival
@@ -138,12 +138,18 @@ class RealtimeN(LockstepN):
             if woke >= next_status:  # heartbeats on the wall clock (the master's watch is: 3 x 50 ms awake)
                 prof.send_status()
                 next_status = woke + min(prof.status_every_s, HEARTBEAT_S)
-            busy = mono() - woke - in_sample  # a wake-up's work (a frame, a send) is tens of us: longer is a stall
+            now = mono()
+            busy = now - woke - in_sample  # a wake-up's work (a frame, a send) is tens of us: longer is a stall
             if busy > BUSY_STALL_S and t0 is not None:
-                base += busy
-                w -= busy
-                info["world_pauses"] += 1
-                info["world_paused_s"] += busy
+                clock.pause(now - busy, busy)
+            if t0 is not None:
+                # the two-link emulator's rule, before any watchdog is judged: later than the threshold past the
+                # next sample's send or a drive's watchdog deadline, this process was not running (a host stall
+                # in this loop's work: the sample's integration and sends, a frame): the excess was no world time
+                due_ev = prof.watchdog_due() if on_sync else min(t0 + t_m + delay_up, prof.watchdog_due())
+                if due_ev != math.inf:
+                    clock.check(now, clock.mono(due_ev))
+            w = world(now)
             check = msg is None or woke - last_check >= period
             if check:
                 last_check = woke
@@ -153,19 +159,15 @@ class RealtimeN(LockstepN):
                 info["watchdog_trips"] += 1
                 plant.torque_off()
                 plant.schedule_torque(plant.t, prof.tau)
-            if t0 is not None and not on_sync and mono() - base >= t0 + t_m + delay_up - SPIN_S:
+            if t0 is not None and not on_sync and world(mono()) >= t0 + t_m + delay_up - SPIN_S:
                 if t_m > duration:
                     break
-                t_send = base + t0 + t_m + delay_up
+                t_send = clock.mono(t0 + t_m + delay_up)
                 while mono() < t_send:
                     pass
                 late = mono() - t_send
                 info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
-                if late > pause_after:  # the emulator (or the host) was away: the world pauses, it does not jump
-                    base += late
-                    info["world_pauses"] += 1
-                    info["world_paused_s"] += late
-                t_work = mono()
+                clock.check(t_send + late, t_send)  # the emulator (or the host) was away: the world pauses
                 if t_m > 0.0:
                     plant.advance_to(t_m)
                     counts = tuple(enc.to_counts(float(x)) for x in plant.q)
@@ -173,22 +175,12 @@ class RealtimeN(LockstepN):
                     counts = q0
                 prof.send_counts(counts, m, tuple(plant.dq.tolist()))
                 self._log(max(t_m, 0.0), info)
-                # the period's integration and the sends take their usual time; far longer, the process was away
-                # (a 20 ms stall of the whole host here, uncounted, let one ODrive axis' 20 ms watchdog see the
-                # silence as world time while the other axes, read first, were fed): the excess is a world pause
-                # (learnt on integrating samples only: the held arm's sends before the start take a fraction of it)
-                spent = mono() - t_work
-                if t_m > 0.0 and t0 is not None:
-                    if n_usual >= USUAL_LEARN and spent > 3.0 * usual + BUSY_STALL_S:
-                        base += spent - usual
-                        info["world_pauses"] += 1
-                        info["world_paused_s"] += spent - usual
-                    else:
-                        usual = spent if n_usual == 0 else 0.9 * usual + 0.1 * spent
-                        n_usual += 1
+                # a host stall in this sample's integration and sends is judged at the next wake-up against the
+                # next sample's send and the watchdogs' deadlines (above), before any watchdog is
                 m += 1
                 t_m = sched.sample_time(m)
         prof.send_status()  # a last heartbeat: the controller's watch has its full time until the launcher's Disable
+        info.update(world_pauses=clock.count, world_paused_s=clock.paused, longest_world_pause_s=clock.longest)
         return info
 
     def _sync_sample(self, m: int, t_s: float, t_send: float, info: dict) -> float:

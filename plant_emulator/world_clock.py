@@ -56,12 +56,21 @@ class WorldClock:
         late = now - due
         if late <= self.threshold:
             return False
-        self.paused += late
-        self.count += 1
-        self.longest = max(self.longest, late)
-        if len(self.pauses) < MAX_LISTED:
-            self.pauses.append((due + self.epoch_minus_mono, late))
+        self.pause(due, late)
         return True
+
+    def pause(self, start: float, length: float) -> None:
+        """A world pause of `length` s from monotonic `start` (check()'s, or a caller's own judgement of a stall)."""
+        self.paused += length
+        self.count += 1
+        self.longest = max(self.longest, length)
+        if len(self.pauses) < MAX_LISTED:
+            self.pauses.append((start + self.epoch_minus_mono, length))
+
+    def anchor(self, mono: float, world: float) -> None:
+        """World instant `world` is monotonic `mono` from now on (a SYNC read: the master's grid), the pauses
+        counted so far unchanged: the origin moves, not the pause total."""
+        self.t0 = mono - self.paused - world
 
     def pause_sync(self, length: float, world_at: float) -> None:
         """The world waited `length` for a late SYNC whose world arrival was `world_at` (before this pause)."""
