@@ -176,22 +176,56 @@ def test_realtime_smoke_over_three_odrive_axes(tmp_path):
 
 
 @needs_netns
-def test_a_drive_bus_arm_recording_keeps_its_frames_raw_and_analyze_refuses_it_in_one_line(tmp_path):
-    """An arm over ODrive nodes is recorded (every frame raw on /can/rx, exported as candump lines) with its bus
-    profile in the "arm" record; analyze reads an arm's frames on the bsm-hil arm profile only and says so in one
-    line (it printed 0 samples and 6402 % of the bus for such a file before)."""
+@pytest.mark.parametrize("name,n,velocity", [("puma-odrive", 3, True), ("ur5-cia402", 6, False)])
+def test_analyze_of_a_drive_bus_arm_recording_reports_every_joint_from_its_nodes_frames(tmp_path, name, n, velocity):
+    """An arm over ODrive / CiA 402 nodes is recorded raw (every frame on /can/rx, its bus and units in the "arm"
+    record); analyze decodes each node's frames into samples and answers per tick and reports every joint. In
+    lockstep the bus carries what the law computed and the truth's encoder counts, so the per-joint figures are
+    checked against the run's own logs: the torque peaks equal metrics.json's, D1 = q - q* from the bus equals the
+    controller's own (its log's s - (q'-hat - q*'), over rho), and over ODrive |D2|/Kb2 from the drive's velocity
+    estimate equals the true one but for f32 rounding."""
     from mcap.reader import make_reader
 
+    from hil_contracts.scenario import load_scenario
+    from tools.analysis.arm import arm_report
+    from tools.analysis.load import load
+
     out = tmp_path / "run"
-    r = bsm("run", "--config", str(ARM / "puma-odrive.yaml"), "--timing", "lockstep", "--duration", "0.1",
+    r = bsm("run", "--config", str(ARM / f"{name}.yaml"), "--timing", "lockstep", "--duration", "0.1",
             "--out", str(out), "--no-plots")
     assert r.returncode == 0, r.stdout + r.stderr
     with open(out / "run.mcap", "rb") as f:
         reader = make_reader(f)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
-        topics = {c.topic for c in reader.get_summary().channels.values()}
-    assert meta["arm"]["bus_profile"] == "odrive-cansimple" and "/can/rx" in topics
+    assert json.loads(meta["arm"]["bus"])["node_ids"] == list(range(2, 2 + n))
     a = bsm("analyze", str(out / "run.mcap"), "--out", str(tmp_path / "an"))
-    assert a.returncode == 2 and a.stderr.count("\n") == 1 and "odrive-cansimple nodes" in a.stderr, a.stderr
+    assert a.returncode == 0, a.stdout + a.stderr
+    rep = json.loads((tmp_path / "an" / "report.json").read_text())
+    metrics = json.loads((out / "metrics.json").read_text())["joints"]
+    c, ch = rep["constraints"], rep["latency_chain"]
+    log = np.load(out / "controller" / "controller.npy")  # k, q*, q'-hat, s, tau per joint, fault, work
+    assert ch["ticks_answered"] >= len(log) >= 51 and ch["samples_unanswered"] == 0  # (ODrive: one more sent)
+    assert rep["arm"]["nodes"] == dict(zip(rep["arm"]["joints"], range(2, 2 + n), strict=True))
+    assert (c["all_held"] if velocity else c["all_delta1_held"]) is True
+    series: dict = {}
+    arm_report(load(str(out / "run.mcap")), 1e6, series)  # the same analysis, its per-tick series
+    k = log[:, 0].astype(int)
+    assert np.array_equal(series["t_s"][: len(k)] * 500.0, k)  # sample k of the bus is the law's row k
+    t = k / 500.0
+    for i, (j, m, jp) in enumerate(zip(c["joints"], metrics, load_scenario(ARM / f"{name}.yaml").joints, strict=True)):
+        assert j["torque_peak"] == pytest.approx(m["peak_torque"], abs=1e-9)
+        assert np.allclose(series["tau_ratio"][: len(k), i] * jp.torque_limit, np.abs(log[:, 1 + 3 * n + i]),
+                           rtol=0, atol=1e-9)  # every tick's torque on the bus is the law's
+        dref = jp.ref_amp * jp.ref_omega * np.cos(jp.ref_omega * t + jp.ref_phase)
+        d1 = (log[:, 1 + 2 * n + i] - (log[:, 1 + n + i] - dref)) / jp.rho  # the controller's own D1
+        assert np.allclose(series["d1_ratio"][: len(k), i] * jp.kb1, np.abs(d1), rtol=0, atol=1e-9)
+        if velocity:
+            assert j["margin_delta2"] == pytest.approx(m["margin_delta2_true"], rel=1e-5)
+        else:
+            assert "margin_delta2" not in j
+    assert c["from_run_logs"]["all_constraints_held"] is True  # the run's metrics.json beside the file
+    assert ("odrive" if velocity else "cia402") in rep and rep["bus_load"]["bits_per_period"] > 0
+    assert {p.name for p in (tmp_path / "an").iterdir()} >= {"report.html", "arm_joints_bus.png"}
+    assert sum(f"(node {i})" in a.stdout for i in range(2, 2 + n)) == n  # one summary line per joint
     e = bsm("export", str(out / "run.mcap"), "--format", "log", "-o", str(tmp_path / "bus.log"))
     assert e.returncode == 0 and (tmp_path / "bus.log").read_text().count("\n") > 100, e.stderr

@@ -60,3 +60,10 @@ def cia402_section(rd: RunData, bitrate: float) -> dict[str, Any] | None:
         out["nodes"][str(n)] = {"tpdo1_after_sync_us": stats(lat_t), "syncs_unanswered": unanswered,
                                 "rpdo1_after_tpdo1_us": stats(lat_r)}
     return out
+
+
+def cia402_brief(cia: dict[str, Any]) -> str:
+    """The section in a few words for a summary line (a section with steady cycles)."""
+    b = cia["bits_per_cycle_worst"]
+    return (f"CiA 402: {cia['cycles']} SYNC cycles, p50 {b['p50']:.0f} max {b['max']:.0f} bits each worst case, "
+            f"{100 * cia['load_worst_p50']:.1f} % per cycle")

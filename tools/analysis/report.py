@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from tools.analysis.bus import worst_case_bits
+from tools.analysis.cia402_bus import cia402_brief
 from tools.analysis.latency import STAGES
 from tools.analysis.load import Analysis, _state_rows
 from tools.analysis.odrive_bus import ODRIVE_HEAD, odrive_plots, odrive_rows, odrive_summary
@@ -353,11 +354,8 @@ def summary_text(doc: dict[str, Any]) -> str:
         elif r["bus_load"].get("load_at_control_rate") is not None:
             line += (f", bus load at the control rate {100 * r['bus_load']['load_at_control_rate']:.1f} % @ "
                      f"{r['bus_load']['bitrate'] / 1e6:g} Mbit/s (lockstep: bits per period)")
-        cia = r.get("cia402", {})
-        if cia.get("cycles"):
-            b = cia["bits_per_cycle_worst"]
-            line += (f" (CiA 402: {cia['cycles']} SYNC cycles, p50 {b['p50']:.0f} max {b['max']:.0f} bits each worst "
-                     f"case, {100 * cia['load_worst_p50']:.1f} % per cycle)")
+        if r.get("cia402", {}).get("cycles"):
+            line += f" ({cia402_brief(r['cia402'])})"
         held = r["constraints"].get("all_constraints_held")
         if held is not None:
             line += f", constraints {'HELD' if held else 'VIOLATED'}"

@@ -22,7 +22,6 @@ from tools.analysis.odrive_bus import odrive_section
 from tools.analysis.report import summary_text, write_html, write_plots
 from tools.optional import plotting_missing
 from tools.progress import DELAY_S, bar
-from tools.recording.arm_decoder import BSM_HIL, arm_profile
 
 DEFAULT_BITRATE = 1_000_000  # docs/bus.md: the rate to use for 1 kHz control
 
@@ -89,11 +88,6 @@ def _arm_analysis(loaded: list[RunData], out: Path, bitrate: float, plots: bool)
     if len(loaded) > 1:
         raise ValueError(f"{loaded[0].path if is_arm(loaded[0]) else loaded[1].path}: an N-joint arm recording is "
                          "analysed on its own, not compared with others")
-    profile = arm_profile(loaded[0].metadata)
-    if profile != BSM_HIL:
-        raise ValueError(f"{loaded[0].path}: an N-joint arm over {profile} nodes: its frames are recorded raw on "
-                         "/can/rx, and analyze reads an N-joint arm's frames on the bsm-hil arm profile only "
-                         "(docs/arm.md; `bsm-hil export` gives the frames to candump / log tools)")
     series: dict[str, Any] = {}
     doc = _clean(arm_report(loaded[0], bitrate, series))
     out.mkdir(parents=True, exist_ok=True)

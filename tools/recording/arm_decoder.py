@@ -44,7 +44,18 @@ def arm_metadata(sc: Any, fd: bool) -> dict[str, str]:
             "torque_limit": json.dumps([j.torque_limit for j in js]),
             "reference": json.dumps([[j.ref_amp, j.ref_omega, j.ref_phase, j.ref_offset] for j in js]),
             "delay_up_s": repr(sc.sensors.delay_up_s), "delay_down_s": repr(sc.sensors.delay_down_s),
-            "bus_profile": str(getattr(getattr(sc, "bus", None), "profile", None) or BSM_HIL)}
+            "rho": json.dumps([j.rho for j in js]), **_drive_bus(getattr(sc, "bus", None))}
+
+
+def _drive_bus(b: Any) -> dict[str, str]:
+    """The drive bus' profile and what turns its frames into joint units (node per joint, gear, sense, the
+    CiA 402 increments and rated torque), so an analysis decodes them without the scenario."""
+    if b is None or not b.profile:
+        return {"bus_profile": BSM_HIL}
+    return {"bus_profile": str(b.profile), "bus": json.dumps({
+        "node_ids": list(b.node_ids), "gear_ratio": list(b.gear_ratio), "direction": list(b.direction),
+        "encoder_increments": b.encoder_increments, "rated_torque_nm": b.rated_torque_nm,
+        "bitrate_bps": b.bitrate_bps})}
 
 
 class ArmInfo:
@@ -69,6 +80,20 @@ class ArmInfo:
         self.n = n
         self.layout = arm_frames.layout(n, arm_frames.FD if self.fd else arm_frames.GROUPS)
         self.rad_per_count = 2.0 * math.pi / self.encoder_cpr
+        self.rho = ([float(x) for x in json.loads(meta["rho"])] if "rho" in meta else
+                    [(ks - kb2) / kb1 for ks, kb2, kb1 in zip(self.ks, self.kb2, self.kb1, strict=True)])
+        self.profile = meta.get("bus_profile", BSM_HIL)
+        self.bus: dict[str, Any] | None = None  # a drive bus: node_ids, gear_ratio, direction, CiA 402 units
+        if self.profile != BSM_HIL:
+            try:
+                self.bus = json.loads(meta["bus"])
+                ok = all(len(self.bus[k]) == n for k in ("node_ids", "gear_ratio", "direction"))
+            except (KeyError, ValueError, TypeError):
+                ok = False
+            if not ok:
+                raise ValueError(f"metadata {ARM_META}: an arm over {self.profile} nodes without its nodes' units "
+                                 "(node ids, gears; recorded before they were kept): re-record it, or "
+                                 "`bsm-hil export` its frames")
 
     def part_joints(self, part: int) -> list[str]:
         """The joints one encoder / torque part carries, in its field order (a last group of one: one)."""
