@@ -26,7 +26,7 @@ from typing import Any
 
 from can_dbc import codec
 from can_dbc.transport import filter_bus
-from firmware_py.arm_law import law_for
+from firmware_py.arm_law import WATCH_WAKE_S, SilenceWatch, law_for
 from firmware_py.bus_io import Counters
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
@@ -72,6 +72,10 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
     law = law_for(sc, ControllerN(c, sc.joints, make_model("urdf", sc.nominal_spec())), realtime, info, args.dry_run)
     print("ready", flush=True)
     state, k0, last_index = _WAITING, None, -1
+    # ODrive, realtime: the estimates are the clock; none for DEAD_S observed awake is a fault (CiA 402: the
+    # master waits for its SYNC's answers, answer_wait_s, and the nodes' heartbeats are watched)
+    watch = SilenceWatch() if realtime and not cia else None
+    silence: str | None = None
     clock = None
     next_hb = next_feed = 0.0
     zeros = [0.0] * n
@@ -91,10 +95,15 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
             io.cycle(timing.deadline_ns)
             clock.next_ns += io.world_wait_ns  # the answers came late (the world paused): the grid moves with it
         else:
-            msg = io.recv(period if io.started else 0.02)
+            watching = watch is not None and state == _ENABLED and law.started and not law.faulted
+            t_wait = time.monotonic()
+            timeout = min(period, WATCH_WAKE_S) if io.started else 0.02
+            msg = io.recv(timeout)
             if msg is not None:
                 io.handle(msg)
                 io.drain()
+            if watching and watch.after(t_wait, timeout, msg, io.fresh):
+                silence = watch.why()
         if io.enable_request >= 0:
             if io.enable_request == codec.REQUEST_ENABLE and state == _WAITING:
                 io.enable_wanted = True
@@ -107,7 +116,8 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
         if io.estop and info["operator_stop"] is None:
             info["operator_stop"] = f"ESTOP at tick {law.k}"
             law.faulted = True
-        why = io.service(state)
+        why = io.service(state) or silence
+        silence = None
         if why is not None and state != _FAULT:
             state = _FAULT
             if law.k >= n_dry - 1:  # after the run's last tick (the emulator has ended: its heartbeats stop)
@@ -155,6 +165,7 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
         io.service(_WAITING)  # the drives off before the log: zero torque, IDLE / disable operation
     info.update(events=events, counters=io.c.as_dict(), drive_io=io.report() if hasattr(io, "report") else {})
     info["plausibility"] = law.plausibility_report()
+    info["silence_watch"] = watch.report() if watch is not None else None
     write_log(args.out, "controller", law.rows, 4 * n + 3, info)
     bus.shutdown()
     return 0

@@ -21,6 +21,51 @@ from firmware_py.core.plausibility import OK, RESIDUAL
 
 MAX_AGE_S = 0.002  # realtime: a sample older than this at the tick (its oldest frame's kernel stamp) is not used
 MAX_MISSED = 2
+DEAD_S = 0.05  # realtime: no complete sample for this long observed awake: the emulator (or the drives) are dead
+OWN_STALL_S = 0.0005  # a wake-up later than its timeout (or its frame) by more than this: our own stall
+WATCH_WAKE_S = 0.01  # the longest receive wait while the watch runs (it sees a silence within this)
+
+
+class SilenceWatch:
+    """Realtime: no complete sample for DEAD_S observed awake, once the law has started, is a dead emulator (or
+    dead drives): ENCODER_TIMEOUT, zero torque. The two-link world-clock rule (firmware_py.loops.WorldClockTicks)
+    for the N-joint loops: a silent bus is a world that has paused, so a miss is counted only when the next sample
+    shows the gap; but a silence this process observed while it was running is not a pause, and without this
+    watch a sample that never comes was never a fault (the drives' own watchdogs were the only guard). Time this
+    process was itself descheduled (a wake-up more than OWN_STALL_S past its timeout or its frame) is not
+    counted: it could not observe the bus then. Clock-free: the caller passes the monotonic times."""
+
+    def __init__(self, dead_s: float = DEAD_S) -> None:
+        self.dead_s, self.silent_s, self.own_stalled_s = dead_s, 0.0, 0.0
+
+    def waited(self, t_wait: float, timeout: float, now: float, arrival: float | None, fresh: bool) -> bool:
+        """One receive from monotonic t_wait with `timeout`, returned at `now` (`arrival`: its frame's receive
+        time, None: no frame); `fresh`: a complete sample came. True once the silence exceeds the bound."""
+        if fresh:
+            self.silent_s = 0.0
+            return False
+        due = t_wait + timeout if arrival is None else max(t_wait, min(arrival, t_wait + timeout))
+        late = now - due
+        own = late if late > OWN_STALL_S else 0.0
+        self.own_stalled_s += own
+        self.silent_s += max(0.0, now - t_wait - own)
+        return self.silent_s > self.dead_s
+
+    def after(self, t_wait: float, timeout: float, msg: Any, fresh: bool) -> bool:
+        """waited() after one bus.recv(timeout) begun at monotonic t_wait (its frame's kernel stamp, epoch, turned
+        monotonic): the call both N-joint loops make."""
+        now = time.monotonic()
+        ts = getattr(msg, "timestamp", 0.0) if msg is not None else None
+        arrival = None if msg is None else (now - max(0.0, time.time() - ts) if ts else now)
+        return self.waited(t_wait, timeout, now, arrival, fresh)
+
+    def report(self) -> dict[str, float]:
+        """controller.json "silence_watch": the bound and this process' own stalls it did not count."""
+        return {"dead_s": self.dead_s, "own_stalled_s": self.own_stalled_s}
+
+    def why(self) -> str:
+        return (f"ENCODER_TIMEOUT: no complete sample for {self.silent_s * 1e3:.1f} ms observed awake (the bound is "
+                f"{self.dead_s * 1e3:g} ms; the emulator or the drives are silent)")
 
 
 class LawTicks:

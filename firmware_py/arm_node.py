@@ -23,7 +23,7 @@ import time
 import can
 
 from can_dbc import arm_frames
-from firmware_py.arm_law import law_for
+from firmware_py.arm_law import WATCH_WAKE_S, SilenceWatch, law_for
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
 from hil_contracts import urdf_model  # noqa: F401 - registers the "urdf" arm model
@@ -103,9 +103,20 @@ def main(argv: list[str] | None = None) -> int:
     print("ready", flush=True)
     enabled = args.dry_run  # a dry run needs no Enable: it runs the law from the first complete sample
     n_ticks = int(round(sc.run.duration_s * c.rate_hz)) + 1 if args.dry_run else None
-    last_c, tx = -1, 0
+    last_c, tx, seen = -1, 0, 0
+    watch = SilenceWatch() if args.timing == "realtime" else None  # lockstep has no time: the emulator waits
+    last_k = int(round(sc.run.duration_s * c.rate_hz))
     while not stop.flag:
-        msg = bus.recv(0.1)
+        # (after the run's last tick the emulator has ended: its silence until the launcher's Disable is no fault)
+        watching = watch is not None and law.started and not law.faulted and law.k < last_k
+        t_wait = time.monotonic()
+        timeout = WATCH_WAKE_S if watching else 0.1
+        msg = bus.recv(timeout)
+        if watching and watch.after(t_wait, timeout, msg, samples.counts["samples"] != seen):
+            law.fault(watch.why())  # zero torque, the enabled flag clear, echoing the last sample
+            send_all(bus, lay.encode_torques([0.0] * n, lsb, tx, max(last_c, 0), 0), lay.fd)
+            tx += 1
+        seen = samples.counts["samples"]
         if msg is None:
             continue
         if not enabled:
@@ -140,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         info["dry_run"] = {"frames_not_sent": bus.would_send, "last": {hex(i): d.hex() for i, d in bus.last.items()}}
     info["plausibility"] = law.plausibility_report()
+    info["silence_watch"] = watch.report() if watch is not None else None
     write_log(args.out, "controller", law.rows, 4 * n + 3, info)
     bus.shutdown()
     return 0

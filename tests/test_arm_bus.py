@@ -198,8 +198,12 @@ def test_a_dry_run_runs_the_law_without_an_enable_and_never_transmits(tmp_path):
 
 
 @pytest.mark.parametrize("extra,flag", [(["--drive", "external"], "--drive external"),
-                                        (["--inject", "drop-burst@0.1:n=3"], "--inject")])
+                                        (["--inject", "drop-burst@0.1:n=3"], "--inject drop-burst@0.1:n=3"),
+                                        (["--inject", "pause-all@0.1:ms=5", "--inject", "torque-drop@0.2:n=2"],
+                                         "--inject torque-drop@0.2:n=2")])
 def test_what_the_n_joint_run_does_not_do_yet_is_refused_in_one_line(tmp_path, extra, flag):
+    """Refused before anything starts, in one line naming what (an injection by its spec: the launcher's kill-* /
+    pause-* run, the emulator's frame injections do not for N joints)."""
     r = bsm("run", "--config", str(ARM / "ur5-1k.yaml"), "--timing", "lockstep", "--out", str(tmp_path), *extra)
-    assert r.returncode == 2
-    assert r.stderr.strip().splitlines()[-1].startswith(f"bsm-hil: {flag}: not available for an N-joint arm")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stderr.strip().startswith(f"bsm-hil: {flag}: not available for an N-joint arm")

@@ -24,6 +24,7 @@ import numpy as np
 from can_dbc import arm_frames, codec
 from can_dbc.bus_load import MAX_LOAD
 from can_dbc.transport import BusSpecError, open_bus, parse_bus_spec, send_only
+from tools.hil import arm_inject
 from tools.hil.arm_drive_bus import drive_layout
 from tools.hil.arm_record import start_recorder, stop_recorder
 
@@ -71,11 +72,13 @@ def run_arm(args: Any, sc: Any) -> int:
     except BusSpecError as e:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 2
-    not_here = [flag for flag, on in (("--drive external", getattr(args, "drive", "emulated") == "external"),
-                                      ("--inject", bool(getattr(args, "inject", None) or sc.run.inject))) if on]
-    if not_here:
-        print(f"bsm-hil: {not_here[0]}: not available for an N-joint arm yet (the emulator, no injections; "
-              "docs/arm.md)", file=sys.stderr)
+    if getattr(args, "drive", "emulated") == "external":
+        print("bsm-hil: --drive external: not available for an N-joint arm yet (the emulator only; docs/arm.md)",
+              file=sys.stderr)
+        return 2
+    injections, why = arm_inject.check(args, sc)  # the launcher's injections; the emulator's refused by name
+    if why is not None:
+        print(f"bsm-hil: {why}", file=sys.stderr)
         return 2
     lay = _layout(args, sc)
     if (why := refusal(sc, args.timing, lay)) is not None:
@@ -103,7 +106,7 @@ def run_arm(args: Any, sc: Any) -> int:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 2
     procs: list[subprocess.Popen] = []
-    recorder, rec_stats = None, None
+    recorder, rec_stats, injector = None, None, None
     try:
         recorder = start_recorder(args, sc, spec, out, args.quiet)  # before the nodes: it hears every frame
         procs.append(_start("firmware_py.arm_node", args, sc, out / "controller", str(spec)))
@@ -111,14 +114,16 @@ def run_arm(args: Any, sc: Any) -> int:
         time.sleep(0.05)
         t0 = time.monotonic()
         bus.send(_operator(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_ENABLE, 0)))
+        injector = arm_inject.start(injections, procs, recorder, bus, sc)
         span = duration + 10.0 if args.timing == "realtime" else max(60.0, 40 * duration + 30)
         if args.timing == "realtime" and hasattr(lay, "words"):  # a drive bus on the world clock may run slower
             span = 2.0 * duration + 10.0  # than the wall (its pauses: hil.json wall_s, world_paused_s)
         while procs[1].poll() is None:  # the emulator ends by itself once the world covered the duration
             if procs[0].poll() is not None:  # the controller died: E-stop first (the drives zero their torque)
                 bus.send(_operator(codec.ESTOP_ID, codec.encode_estop(codec.Source.OPERATOR, 0, 0)))
-                print(f"bsm-hil: the controller exited ({procs[0].returncode}) during the run; E-stop sent",
-                      file=sys.stderr)
+                if injector is None or "controller" not in injector.killed:
+                    print(f"bsm-hil: the controller exited ({procs[0].returncode}) during the run; E-stop sent",
+                          file=sys.stderr)
                 break
             if time.monotonic() - t0 > span:
                 say(f"bsm-hil run: the emulator did not finish in {span:g} s; stopping")
@@ -131,6 +136,7 @@ def run_arm(args: Any, sc: Any) -> int:
         print(f"bsm-hil: {e}", file=sys.stderr)
         return 1
     finally:
+        inj = arm_inject.finish(injector, out)
         try:
             bus.send(_operator(codec.ENABLE_ID, codec.encode_enable(codec.REQUEST_DISABLE, 1)))  # zero torque first
             time.sleep(0.05)
@@ -146,7 +152,10 @@ def run_arm(args: Any, sc: Any) -> int:
                 p.kill()
         bus.shutdown()
         rec_stats = stop_recorder(recorder, out)  # last: it finishes run.mcap
-    return _report(args, sc, out, wall, say, str(spec), lay, rec_stats)
+    if inj is not None and set(inj["killed"]) & {"controller", "emulator"}:
+        say(f"killed by injection: {', '.join(inj['killed'])}; logs in {out} (no report)")
+        return 0
+    return _report(args, sc, out, wall, say, str(spec), lay, rec_stats, inj)
 
 
 def _operator(fid: int, data: bytes) -> Any:
@@ -156,7 +165,7 @@ def _operator(fid: int, data: bytes) -> Any:
 
 
 def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay: Any,
-            rec_stats: dict[str, Any] | None = None) -> int:
+            rec_stats: dict[str, Any] | None = None, injections: dict[str, Any] | None = None) -> int:
     from tools.sim.report import write_sim_outputs
     from tools.sim.simulator_n import SimResultN
 
@@ -182,7 +191,7 @@ def _report(args: Any, sc: Any, out: Path, wall: float, say: Any, bus: str, lay:
            "ticks": int(len(ctl)), "samples": int(len(emu)),
            "tick_work_us": {"median": float(np.median(work)), "p99": float(np.percentile(work, 99)),
                             "max": float(work.max())},
-           "controller": info_c, "emulator": info_e, "recorder": rec_stats}
+           "controller": info_c, "emulator": info_e, "recorder": rec_stats, "injections": injections}
     metrics = json.loads((out / "metrics.json").read_text())
     fault = info_c.get("fault")
     covered = len(emu) / sc.controller.rate_hz
