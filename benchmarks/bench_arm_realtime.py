@@ -67,7 +67,9 @@ def main() -> int:
             cyc_txt += (f"; recorder CPU {rx + wr:.2f} s (receive {rx:.2f}, writer {wr:.2f}) in "
                         f"{r['duration_s']:.1f} s, run.mcap {mb_s:.3f} MB/s")
         print(f"run {i}: {hil['verdict']}, {hil['duration_covered_s']:.2f} s, fault {c['fault']}, misses "
-              f"{c['misses'] + c['lost']}, {e['world_pauses']} world pauses ({e['world_paused_s'] * 1e3:.1f} ms), "
+              f"{c['misses'] + c['lost']}, {e['world_pauses']} world pauses ({e['world_paused_s'] * 1e3:.1f} ms"
+              + (f", longest {e['longest_world_pause_s'] * 1e3:.1f}" if "longest_world_pause_s" in e else "")
+              + f"), {e['watchdog_trips']} watchdog trips, "
               f"tick work p50 {w['median']:.0f} max {w['max']:.0f} us; worst margin per joint "
               + " ".join(f"{x:.2f}" for x in worst) + f"; {cyc_txt}", flush=True)
     print(f"{held}/{a.runs} runs of {a.duration:g} s held every constraint")

@@ -180,7 +180,8 @@ class RealtimeN(LockstepN):
                 m += 1
                 t_m = sched.sample_time(m)
         prof.send_status()  # a last heartbeat: the controller's watch has its full time until the launcher's Disable
-        info.update(world_pauses=clock.count, world_paused_s=clock.paused, longest_world_pause_s=clock.longest)
+        info.update(world_pauses=clock.count, world_paused_s=clock.paused, longest_world_pause_s=clock.longest,
+                    world_pause_list=clock.pauses)  # (epoch at the pause's start, s): to set beside other logs
         return info
 
     def _sync_sample(self, m: int, t_s: float, t_send: float, info: dict) -> float:

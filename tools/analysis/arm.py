@@ -236,10 +236,18 @@ def _run_logs(path: str, names: list[str]) -> dict[str, Any] | None:
             return None
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return {"file": str(p), "all_constraints_held": m.get("all_constraints_held"),
-            "all_true_constraints_held": m.get("all_true_constraints_held"),
-            "controller_faults": m.get("controller_faults"),
-            "joints": [{"name": n, **{k: j.get(k) for k in _LOG_KEYS}} for j, n in zip(js, names, strict=True)]}
+    out = {"file": str(p), "all_constraints_held": m.get("all_constraints_held"),
+           "all_true_constraints_held": m.get("all_true_constraints_held"),
+           "controller_faults": m.get("controller_faults"),
+           "joints": [{"name": n, **{k: j.get(k) for k in _LOG_KEYS}} for j, n in zip(js, names, strict=True)]}
+    try:  # the misses as the controller counted them, the emulator's world pauses and watchdogs (hil.json)
+        h = json.loads(p.with_name("hil.json").read_text())
+        c, e = h.get("controller", {}), h.get("emulator", {})
+        out["hil"] = {"verdict": h.get("verdict"), **{k: c.get(k) for k in ("misses", "lost", "stale", "fault")},
+                      **{k: e.get(k) for k in ("world_pauses", "world_paused_s", "watchdog_trips")}}
+    except (OSError, ValueError, AttributeError):
+        pass
+    return out
 
 
 def _peak(x: np.ndarray) -> float:
@@ -306,6 +314,11 @@ def arm_summary(r: dict[str, Any]) -> list[str]:
                      f"{'HELD' if logs['all_constraints_held'] else 'VIOLATED'}, true "
                      f"{'HELD' if logs['all_true_constraints_held'] else 'VIOLATED'}; worst margin per joint "
                      + ", ".join(f"{n} {_num(v)}" for n, v in worst.items()))
+        if (h := logs.get("hil")) is not None:
+            lines.append(f"  the run's hil.json: {h['verdict']}, controller misses {h['misses']}, lost {h['lost']}, "
+                         f"stale {h['stale']}, fault {h['fault']}; emulator "
+                         + (f"{h['world_pauses']} world pauses, " if h["world_pauses"] is not None else "")
+                         + f"{h['watchdog_trips']} watchdog trips")
     lines.append(f"  {'not from the bus' if 'nodes' not in r['arm'] else 'note'}: {c['not_on_bus']}")
     return lines
 
