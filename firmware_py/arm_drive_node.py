@@ -26,7 +26,7 @@ from typing import Any
 
 from can_dbc import codec
 from can_dbc.transport import filter_bus
-from firmware_py.arm_law import WATCH_WAKE_S, SilenceWatch, law_for
+from firmware_py.arm_law import MAX_MISSED, WATCH_WAKE_S, SilenceWatch, law_for
 from firmware_py.bus_io import Counters
 from firmware_py.core.arm import make_model
 from firmware_py.core.controller_n import ControllerN
@@ -73,9 +73,10 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
     print("ready", flush=True)
     state, k0, last_index = _WAITING, None, -1
     # ODrive, realtime: the estimates are the clock; none for DEAD_S observed awake is a fault (CiA 402: the
-    # master waits for its SYNC's answers, answer_wait_s, and the nodes' heartbeats are watched)
+    # master waits answer_wait_s awake for its SYNC's answers; MAX_MISSED SYNCs so unanswered in a row fault)
     watch = SilenceWatch() if realtime and not cia else None
     silence: str | None = None
+    silent_run = silent_seen = 0  # CiA 402: SYNCs unanswered in a row, and the IO's count at the last cycle
     clock = None
     next_hb = next_feed = 0.0
     zeros = [0.0] * n
@@ -94,6 +95,14 @@ def run(args: Any, sc: Any, bus: Any, stop: Any, info_rt: list[str]) -> int:
                 clock.next_ns = timing.woke_ns + clock.period_ns
             io.cycle(timing.deadline_ns)
             clock.next_ns += io.world_wait_ns  # the answers came late (the world paused): the grid moves with it
+            # the master's silence watch: SYNCs left unanswered for answer_wait_s awake each, MAX_MISSED in a row
+            # once the law runs, are silent nodes (or a dead emulator): a fault (before, only the heartbeats')
+            silent_run = silent_run + io.silent_cycles - silent_seen if io.silent_cycles > silent_seen else (
+                0 if io.fresh else silent_run)
+            silent_seen = io.silent_cycles
+            if silent_run >= MAX_MISSED and state == _ENABLED and law.started and not law.faulted:
+                silence = (f"ENCODER_TIMEOUT: no answer to {silent_run} SYNCs in a row, "
+                           f"{io.answer_wait_s * 1e3:g} ms each observed awake (the nodes or the emulator are silent)")
         else:
             watching = watch is not None and state == _ENABLED and law.started and not law.faulted
             t_wait = time.monotonic()

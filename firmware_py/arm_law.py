@@ -114,6 +114,7 @@ class LawTicks:
             return None
         mon = self.mon
         if not self.started:
+            info["law_started_epoch"] = time.time()  # (to set beside other logs: the launcher's injections)
             ctrl.reset(k * self.period, q)
             if mon is not None:
                 mon.reset(q, ctrl.obs.x2, k)

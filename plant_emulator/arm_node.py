@@ -95,6 +95,11 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[list[float]] = []
     info = {"timing": args.timing, "samples_sent": 0, "stale": 0, "watchdog_trips": 0, "world_pauses": 0,
             "world_paused_s": 0.0, "max_send_late_us": 0.0}
+    if args.timing == "realtime":  # before "ready", as the controller and the drive nodes: mlockall takes 0.1-0.3 s,
+        from hil_contracts.rt import setup_realtime  # which after the Enable delayed world t = 0 by that much
+
+        prio = 70 if args.cpu is not None else 80  # below the controller when both share its CPU
+        info["realtime_setup"] = setup_realtime(prio, args.cpu)
     print("ready", flush=True)
     while not stop.flag:  # the Enable
         msg = bus.recv(0.05)
@@ -103,10 +108,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.timing == "lockstep":
         _lockstep(bus, drive, answers, n_ticks, rows, info, stop)
     else:
-        from hil_contracts.rt import setup_realtime
-
-        prio = 70 if args.cpu is not None else 80  # below the controller when both share its CPU
-        info["realtime_setup"] = setup_realtime(prio, args.cpu)
         _realtime(bus, drive, answers, sc, period, rows, info, stop)
     info.update(answers.counts)
     write_log(args.out, "emulator", rows, 1 + 3 * n, info)

@@ -147,7 +147,7 @@ class RealtimeN(LockstepN):
                 # next sample's send or a drive's watchdog deadline, this process was not running (a host stall
                 # in this loop's work: the sample's integration and sends, a frame): the excess was no world time
                 due_ev = prof.watchdog_due() if on_sync else min(t0 + t_m + delay_up, prof.watchdog_due())
-                if due_ev != math.inf:
+                if math.isfinite(due_ev):  # (no axis armed: none due)
                     clock.check(now, clock.mono(due_ev))
             w = world(now)
             check = msg is None or woke - last_check >= period

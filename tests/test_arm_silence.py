@@ -128,16 +128,22 @@ def test_run_inject_pause_emulator_faults_the_arm_controller_on_its_silence(tmp_
             "realtime", "--ctrl-hz", "500", "--duration", "1.0", "--out", str(tmp_path), "--no-plots", "--no-record",
             "--quiet", "--inject", "pause-emulator@0.3:ms=150")
     assert r.returncode == 0, r.stdout + r.stderr
+    assert (tmp_path / "hil.json").exists(), r.stdout + r.stderr
     hil = json.loads((tmp_path / "hil.json").read_text())
     c = hil["controller"]
     events = [t for _, t in hil["injections"]["events"]]
     assert any(t.startswith("inject pause-emulator: SIGSTOP to emulator") for t in events), events
     fault = c["fault"] or ""
+    stop_epoch = hil["injections"]["events"][0][0]
     if not fault.startswith("ENCODER_TIMEOUT: no complete sample"):
+        if (c.get("law_started_epoch") or 0.0) > stop_epoch:  # (the injection's time is the launcher's Enable's)
+            pytest.xfail(f"the pause fell before the law's first sample: a slow start ({c.get('law_started_epoch')})")
         tick = re.search(r"at tick (\d+)", fault)
         if tick and int(tick.group(1)) < 150:
             pytest.xfail(f"the controller faulted before the injection (a host stall): {fault}")
         if not fault and c["silence_watch"]["own_stalled_s"] >= 0.1:
             pytest.xfail(f"the controller itself was descheduled through the pause: {c['silence_watch']}")
-    assert fault.startswith("ENCODER_TIMEOUT: no complete sample for"), (fault, c["silence_watch"])
+    assert fault.startswith("ENCODER_TIMEOUT: no complete sample for"), (
+        fault, c["silence_watch"], {k: c.get(k) for k in ("misses", "lost", "stale", "torque_sent")}, events,
+        r.stdout[-600:], r.stderr[-600:])
     assert hil["verdict"] == "NOT HELD"
