@@ -198,7 +198,7 @@ def test_analyze_of_a_drive_bus_arm_recording_reports_every_joint_from_its_nodes
         reader = make_reader(f)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert json.loads(meta["arm"]["bus"])["node_ids"] == list(range(2, 2 + n))
-    a = bsm("analyze", str(out / "run.mcap"), "--out", str(tmp_path / "an"))
+    a = bsm("analyze", str(out / "run.mcap"), "--out", str(tmp_path / "an"), *([] if velocity else ["--no-plots"]))
     assert a.returncode == 0, a.stdout + a.stderr
     rep = json.loads((tmp_path / "an" / "report.json").read_text())
     metrics = json.loads((out / "metrics.json").read_text())["joints"]
@@ -225,7 +225,8 @@ def test_analyze_of_a_drive_bus_arm_recording_reports_every_joint_from_its_nodes
             assert "margin_delta2" not in j
     assert c["from_run_logs"]["all_constraints_held"] is True  # the run's metrics.json beside the file
     assert ("odrive" if velocity else "cia402") in rep and rep["bus_load"]["bits_per_period"] > 0
-    assert {p.name for p in (tmp_path / "an").iterdir()} >= {"report.html", "arm_joints_bus.png"}
     assert sum(f"(node {i})" in a.stdout for i in range(2, 2 + n)) == n  # one summary line per joint
-    e = bsm("export", str(out / "run.mcap"), "--format", "log", "-o", str(tmp_path / "bus.log"))
-    assert e.returncode == 0 and (tmp_path / "bus.log").read_text().count("\n") > 100, e.stderr
+    if velocity:  # (the figures and the export once: the same code for both profiles)
+        assert {p.name for p in (tmp_path / "an").iterdir()} >= {"report.html", "arm_joints_bus.png"}
+        e = bsm("export", str(out / "run.mcap"), "--format", "log", "-o", str(tmp_path / "bus.log"))
+        assert e.returncode == 0 and (tmp_path / "bus.log").read_text().count("\n") > 100, e.stderr
