@@ -197,7 +197,11 @@ def test_analyze_of_a_drive_bus_arm_recording_reports_every_joint_from_its_nodes
     with open(out / "run.mcap", "rb") as f:
         reader = make_reader(f)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        summary = reader.get_summary()
+        counts = {summary.channels[c].topic: k for c, k in summary.statistics.channel_message_counts.items()}
     assert json.loads(meta["arm"]["bus"])["node_ids"] == list(range(2, 2 + n))
+    for j in load_scenario(ARM / f"{name}.yaml").joints:  # each node's frames decoded per joint (the live view's)
+        assert counts[f"/can/{'Estimates' if velocity else 'TPDO1'}_{j.name}"] >= 51, counts
     a = bsm("analyze", str(out / "run.mcap"), "--out", str(tmp_path / "an"), *([] if velocity else ["--no-plots"]))
     assert a.returncode == 0, a.stdout + a.stderr
     rep = json.loads((tmp_path / "an" / "report.json").read_text())

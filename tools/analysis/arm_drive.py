@@ -19,18 +19,15 @@ tools/recording/arm_decoder.py). The per-node stream timing and states are the t
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
 from can_dbc import cia402 as co
-from can_dbc import odrive as od
 from tools.analysis.arm import BusTicks
 from tools.analysis.load import Frames, RunData
 from tools.recording.arm_decoder import ArmInfo
-
-ODRIVE, CIA402 = "odrive-cansimple", "cia402"
+from tools.recording.arm_drive_decoder import CIA402, ODRIVE, drive_joints
 
 
 def drive_ticks(rd: RunData, info: ArmInfo) -> BusTicks:
@@ -86,13 +83,12 @@ def _odrive(rd: RunData, info: ArmInfo) -> BusTicks:
     est_t, est_v, est_k, tau_t, tau_v, tau_k = [], [], [], [], [], []
     per_id: dict[int, dict[str, Any]] = {}
     enc_ids, tq_ids = [], []
-    for j, (name, node) in enumerate(zip(info.joints, b["node_ids"], strict=True)):
-        rad = 2.0 * math.pi * b["direction"][j] / b["gear_ratio"][j]
-        e_id, t_id = od.arb_id(node, od.GET_ENCODER_ESTIMATES), od.arb_id(node, od.SET_INPUT_TORQUE)
+    for dj in drive_joints(info):
+        name, node, e_id, t_id = dj.name, dj.node, dj.pos_id, dj.tau_id
         te, pe, bad_e = _stream(d, e_id, 8)
         tt, pt, bad_t = _stream(d, t_id, 8)
-        est = pe.copy().view("<f4").astype(float).reshape(-1, 2) * rad  # q [rad], the drive's dq [rad/s]
-        tau = pt.copy().view("<f4").astype(float).reshape(-1, 2)[:, :1] * b["gear_ratio"][j] * b["direction"][j]
+        est = pe.copy().view("<f4").astype(float).reshape(-1, 2) * dj.rad  # q [rad], the drive's dq [rad/s]
+        tau = pt.copy().view("<f4").astype(float).reshape(-1, 2)[:, :1] * dj.nm
         ans = _first_in(te, np.concatenate((te[1:], end)), tt)
         est_t.append(te)
         est_v.append(est)
@@ -107,7 +103,7 @@ def _odrive(rd: RunData, info: ArmInfo) -> BusTicks:
         per_id[t_id] = {"name": f"Set_Input_Torque node {node}", "direction": "controller -> drive",
                         "joints": [name], "crc_or_length_fail": bad_t,
                         "estimates_unanswered": int((ans < 0).sum())}
-        per_id[od.arb_id(node, od.HEARTBEAT)] = {"name": f"Heartbeat node {node}", "joints": [name]}
+        per_id[dj.status_id] = {"name": f"Heartbeat node {node}", "joints": [name]}
     ke, e_first, e_last, ev = _assemble(n, est_t, est_v, est_k, 2)
     kt, _, t_last, tv = _assemble(n, tau_t, tau_v, tau_k, 1)
     counts = [len(t) for t in est_t]
@@ -135,10 +131,8 @@ def _cia402(rd: RunData, info: ArmInfo) -> BusTicks:
     rows_t, rows_v, ok_en, rp_t, rp_v, rp_ok = [], [], [], [], [], []
     per_id: dict[int, dict[str, Any]] = {co.SYNC_ID: {"name": "SYNC", "direction": "master -> nodes"}}
     enc_ids, tq_ids = [], []
-    for j, (name, node) in enumerate(zip(info.joints, b["node_ids"], strict=True)):
-        rad = 2.0 * math.pi * b["direction"][j] / (b["gear_ratio"][j] * b["encoder_increments"])
-        nm = b["rated_torque_nm"] / 1000.0 * b["gear_ratio"][j] * b["direction"][j]
-        tp_id, rp_id = co.TPDO1_BASE + node, co.RPDO1_BASE + node
+    for dj in drive_joints(info):
+        name, node, rad, nm, tp_id, rp_id = dj.name, dj.node, dj.rad, dj.nm, dj.pos_id, dj.tau_id
         tt, pt, bad_t = _stream(d, tp_id, 6)
         rt, pr, bad_r = _stream(d, rp_id, 4)
         tp = pt.copy().view(np.dtype([("sw", "<u2"), ("pos", "<i4")])).reshape(-1)

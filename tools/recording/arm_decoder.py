@@ -119,11 +119,12 @@ def _signals(info: ArmInfo, kind: str, part: int) -> tuple[str, ...]:
     return (*(f"Torque_{j}" for j in js), "Counter", "EncoderEcho", "Flags", "CRC", "Enabled")
 
 
-def _schema(name: str, signals: tuple[str, ...]) -> dict[str, Any]:
+def schema_for(name: str, signals: tuple[str, ...]) -> dict[str, Any]:
+    """The decoded schema of one arm message, its per-joint fields with their units."""
     s = decoded_schema(name, signals)
     for k, p in s["properties"].items():
         unit = ("count" if k.startswith("Counts_") else "rad" if k.startswith("q_") else
-                "N.m" if k.startswith("Torque_") else None)
+                "rad/s" if k.startswith("dq_") else "N.m" if k.startswith("Torque_") else None)
         if unit:
             p["description"] = unit
     return s
@@ -147,7 +148,7 @@ class ArmFrameDecoder:
             self.names[fid], self.signals[fid] = name, _signals(info, kind, part)
 
     def topics(self) -> dict[int, tuple[str, dict[str, Any]]]:
-        return {fid: (DECODED_PREFIX + name, _schema(name, self.signals[fid]) if fid in self.kinds
+        return {fid: (DECODED_PREFIX + name, schema_for(name, self.signals[fid]) if fid in self.kinds
                       else self._contract.topics()[fid][1]) for fid, name in self.names.items()}
 
     def decode(self, fid: int, data: bytes, seq: int) -> bytes | None:
@@ -179,6 +180,14 @@ class ArmFrameDecoder:
 
 
 def decoder_for(meta: dict[str, dict[str, str]], default: Any) -> Any:
-    """The arm decoder when the recording's metadata describes an arm on the bsm-hil arm profile, else `default`
-    (the two-link one; an arm over drive nodes: its frames raw on /can/rx)."""
-    return ArmFrameDecoder(ArmInfo(meta[ARM_META])) if arm_profile(meta) == BSM_HIL else default
+    """The arm decoder when the recording's metadata describes an N-joint arm: its groups on the bsm-hil arm
+    profile, or its drive nodes' frames per joint (tools/recording/arm_drive_decoder.py); else `default`."""
+    if arm_profile(meta) == BSM_HIL:
+        return ArmFrameDecoder(ArmInfo(meta[ARM_META]))
+    from tools.recording.arm_drive_decoder import CIA402, ODRIVE, DriveArmFrameDecoder
+
+    try:
+        info = ArmInfo(meta[ARM_META])
+    except ValueError:  # (an arm record without its nodes' units: the frames raw only)
+        return default
+    return DriveArmFrameDecoder(info) if info.profile in (ODRIVE, CIA402) else default
