@@ -130,22 +130,22 @@ def schema_for(name: str, signals: tuple[str, ...]) -> dict[str, Any]:
     return s
 
 
-class ArmFrameDecoder:
-    """The arm profile's frames per joint group (or CAN FD) into /can/<Message> JSON; every other contract frame
-    through the two-link decoder. A frame whose length or CRC is wrong is written {"valid": false} (its raw
-    frame is on /can/rx either way): arm_frames' decoders refuse it, and no value is made up."""
+class ArmDecoderBase:
+    """The two-link FrameDecoder's interface for an arm's own frames (`kinds`: frame id -> what the subclass'
+    fields() needs), every other contract frame through the two-link decoder. A frame its fields() refuses (a
+    wrong length or CRC) is written {"valid": false} (its raw frame is on /can/rx either way): no value is made up."""
 
     foreign = False
 
-    def __init__(self, info: ArmInfo) -> None:
+    def __init__(self, info: ArmInfo, kinds: dict[int, Any], names: dict[int, tuple[str, tuple[str, ...]]]) -> None:
         self.info = info
         self.rejected = False  # the last decode() was an arm frame of a wrong length or CRC (the writer's event)
         self._contract = FrameDecoder(None, info.encoder_cpr)
-        self.kinds = message_names(info)
+        self.kinds = kinds
         self.names: dict[int, str] = dict(self._contract.names)
         self.signals: dict[int, tuple[str, ...]] = dict(self._contract.signals)
-        for fid, (name, kind, part) in self.kinds.items():
-            self.names[fid], self.signals[fid] = name, _signals(info, kind, part)
+        for fid, (name, signals) in names.items():
+            self.names[fid], self.signals[fid] = name, signals
 
     def topics(self) -> dict[int, tuple[str, dict[str, Any]]]:
         return {fid: (DECODED_PREFIX + name, schema_for(name, self.signals[fid]) if fid in self.kinds
@@ -156,27 +156,41 @@ class ArmFrameDecoder:
         self.rejected = False
         if k is None:
             return self._contract.decode(fid, data, seq)
-        info, (_, kind, part) = self.info, k
+        fields = self.fields(fid, k, bytes(data))
+        if fields is None:
+            self.rejected = True
+            return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
+        return orjson.dumps({"seq": seq, "valid": True, "crc_ok": True, **fields})
+
+    def fields(self, fid: int, kind: Any, data: bytes) -> dict[str, Any] | None:
+        raise NotImplementedError
+
+
+class ArmFrameDecoder(ArmDecoderBase):
+    """The arm profile's frames per joint group (or CAN FD) into /can/<Message> JSON (arm_frames' decoders refuse
+    a wrong length or CRC)."""
+
+    def __init__(self, info: ArmInfo) -> None:
+        kinds = message_names(info)
+        super().__init__(info, kinds, {fid: (name, _signals(info, kind, part))
+                                       for fid, (name, kind, part) in kinds.items()})
+
+    def fields(self, fid: int, kind: Any, data: bytes) -> dict[str, Any] | None:
+        info, (_, what, part) = self.info, kind
         js = info.part_joints(part)
-        if kind == "encoder":
+        if what == "encoder":
             d = info.layout.decode_sample(fid, data)
             if d is None:
-                self.rejected = True
-                return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
+                return None
             counts = d[1][: len(js)]  # (a last group of one: its padding field is not a joint)
-            doc = {"seq": seq, "valid": True, "crc_ok": True,
-                   **{f"Counts_{j}": c for j, c in zip(js, counts, strict=True)}, "SampleCounter": d[2],
-                   "CRC": data[-1], **{f"q_{j}": c * info.rad_per_count for j, c in zip(js, counts, strict=True)}}
-        else:
-            t = info.layout.decode_torque(fid, data, info.torque_lsb)
-            if t is None:
-                self.rejected = True
-                return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
-            doc = {"seq": seq, "valid": True, "crc_ok": True,
-                   **{f"Torque_{j}": v for j, v in zip(js, t[1][: len(js)], strict=True)},
-                   "Counter": t[2], "EncoderEcho": t[3], "Flags": t[4], "CRC": data[-1],
-                   "Enabled": t[4] & arm_frames.FLAG_ENABLED}
-        return orjson.dumps(doc)
+            return {**{f"Counts_{j}": c for j, c in zip(js, counts, strict=True)}, "SampleCounter": d[2],
+                    "CRC": data[-1], **{f"q_{j}": c * info.rad_per_count for j, c in zip(js, counts, strict=True)}}
+        t = info.layout.decode_torque(fid, data, info.torque_lsb)
+        if t is None:
+            return None
+        return {**{f"Torque_{j}": v for j, v in zip(js, t[1][: len(js)], strict=True)},
+                "Counter": t[2], "EncoderEcho": t[3], "Flags": t[4], "CRC": data[-1],
+                "Enabled": t[4] & arm_frames.FLAG_ENABLED}
 
 
 def decoder_for(meta: dict[str, dict[str, str]], default: Any) -> Any:

@@ -19,13 +19,9 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-import orjson
-
 from can_dbc import cia402 as co
 from can_dbc import odrive as od
-from tools.recording.arm_decoder import ArmInfo, schema_for
-from tools.recording.decoder import FrameDecoder
-from tools.recording.format import DECODED_PREFIX
+from tools.recording.arm_decoder import ArmDecoderBase, ArmInfo
 
 ODRIVE, CIA402 = "odrive-cansimple", "cia402"
 
@@ -68,40 +64,23 @@ _NAMES = {(ODRIVE, "pos"): "Estimates", (ODRIVE, "tau"): "Torque", (ODRIVE, "sta
           (CIA402, "pos"): "TPDO1", (CIA402, "tau"): "RPDO1"}
 
 
-class DriveArmFrameDecoder:
-    """The drive nodes' frames of an N-joint arm per joint into /can/<Message> JSON; every other contract frame
-    through the two-link decoder (Enable, E-stop)."""
-
-    foreign = False
+class DriveArmFrameDecoder(ArmDecoderBase):
+    """The drive nodes' frames of an N-joint arm per joint into /can/<Message> JSON (a wrong length refused)."""
 
     def __init__(self, info: ArmInfo) -> None:
-        self.info, self.profile, self.rejected = info, info.profile, False
-        self._contract = FrameDecoder(None, info.encoder_cpr)
-        self.names: dict[int, str] = dict(self._contract.names)
-        self.signals: dict[int, tuple[str, ...]] = dict(self._contract.signals)
-        self.kinds: dict[int, tuple[str, DriveJoint]] = {}
+        kinds: dict[int, tuple[str, DriveJoint]] = {}
+        names: dict[int, tuple[str, tuple[str, ...]]] = {}
         for dj in drive_joints(info):
             for kind, fid in (("pos", dj.pos_id), ("tau", dj.tau_id), ("status", dj.status_id)):
-                if (self.profile, kind) in _NAMES:
-                    self.kinds[fid] = (kind, dj)
-                    self.names[fid] = f"{_NAMES[self.profile, kind]}_{dj.name}"
-                    self.signals[fid] = tuple(s.format(j=dj.name) for s in _SIGNALS[self.profile, kind])
+                if (info.profile, kind) in _NAMES:
+                    kinds[fid] = (kind, dj)
+                    names[fid] = (f"{_NAMES[info.profile, kind]}_{dj.name}",
+                                  tuple(s.format(j=dj.name) for s in _SIGNALS[info.profile, kind]))
+        self.profile = info.profile
+        super().__init__(info, kinds, names)
 
-    def topics(self) -> dict[int, tuple[str, dict[str, Any]]]:
-        return {fid: (DECODED_PREFIX + name, schema_for(name, self.signals[fid]) if fid in self.kinds
-                      else self._contract.topics()[fid][1]) for fid, name in self.names.items()}
-
-    def decode(self, fid: int, data: bytes, seq: int) -> bytes | None:
-        k = self.kinds.get(fid)
-        self.rejected = False
-        if k is None:
-            return self._contract.decode(fid, data, seq)
-        kind, dj = k
-        fields = self._fields(kind, dj, bytes(data))
-        if fields is None:
-            self.rejected = True
-            return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
-        return orjson.dumps({"seq": seq, "valid": True, "crc_ok": True, **fields})
+    def fields(self, fid: int, kind: Any, data: bytes) -> dict[str, Any] | None:  # noqa: ARG002
+        return self._fields(*kind, data)
 
     def _fields(self, kind: str, dj: DriveJoint, data: bytes) -> dict[str, Any] | None:
         j = dj.name
