@@ -44,7 +44,18 @@ def arm_metadata(sc: Any, fd: bool) -> dict[str, str]:
             "torque_limit": json.dumps([j.torque_limit for j in js]),
             "reference": json.dumps([[j.ref_amp, j.ref_omega, j.ref_phase, j.ref_offset] for j in js]),
             "delay_up_s": repr(sc.sensors.delay_up_s), "delay_down_s": repr(sc.sensors.delay_down_s),
-            "bus_profile": str(getattr(getattr(sc, "bus", None), "profile", None) or BSM_HIL)}
+            "rho": json.dumps([j.rho for j in js]), **_drive_bus(getattr(sc, "bus", None))}
+
+
+def _drive_bus(b: Any) -> dict[str, str]:
+    """The drive bus' profile and what turns its frames into joint units (node per joint, gear, sense, the
+    CiA 402 increments and rated torque), so an analysis decodes them without the scenario."""
+    if b is None or not b.profile:
+        return {"bus_profile": BSM_HIL}
+    return {"bus_profile": str(b.profile), "bus": json.dumps({
+        "node_ids": list(b.node_ids), "gear_ratio": list(b.gear_ratio), "direction": list(b.direction),
+        "encoder_increments": b.encoder_increments, "rated_torque_nm": b.rated_torque_nm,
+        "bitrate_bps": b.bitrate_bps})}
 
 
 class ArmInfo:
@@ -69,6 +80,20 @@ class ArmInfo:
         self.n = n
         self.layout = arm_frames.layout(n, arm_frames.FD if self.fd else arm_frames.GROUPS)
         self.rad_per_count = 2.0 * math.pi / self.encoder_cpr
+        self.rho = ([float(x) for x in json.loads(meta["rho"])] if "rho" in meta else
+                    [(ks - kb2) / kb1 for ks, kb2, kb1 in zip(self.ks, self.kb2, self.kb1, strict=True)])
+        self.profile = meta.get("bus_profile", BSM_HIL)
+        self.bus: dict[str, Any] | None = None  # a drive bus: node_ids, gear_ratio, direction, CiA 402 units
+        if self.profile != BSM_HIL:
+            try:
+                self.bus = json.loads(meta["bus"])
+                ok = all(len(self.bus[k]) == n for k in ("node_ids", "gear_ratio", "direction"))
+            except (KeyError, ValueError, TypeError):
+                ok = False
+            if not ok:
+                raise ValueError(f"metadata {ARM_META}: an arm over {self.profile} nodes without its nodes' units "
+                                 "(node ids, gears; recorded before they were kept): re-record it, or "
+                                 "`bsm-hil export` its frames")
 
     def part_joints(self, part: int) -> list[str]:
         """The joints one encoder / torque part carries, in its field order (a last group of one: one)."""
@@ -94,35 +119,36 @@ def _signals(info: ArmInfo, kind: str, part: int) -> tuple[str, ...]:
     return (*(f"Torque_{j}" for j in js), "Counter", "EncoderEcho", "Flags", "CRC", "Enabled")
 
 
-def _schema(name: str, signals: tuple[str, ...]) -> dict[str, Any]:
+def schema_for(name: str, signals: tuple[str, ...]) -> dict[str, Any]:
+    """The decoded schema of one arm message, its per-joint fields with their units."""
     s = decoded_schema(name, signals)
     for k, p in s["properties"].items():
         unit = ("count" if k.startswith("Counts_") else "rad" if k.startswith("q_") else
-                "N.m" if k.startswith("Torque_") else None)
+                "rad/s" if k.startswith("dq_") else "N.m" if k.startswith("Torque_") else None)
         if unit:
             p["description"] = unit
     return s
 
 
-class ArmFrameDecoder:
-    """The arm profile's frames per joint group (or CAN FD) into /can/<Message> JSON; every other contract frame
-    through the two-link decoder. A frame whose length or CRC is wrong is written {"valid": false} (its raw
-    frame is on /can/rx either way): arm_frames' decoders refuse it, and no value is made up."""
+class ArmDecoderBase:
+    """The two-link FrameDecoder's interface for an arm's own frames (`kinds`: frame id -> what the subclass'
+    fields() needs), every other contract frame through the two-link decoder. A frame its fields() refuses (a
+    wrong length or CRC) is written {"valid": false} (its raw frame is on /can/rx either way): no value is made up."""
 
     foreign = False
 
-    def __init__(self, info: ArmInfo) -> None:
+    def __init__(self, info: ArmInfo, kinds: dict[int, Any], names: dict[int, tuple[str, tuple[str, ...]]]) -> None:
         self.info = info
         self.rejected = False  # the last decode() was an arm frame of a wrong length or CRC (the writer's event)
         self._contract = FrameDecoder(None, info.encoder_cpr)
-        self.kinds = message_names(info)
+        self.kinds = kinds
         self.names: dict[int, str] = dict(self._contract.names)
         self.signals: dict[int, tuple[str, ...]] = dict(self._contract.signals)
-        for fid, (name, kind, part) in self.kinds.items():
-            self.names[fid], self.signals[fid] = name, _signals(info, kind, part)
+        for fid, (name, signals) in names.items():
+            self.names[fid], self.signals[fid] = name, signals
 
     def topics(self) -> dict[int, tuple[str, dict[str, Any]]]:
-        return {fid: (DECODED_PREFIX + name, _schema(name, self.signals[fid]) if fid in self.kinds
+        return {fid: (DECODED_PREFIX + name, schema_for(name, self.signals[fid]) if fid in self.kinds
                       else self._contract.topics()[fid][1]) for fid, name in self.names.items()}
 
     def decode(self, fid: int, data: bytes, seq: int) -> bytes | None:
@@ -130,30 +156,52 @@ class ArmFrameDecoder:
         self.rejected = False
         if k is None:
             return self._contract.decode(fid, data, seq)
-        info, (_, kind, part) = self.info, k
+        fields = self.fields(fid, k, bytes(data))
+        if fields is None:
+            self.rejected = True
+            return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
+        return orjson.dumps({"seq": seq, "valid": True, "crc_ok": True, **fields})
+
+    def fields(self, fid: int, kind: Any, data: bytes) -> dict[str, Any] | None:
+        raise NotImplementedError
+
+
+class ArmFrameDecoder(ArmDecoderBase):
+    """The arm profile's frames per joint group (or CAN FD) into /can/<Message> JSON (arm_frames' decoders refuse
+    a wrong length or CRC)."""
+
+    def __init__(self, info: ArmInfo) -> None:
+        kinds = message_names(info)
+        super().__init__(info, kinds, {fid: (name, _signals(info, kind, part))
+                                       for fid, (name, kind, part) in kinds.items()})
+
+    def fields(self, fid: int, kind: Any, data: bytes) -> dict[str, Any] | None:
+        info, (_, what, part) = self.info, kind
         js = info.part_joints(part)
-        if kind == "encoder":
+        if what == "encoder":
             d = info.layout.decode_sample(fid, data)
             if d is None:
-                self.rejected = True
-                return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
+                return None
             counts = d[1][: len(js)]  # (a last group of one: its padding field is not a joint)
-            doc = {"seq": seq, "valid": True, "crc_ok": True,
-                   **{f"Counts_{j}": c for j, c in zip(js, counts, strict=True)}, "SampleCounter": d[2],
-                   "CRC": data[-1], **{f"q_{j}": c * info.rad_per_count for j, c in zip(js, counts, strict=True)}}
-        else:
-            t = info.layout.decode_torque(fid, data, info.torque_lsb)
-            if t is None:
-                self.rejected = True
-                return orjson.dumps({"seq": seq, "valid": False, "crc_ok": False})
-            doc = {"seq": seq, "valid": True, "crc_ok": True,
-                   **{f"Torque_{j}": v for j, v in zip(js, t[1][: len(js)], strict=True)},
-                   "Counter": t[2], "EncoderEcho": t[3], "Flags": t[4], "CRC": data[-1],
-                   "Enabled": t[4] & arm_frames.FLAG_ENABLED}
-        return orjson.dumps(doc)
+            return {**{f"Counts_{j}": c for j, c in zip(js, counts, strict=True)}, "SampleCounter": d[2],
+                    "CRC": data[-1], **{f"q_{j}": c * info.rad_per_count for j, c in zip(js, counts, strict=True)}}
+        t = info.layout.decode_torque(fid, data, info.torque_lsb)
+        if t is None:
+            return None
+        return {**{f"Torque_{j}": v for j, v in zip(js, t[1][: len(js)], strict=True)},
+                "Counter": t[2], "EncoderEcho": t[3], "Flags": t[4], "CRC": data[-1],
+                "Enabled": t[4] & arm_frames.FLAG_ENABLED}
 
 
 def decoder_for(meta: dict[str, dict[str, str]], default: Any) -> Any:
-    """The arm decoder when the recording's metadata describes an arm on the bsm-hil arm profile, else `default`
-    (the two-link one; an arm over drive nodes: its frames raw on /can/rx)."""
-    return ArmFrameDecoder(ArmInfo(meta[ARM_META])) if arm_profile(meta) == BSM_HIL else default
+    """The arm decoder when the recording's metadata describes an N-joint arm: its groups on the bsm-hil arm
+    profile, or its drive nodes' frames per joint (tools/recording/arm_drive_decoder.py); else `default`."""
+    if arm_profile(meta) == BSM_HIL:
+        return ArmFrameDecoder(ArmInfo(meta[ARM_META]))
+    from tools.recording.arm_drive_decoder import CIA402, ODRIVE, DriveArmFrameDecoder
+
+    try:
+        info = ArmInfo(meta[ARM_META])
+    except ValueError:  # (an arm record without its nodes' units: the frames raw only)
+        return default
+    return DriveArmFrameDecoder(info) if info.profile in (ODRIVE, CIA402) else default
