@@ -15,6 +15,7 @@ import numpy as np
 
 from can_dbc.transport import BusSpecError, open_bus
 from hil_contracts.args import OneLineParser
+from hil_contracts.lifetime import die_with_parent  # noqa: F401 - re-exported for the children
 from hil_contracts.scenario import ConfigError, Scenario, load_scenario
 
 
@@ -35,18 +36,6 @@ def process_parser(prog: str, doc: str) -> argparse.ArgumentParser:
 def load(args: argparse.Namespace) -> Scenario:
     sc = load_scenario(args.config)
     return sc.with_overrides(law=args.law, ctrl_hz=args.ctrl_hz, seed=args.seed, duration_s=args.duration)
-
-
-def die_with_parent() -> None:
-    """Ask the kernel for SIGTERM when the launcher dies, so no child outlives a crashed parent
-    (Linux prctl PR_SET_PDEATHSIG); the SIGTERM handler then finishes the tick and writes the logs."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):
-        pass
 
 
 def on_stop_signals(obj: Any) -> None:

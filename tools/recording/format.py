@@ -254,12 +254,22 @@ def raw_frame_json(seq: int, t_rx_ns: int, mono_ns: int, channel: str, fid: int,
     if mid is None:
         if len(_RAW_MIDDLE) >= 4096:
             _RAW_MIDDLE.clear()
-        mid = _RAW_MIDDLE[key] = (
-            f',"channel":"{channel}","id":{fid},"name":"{name}","is_extended":{json_bool(is_extended)},'
-            f'"is_rtr":{json_bool(is_rtr)},"is_error":{json_bool(is_error)},"is_fd":{json_bool(is_fd)},'
-            f'"brs":{json_bool(brs)},"esi":{json_bool(esi)},"dlc":{dlc},"len":{n},"data":"')
+        mid = _RAW_MIDDLE[key] = raw_frame_middle(*key)
     return (f'{{"seq":{seq},"t_rx_ns":{t_rx_ns},"mono_ns":{mono_ns}{mid}{_B64(data).decode()}","bytes":'
             f'[{",".join([_BYTE_STR[b] for b in data])}]}}').encode()
+
+
+def raw_frame_middle(channel: str, fid: int, name: str, is_extended: bool, is_rtr: bool, is_error: bool, is_fd: bool,
+                     brs: bool, esi: bool, dlc: int, n: int) -> str:
+    """The part of a /can/rx message between `mono_ns` and the data, the same for every frame of one kind."""
+    return (f',"channel":"{channel}","id":{fid},"name":"{name}","is_extended":{json_bool(is_extended)},'
+            f'"is_rtr":{json_bool(is_rtr)},"is_error":{json_bool(is_error)},"is_fd":{json_bool(is_fd)},'
+            f'"brs":{json_bool(brs)},"esi":{json_bool(esi)},"dlc":{dlc},"len":{n},"data":"')
+
+
+# raw_frame_json's text as one bytes % (the recorder's writer: its middle part prepared once per kind of frame,
+# the data's base64 and byte list written by binascii and orjson in C): the same bytes, ~0.3 us less a frame
+RAW_FRAME_BYTES = b'{"seq":%d,"t_rx_ns":%d,"mono_ns":%d%b%b","bytes":%b}'
 
 
 def json_safe(s: str) -> str:

@@ -124,7 +124,7 @@ def open_door(host: str, port: int) -> str:
         try:
             import signal
 
-            from hil_contracts.process import die_with_parent
+            from hil_contracts.lifetime import die_with_parent
 
             signal.signal(signal.SIGTERM, _exit_on_signal)  # the parent's death: leave by the finally below
             die_with_parent()

@@ -5,9 +5,11 @@ and written with McapSink (started by tools.recording.recorder.Recorder as
 from __future__ import annotations
 
 import argparse
+import binascii
 import collections
 import contextlib
 import json
+import math
 import os
 import resource
 import signal
@@ -18,9 +20,12 @@ from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
+import orjson
+
 from can_dbc import codec
 from hil_contracts.telemetry import CTRL_FIELDS, CTRL_STRUCT, TRUTH_STRUCT
 from tools import recording as ml
+from tools.recording.format import RAW_FRAME_BYTES, raw_frame_middle
 from tools.recording.host import realtime_minus_monotonic_ns, versions
 from tools.recording.pipe import (
     F_BRS,
@@ -42,6 +47,11 @@ from tools.recording.pipe import (
 STATS_LINE = "STATS "          # the writer's statistics on stdout, when its --stats-out file cannot be written
 HOLD_BACK_NS = 3_000_000     # the writer sorts items this far back before writing them
 _LOOP_INDEX = tuple(CTRL_FIELDS.index(f) for f in ml.LOOP_FIELDS[1:])
+_unpack_frame = PIPE_FRAME.unpack_from
+_FRAME_HEAD = PIPE_FRAME.size
+_RAW_FRAME = RAW_FRAME_BYTES
+_b64 = binascii.b2a_base64
+_dumps = orjson.dumps
 
 
 def _event_kind(text: str) -> str:
@@ -79,6 +89,95 @@ def margin_row(seq: int, vals: tuple, bounds: tuple) -> tuple:
     return tuple(out)
 
 
+_INF = math.inf
+_MS = tuple(ml.STATE_FIELDS.index(f) for f in ("t", "state", "q1", "qd1", "s1", "tau1", "q2", "qd2", "s2", "tau2"))
+
+
+class TickFormatter:
+    """A controller tick's three messages at once: /ctrl/state, /ctrl/loop (a subset of its fields) and
+    /ctrl/margins, the same bytes as NumericFormatter(STATE_FIELDS), (LOOP_FIELDS) and (MARGIN_FIELDS) of
+    margin_row() give (tests/test_record_fast.py compares them).
+
+    Why: three formatters wrote the same numbers three times (~60 % of the writer's CPU at a tick). Here the
+    tick's numbers are written once by orjson and split; the loop message takes its pieces, the margins message
+    the pieces of q, q*, s, torque, t and state, the run's bounds are constant text in its template, and only its
+    eight derived numbers (lateness and work in µs, delta1, delta2 and margin per joint) are written anew."""
+
+    __slots__ = ("_ints", "_state_tpl", "_loop_tpl", "_loop_pick", "_margins_tpl", "_bounds")
+
+    def __init__(self, bounds: tuple | None) -> None:
+        state = ml.NumericFormatter(ml.STATE_FIELDS)
+        self._ints = state._ints
+        self._state_tpl = state._tpl
+        self._loop_tpl = ml.NumericFormatter(ml.LOOP_FIELDS)._tpl
+        self._loop_pick = itemgetter(*(ml.STATE_FIELDS.index(f) for f in ml.LOOP_FIELDS))
+        self._bounds = bounds
+        self._margins_tpl = None
+        if bounds is not None:
+            def const(v: float) -> str:  # a bound as NumericFormatter writes it (orjson; non-finite: null)
+                return orjson.dumps(v).decode() if math.isfinite(v) else "null"
+
+            parts = []
+            for f in ml.MARGIN_FIELDS:
+                name, _, joint = f.rpartition("_")
+                j = int(joint) - 1 if joint in ("1", "2") else -1
+                kb1, kb2, ks, tmax = bounds[j] if j >= 0 else (0.0,) * 4
+                text = {"kb1": const(kb1), "neg_kb1": const(-kb1), "kb2": const(kb2), "neg_kb2": const(-kb2),
+                        "ks": const(ks), "neg_ks": const(-ks), "tau_max": const(tmax),
+                        "neg_tau_max": const(-tmax)}.get(name, "%s") if j >= 0 else "%s"
+                parts.append(f'"{f}":{text.replace("%", "%%") if text != "%s" else text}')
+            self._margins_tpl = ("{" + ",".join(parts) + "}").encode()
+
+    def __call__(self, seq: int, vals: tuple) -> tuple[bytes, bytes, bytes | Exception | None]:
+        """(loop, state, margins) of one tick, `vals` being CTRL_FIELDS in order. margins is None without
+        bounds, and the exception margin_row() raises for this tick (a non-finite state, a zero bound) when it
+        raises one: the writer then writes loop and state and counts the exception as it did."""
+        row = [seq, *vals]
+        for i in self._ints:
+            x = row[i]
+            row[i] = int(x) if -_INF < x < _INF else None
+        try:
+            pieces = orjson.dumps(row)[1:-1].split(b",")
+        except TypeError:  # a number orjson refuses (an integer field past 64 bits): the formatters' own path
+            return self._slow(seq, vals)
+        state = self._state_tpl % tuple(pieces)
+        loop = self._loop_tpl % self._loop_pick(pieces)
+        if self._margins_tpl is None:
+            return loop, state, None
+        try:
+            return loop, state, self._margins(pieces, vals)
+        except (ValueError, OverflowError, ZeroDivisionError) as e:
+            return loop, state, e
+
+    def _margins(self, pieces: list[bytes], v: tuple) -> bytes:
+        t, st, q1, qd1, s1, tau1, q2, qd2, s2, tau2 = (pieces[i] for i in _MS)
+        int(v[_MS[1] - 1])  # a non-finite state raises here as margin_row's int() does (ValueError, OverflowError)
+        (kb1_1, kb2_1, ks_1, _), (kb1_2, kb2_2, ks_2, _) = self._bounds
+        d1a, d2a = v[_Q1] - v[_QD1], v[_DQ1] - v[_DQD1]
+        d1b, d2b = v[_Q2] - v[_QD2], v[_DQ2] - v[_DQD2]
+        new = orjson.dumps([v[_LATE] / 1e3, v[_WORK] / 1e3, d1a, d2a,
+                            max(abs(d1a) / kb1_1, abs(d2a) / kb2_1, abs(v[_S1]) / ks_1), d1b, d2b,
+                            max(abs(d1b) / kb1_2, abs(d2b) / kb2_2, abs(v[_S2]) / ks_2)])[1:-1].split(b",")
+        late, work, n1a, n2a, m1, n1b, n2b, m2 = new
+        return self._margins_tpl % (pieces[0], t, st, late, work, q1, qd1, n1a, n2a, s1, tau1, m1,
+                                    q2, qd2, n1b, n2b, s2, tau2, m2)
+
+    def _slow(self, seq: int, vals: tuple) -> tuple[bytes, bytes, bytes | Exception | None]:
+        state = ml.NumericFormatter(ml.STATE_FIELDS)((seq, *vals))
+        loop = ml.NumericFormatter(ml.LOOP_FIELDS)((seq, *(vals[i] for i in _LOOP_INDEX)))
+        if self._bounds is None:
+            return loop, state, None
+        try:
+            return loop, state, ml.NumericFormatter(ml.MARGIN_FIELDS)(margin_row(seq, vals, self._bounds))
+        except (ValueError, OverflowError, ZeroDivisionError) as e:
+            return loop, state, e
+
+
+_Q1, _QD1, _DQ1, _DQD1, _S1, _Q2, _QD2, _DQ2, _DQD2, _S2, _LATE, _WORK = (
+    CTRL_FIELDS.index(f) for f in ("q1", "qd1", "dq1_hat", "dqd1", "s1", "q2", "qd2", "dq2_hat", "dqd2", "s2",
+                                   "lateness_ns", "work_ns"))
+
+
 class RecordWriter:
     """The writer process: records from the pipe, put in time order with a short hold-back (frames and
     datagrams come from different sockets), formatted as the run's topics and written with McapSink."""
@@ -109,10 +208,8 @@ class RecordWriter:
             self.sink.channel(topic, schema, ml.channel_metadata(topic, schema))
             for topic, schema in ((ml.TOPIC_LOOP, ml.LOOP_SCHEMA), (ml.TOPIC_STATE, ml.STATE_SCHEMA),
                                   (ml.TOPIC_TRUTH, ml.TRUTH_SCHEMA), (ml.TOPIC_EVENTS, ml.EVENT_SCHEMA)))
-        self._fmt_loop = ml.NumericFormatter(ml.LOOP_FIELDS)
-        self._fmt_state = ml.NumericFormatter(ml.STATE_FIELDS)
         self._fmt_truth = ml.NumericFormatter(ml.TRUTH_TOPIC_FIELDS)
-        self._pick_loop = itemgetter(*_LOOP_INDEX)
+        self._plans: dict[tuple[int, int, int, int], tuple] = {}  # kind of frame -> how it is written (_plan)
         self._event_seq = 0
         self._watch: dict[tuple[int, str], int] = {}
         self._crc_fail_events = 0
@@ -122,7 +219,7 @@ class RecordWriter:
         if self._bounds is not None:
             self._margins = self.sink.channel(ml.TOPIC_MARGINS, ml.MARGIN_SCHEMA,
                                               ml.channel_metadata(ml.TOPIC_MARGINS, ml.MARGIN_SCHEMA))
-            self._fmt_margins = ml.NumericFormatter(ml.MARGIN_FIELDS)
+        self._fmt_tick = TickFormatter(self._bounds)
         for name, data in meta.items():
             self.sink.metadata(name, data)
         if dbc is not None:  # the DBC itself, as an attachment (the metadata keeps its file name and sha256)
@@ -161,17 +258,53 @@ class RecordWriter:
         if self.status is not None:
             self.status.maybe_show()
 
+    def _plan(self, fid: int, flags: int, dlc: int, n: int) -> tuple:
+        """How one kind of frame (id, flags, DLC, length) is written, worked out once: the constant middle of its
+        /can/rx text, its DBC name, the decoded topic's channel and whether a bus analyser's events follow."""
+        ext, rtr, err = bool(flags & F_EXT), bool(flags & F_RTR), bool(flags & F_ERR)
+        topics = self.frames
+        name = "" if (ext or err or rtr) else topics.names.get(fid, "")
+        middle = raw_frame_middle(topics.channel, fid, name, ext, rtr, err, bool(flags & F_FD),
+                                            bool(flags & F_BRS), bool(flags & F_ESI), dlc, n).encode()
+        plan = (middle, name, topics.decoded.get(fid) if name else None,
+                bool(name) and not self.decoder.foreign and fid in ml.CONTRACT_NAMES)
+        if len(self._plans) >= 4096:  # a flood of random ids only clears it
+            self._plans.clear()
+        self._plans[(fid, flags, dlc, n)] = plan
+        return plan
+
     def _frame(self, payload: bytes, t_ns: int) -> None:
-        mono, fid, flags, dlc = PIPE_FRAME.unpack_from(payload)
-        data = payload[PIPE_FRAME.size:]
-        name = self.frames.write_fields(fid, bool(flags & F_EXT), bool(flags & F_RTR), bool(flags & F_ERR),
-                                        bool(flags & F_FD), bool(flags & F_BRS), bool(flags & F_ESI), dlc, data,
-                                        t_ns, mono)
+        """/can/rx and the decoded topic of one frame: FrameTopics.write_fields's messages (the same bytes,
+        sequence numbers and counts), written through a plan per kind of frame and one write_same()."""
+        mono, fid, flags, dlc = _unpack_frame(payload)
+        data = payload[_FRAME_HEAD:]
+        plan = self._plans.get((fid, flags, dlc, len(data)))
+        if plan is None:
+            plan = self._plan(fid, flags, dlc, len(data))
+        middle, name, decoded_cid, contract = plan
+        topics = self.frames
+        topics.seq += 1
+        seq = topics.seq
+        raw = _RAW_FRAME % (seq, t_ns, mono, middle, _b64(data, newline=False), _dumps(list(data)))
+        topics.frames += 1
         self.stats["frames_by_id"][fid] += 1
-        if name and not self.decoder.foreign and fid in ml.CONTRACT_NAMES:
-            self._bus_events(fid, data, t_ns)
-        elif name and getattr(self.decoder, "rejected", False):  # an N-joint arm frame its decoder refused
-            self._crc_event(fid, t_ns, "bad CRC or length", name)
+        if name:
+            try:
+                dec = self.decoder.decode(fid, data, seq)
+            except Exception:  # (the raw frame is written first either way, as FrameTopics writes it)
+                self.sink.write(topics.raw, t_ns, raw, t_ns, seq)
+                raise
+            if dec is not None:
+                self.sink.write_same(t_ns, t_ns, ((topics.raw, raw, seq), (decoded_cid, dec, seq)))
+                topics.decoded_count += 1
+            else:
+                self.sink.write(topics.raw, t_ns, raw, t_ns, seq)
+            if contract:
+                self._bus_events(fid, data, t_ns)
+            elif getattr(self.decoder, "rejected", False):  # an N-joint arm frame its decoder refused
+                self._crc_event(fid, t_ns, "bad CRC or length", name)
+        else:
+            self.sink.write(topics.raw, t_ns, raw, t_ns, seq)
 
     def _dgram(self, data: bytes, t_ns: int) -> None:
         kind = data[:1]
@@ -180,11 +313,16 @@ class RecordWriter:
             if kind == b"C" and len(data) == CTRL_STRUCT.size:
                 v = CTRL_STRUCT.unpack(data)
                 seq, vals = v[1], v[2:]
-                sink.write(self._loop, t_ns, self._fmt_loop((seq, *self._pick_loop(vals))), t_ns, seq)
-                sink.write(self._state, t_ns, self._fmt_state((seq, *vals)), t_ns, seq)
-                self.stats["telemetry"]["ctrl"] += 1
-                if self._margins is not None:
-                    sink.write(self._margins, t_ns, self._fmt_margins(margin_row(seq, vals, self._bounds)), t_ns, seq)
+                loop, state, margins = self._fmt_tick(seq, vals)
+                if margins is None or isinstance(margins, Exception):
+                    sink.write_same(t_ns, t_ns, ((self._loop, loop, seq), (self._state, state, seq)))
+                    self.stats["telemetry"]["ctrl"] += 1
+                    if margins is not None:
+                        raise margins  # (counted below as malformed, or as a writer error, as before)
+                else:
+                    sink.write_same(t_ns, t_ns, ((self._loop, loop, seq), (self._state, state, seq),
+                                                 (self._margins, margins, seq)))
+                    self.stats["telemetry"]["ctrl"] += 1
                 if self.status is not None:
                     self.status.ctrl(vals)
             elif kind == b"T" and len(data) == TRUTH_STRUCT.size:

@@ -48,7 +48,7 @@ from typing import Any
 
 from can_dbc import codec
 from hil_contracts.args import OneLineParser
-from hil_contracts.process import die_with_parent
+from hil_contracts.lifetime import die_with_parent
 from tools import recording as ml
 from tools.recording.host import (
     BUS_RCVBUF,
@@ -81,6 +81,11 @@ from tools.recording.rx_ns import FloatSource, ns_reader
 
 RX_BATCH_S = 0.002           # the receive thread gathers a batch this long between drains (senders hold ~8 ms)
 RX_BATCH_LONG_S = 0.005      # ... when net.unix.max_dgram_qlen was raised (private namespace): fewer wake-ups
+# ... and in a realtime run (the launcher's --meta timing=realtime): the senders' queues hold ~160 datagrams each,
+# 160 ms at 1 kHz, and the bus socket 32 MiB, so 20 ms batches leave 140 ms for the receive process's own pauses;
+# a wake-up costs ~30-60 us of CPU on this VM (bench_record_price.py), 200 a second at 5 ms. The live view and the
+# status line then lag the bus by at most this batch plus the writer's 3 ms hold-back.
+RX_BATCH_REALTIME_S = 0.02
 STOP_TIMEOUT_S = 600.0       # how long stop() waits for the writer to work off its backlog
 
 
@@ -441,8 +446,9 @@ def run_record(args: argparse.Namespace) -> int:
             return 2
         rec.stats["unix_max_dgram_qlen"] = qlen
         if qlen is not None and qlen >= 1024:  # telemetry queues hold far more than a long batch
-            rec.batch_s = RX_BATCH_LONG_S
+            rec.batch_s = RX_BATCH_REALTIME_S if extra.get("timing") == "realtime" else RX_BATCH_LONG_S
         rec.stats["priority"] = priority
+        rec.stats["rx_batch_s"] = rec.batch_s
         rec.start()
         print("READY", flush=True)
         end = None if args.duration is None else time.monotonic() + args.duration

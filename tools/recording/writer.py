@@ -11,8 +11,6 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from tools.recording.decoder import FrameDecoder
 from tools.recording.format import (
     CHUNK_SIZE,
@@ -214,6 +212,44 @@ class McapSink:
         if size >= self._chunk_size:
             self._close_chunk()
 
+    def write_same(self, log_time: int, publish_time: int, messages: tuple[tuple[int, bytes, int], ...]) -> None:
+        """Messages (channel id, data, sequence) that share one log and publish time, as consecutive write() calls
+        would write them (the same records, index entries and chunk boundaries), with one call: a controller
+        tick is three messages, a decoded frame two, and a message's own write() was a third of its price."""
+        if self.error is not None:
+            self.messages += len(messages)
+            self.lost += len(messages)
+            return
+        if log_time < self.last_log_time:
+            log_time = self.last_log_time
+            self.clamped += len(messages)
+        else:
+            self.last_log_time = log_time
+        chunk = self._chunk
+        index = self._index
+        pack = MSG_HEAD.pack
+        for i, (channel_id, data, sequence) in enumerate(messages):
+            if self.error is not None:  # the chunk just closed met a full disk: the rest is lost, as write() counts
+                self.messages += len(messages) - i
+                self.lost += len(messages) - i
+                return
+            if not chunk:
+                self._chunk_start = log_time
+            idx = index.get(channel_id)
+            if idx is None:
+                idx = index[channel_id] = []
+            size = self._chunk_bytes
+            idx += (log_time, size)
+            chunk += (pack(OP_MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF, log_time, publish_time),
+                      data)
+            self._chunk_bytes = size + 31 + len(data)
+            self._chunk_end = log_time
+            self.messages += 1
+            if self._chunk_bytes >= self._chunk_size:
+                self._close_chunk()  # (a new list and index: picked up again below)
+                chunk = self._chunk
+                index = self._index
+
     def _close_chunk(self) -> None:
         if not self._chunk:
             return
@@ -242,7 +278,7 @@ class McapSink:
         parts = []
         pos = index_start
         for cid, flat in self._index.items():
-            pairs = np.array(flat, dtype="<u8").tobytes()
+            pairs = struct.pack(f"<{len(flat)}Q", *flat)  # (not numpy: its import was ~0.2 s of the writer's start)
             rec = pack_record(OP_MESSAGE_INDEX, U16.pack(cid) + U32.pack(len(pairs)) + pairs)
             offsets.append(U16.pack(cid) + U64.pack(pos))
             parts.append(rec)
