@@ -22,7 +22,7 @@ from can_dbc.transport import BusSpec
 from hil_contracts.scenario import Scenario
 from tools.hil.report import LAUNCHER_SENT
 from tools.progress import say
-from tools.recording.record_writer import STATS_LINE
+from tools.recording.pipe import STATS_LINE
 
 
 @dataclass

@@ -104,11 +104,12 @@ def _run_hil(args: Any, sc: Scenario) -> int:
             print(f"bsm-hil: {why}", file=sys.stderr)
             return 2
     if spec.kind == "udp-netns" and not in_private_netns():
-        from tools.hil.netns import NetnsError, reexec_in_private_netns
+        from tools.hil.netns import NetnsError, enter_private_netns, reexec_in_private_netns
 
-        try:
-            reexec_in_private_netns([sys.executable, "-m", "tools.cli", *sys.argv[1:],
-                                     *([] if "--bus" in sys.argv else ["--bus", str(spec)])])
+        try:  # in place where it can be (root), else re-executed inside one (tools/hil/netns.py)
+            if not enter_private_netns():
+                reexec_in_private_netns([sys.executable, "-m", "tools.cli", *sys.argv[1:],
+                                         *([] if "--bus" in sys.argv else ["--bus", str(spec)])])
         except NetnsError as e:
             print(f"bsm-hil: {e}", file=sys.stderr)
             return 2

@@ -59,6 +59,41 @@ def reexec_in_private_netns(argv: list[str]) -> None:
     os.execvpe(cmd[0], cmd, env)
 
 
+CLONE_NEWNET = 0x40000000
+
+
+def enter_private_netns() -> bool:
+    """Move this very process into a fresh private namespace (root only: unshare(CLONE_NEWNET) in place), set up
+    lo and the routes and mark it, as `python -m tools.hil.netns` does after its exec. True when done; False
+    (nothing changed) where it cannot be done in place: not root, other threads (a namespace is per thread), no
+    unshare(2). Why in place: the re-exec starts two more interpreters (this module's, then the command's again),
+    which re-import and re-load everything: ~0.7 s of CPU per `bsm-hil run` on this VM, a third of the launcher's.
+    Raises NetnsError when the new namespace cannot be set up (the process is then in it: it must stop)."""
+    import threading
+
+    if os.geteuid() != 0 or threading.active_count() > 1 or not sys.platform.startswith("linux"):
+        return False
+    host = current_netns()
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.unshare(CLONE_NEWNET) != 0:
+            return False
+    except (OSError, AttributeError):
+        return False
+    mine = current_netns()
+    if not mine or mine == host:
+        raise NetnsError("udp-netns: unshare(CLONE_NEWNET) left this process in the host's namespace; refusing")
+    for step in SETUP:
+        r = subprocess.run(step, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise NetnsError(f"udp-netns: `{' '.join(step)}` failed in the new namespace: {r.stderr.strip()}")
+    os.environ[HOST_NETNS_ENV] = host
+    os.environ[NETNS_ENV] = mine
+    return True
+
+
 def ensure_private_netns(module: str, argv: list[str], prog: str) -> int | None:
     """For a tool that must run inside a private namespace: None when it already does; else re-executes
     `python -m MODULE ARGV` inside a fresh one (never returns), or 2 after one line on stderr if none can be made."""

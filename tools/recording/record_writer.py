@@ -41,10 +41,10 @@ from tools.recording.pipe import (
     K_NOTE,
     PIPE_FRAME,
     PIPE_REC,
+    STATS_LINE,
     parse_nodes,
 )
 
-STATS_LINE = "STATS "          # the writer's statistics on stdout, when its --stats-out file cannot be written
 HOLD_BACK_NS = 3_000_000     # the writer sorts items this far back before writing them
 _LOOP_INDEX = tuple(CTRL_FIELDS.index(f) for f in ml.LOOP_FIELDS[1:])
 _unpack_frame = PIPE_FRAME.unpack_from
@@ -457,7 +457,7 @@ def writer_main(argv: list[str]) -> int:
     kw = {"dbc": dbc, "live": live, "status_tty": args.status_tty, "reserve_bytes": args.reserve_bytes}
     fd = args.writer
     decoder = ml.FrameDecoder(args.dbc, args.encoder_cpr, parse_nodes(args.dbc_nodes))
-    buf = bytearray()
+    buf = b""  # what the last read left of an incomplete record (bytes: a slice of it is one copy)
     writer: RecordWriter | None = None
     end_stats: dict[str, Any] | None = None
     done = False
@@ -465,15 +465,17 @@ def writer_main(argv: list[str]) -> int:
         chunk = os.read(fd, 1 << 20)
         if not chunk:
             break
-        buf += chunk
+        buf = buf + chunk if buf else chunk
         items, pos = [], 0
         n = len(buf)
-        while pos + PIPE_REC.size <= n:
-            kind, length, t_ns = PIPE_REC.unpack_from(buf, pos)
-            end = pos + PIPE_REC.size + length
+        head = PIPE_REC.size
+        unpack = PIPE_REC.unpack_from
+        while pos + head <= n:
+            kind, length, t_ns = unpack(buf, pos)
+            end = pos + head + length
             if end > n:
                 break
-            payload = bytes(buf[pos + PIPE_REC.size:end])
+            payload = buf[pos + head:end]
             pos = end
             if kind == K_META:
                 meta = json.loads(payload)
@@ -493,7 +495,7 @@ def writer_main(argv: list[str]) -> int:
                 break
             else:
                 items.append((t_ns, kind, payload))
-        del buf[:pos]
+        buf = buf[pos:]
         if writer is None:
             writer = RecordWriter(Path(args.out), decoder, args.channel, args.chunk_size, {}, **kw)
         if items:

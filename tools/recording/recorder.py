@@ -71,12 +71,12 @@ from tools.recording.pipe import (
     K_META,
     K_NOTE,
     PIPE_REC,
+    STATS_LINE,
     parse_nodes,
     pipe_frame,
     pipe_frame_fields,
     pipe_record,
 )
-from tools.recording.record_writer import STATS_LINE, writer_main
 from tools.recording.rx_ns import FloatSource, ns_reader
 
 RX_BATCH_S = 0.002           # the receive thread gathers a batch this long between drains (senders hold ~8 ms)
@@ -492,6 +492,8 @@ def disk_full_line(stats: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--writer"]:
+        from tools.recording.record_writer import writer_main  # (the receive process never needs the writer's code)
+
         return writer_main(argv)
     return run_record(build_parser("python -m tools.recording.recorder").parse_args(argv))
 
