@@ -180,3 +180,35 @@ def test_batched_writer_writes_what_the_previous_one_wrote(tmp_path, dbc, nodes,
                 assert np.array_equal(x, y, equal_nan=True), (topic, col)
             else:
                 assert (x == y).all(), (topic, col)
+
+
+class _FakeLive:
+    """What LiveSink needs of the Foxglove server: channel(topic, schema, metadata).log(data, log_time=)."""
+
+    def __init__(self) -> None:
+        self.got: dict[str, list[tuple[int, bytes]]] = {}
+
+    def channel(self, topic: str, schema: dict, metadata: dict | None = None):  # noqa: ANN201, ARG002
+        got = self.got.setdefault(topic, [])
+
+        class Channel:
+            @staticmethod
+            def log(data: bytes, log_time: int) -> None:
+                got.append((log_time, bytes(data)))
+
+        return Channel
+
+
+def test_the_live_view_gets_every_message_the_file_gets(tmp_path):
+    """The batched writes reach the live view too (LiveSink): every topic, the same bytes, in the same order."""
+    live = _FakeLive()
+    w = RecordWriter(tmp_path / "live.mcap", ml.FrameDecoder(None, 8192), "udp-netns", 32 * 1024, {"run": RUN},
+                     live=live)
+    records = stream(3, ticks=400)
+    for i in range(0, len(records), 9):
+        w.feed(records[i:i + 9])
+    w.close(None)
+    in_file = messages(tmp_path / "live.mcap")
+    assert {"/ctrl/state", "/ctrl/margins", "/can/Encoder", "/can/rx"} <= set(in_file)
+    for topic, msgs in in_file.items():
+        assert [d for _, d in live.got.get(topic, [])] == [m[3] for m in msgs], topic

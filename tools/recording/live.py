@@ -249,6 +249,11 @@ class LiveSink(McapSink):
         super().write(channel_id, log_time, data, publish_time, sequence)
         self._live_log[channel_id](data, log_time=log_time)
 
+    def write_same(self, log_time: int, publish_time: int, messages: tuple[tuple[int, bytes, int], ...]) -> None:
+        super().write_same(log_time, publish_time, messages)
+        for channel_id, data, _ in messages:
+            self._live_log[channel_id](data, log_time=log_time)
+
 
 # --- the terminal status line --------------------------------------------------------------------------
 _I = {name: CTRL_FIELDS.index(name) for name in ("t", "lateness_ns", "state", "sample_index", "q1", "q2", "qd1",
