@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from hil_contracts.scenario import shipped_scenario
+from tools.commands.live_args import add_live_arguments  # noqa: F401 - re-exported for run and record
 
 DEFAULT_CONFIG = shipped_scenario("paper.yaml")  # config/ in a checkout, package data in an install
 
@@ -167,15 +168,6 @@ class atomic_output:  # noqa: N801 - used as a context manager, like open()
             os.replace(self.tmp, self.dst)
         else:
             self.tmp.unlink(missing_ok=True)
-
-
-def add_live_arguments(p: argparse.ArgumentParser) -> None:
-    """--live/--host/--port of `run` and `record`: the Foxglove live view (tools/recording/live.py)."""
-    p.add_argument("--live", action="store_true",
-                   help="while recording, stream every topic to a Foxglove WebSocket server (needs bsm-hil[live])")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="the live view's address (default: 127.0.0.1; it has no authentication)")
-    p.add_argument("--port", type=int, default=8765, help="the live view's port (default: 8765; 0: any free one)")
 
 
 def live_refused(cmd: str, args: argparse.Namespace) -> int | None:

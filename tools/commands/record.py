@@ -21,6 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int)
     p.add_argument("--run-duration", type=float, help="the run's duration override (metadata only)")
     p.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="extra run metadata")
+    p.add_argument("--meta-json", help=argparse.SUPPRESS)  # `bsm-hil run`: the run's metadata records, made already
     p.add_argument("--stats", help="write the recorder's counters to this JSON file at the end")
     p.add_argument("--chunk-size", type=int, default=CHUNK_SIZE)
     p.add_argument("--reserve-bytes", type=int, default=0, metavar="N",
@@ -29,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rt-priority", type=int, default=10,
                    help="SCHED_FIFO priority of the recorder, below the controller's 80 (0: nice -10 instead)")
     p.add_argument("--quiet", action="store_true")
-    from tools.commands.common import add_live_arguments
+    from tools.commands.live_args import add_live_arguments
 
     add_live_arguments(p)
     p.add_argument("--status-tty", metavar="DEVICE", help="write a status line to this terminal (`bsm-hil run` passes "

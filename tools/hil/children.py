@@ -162,6 +162,7 @@ def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path
                       ("--run-duration", args.duration)):
         if val is not None:
             argv += [flag, str(val)]
+    argv += ["--meta-json", recorder_metadata(argv, sc)]
     # --- live view + status line (tools/recording/live.py): options handed to the recorder's writer process ---
     if getattr(args, "live", False):
         argv += ["--live", "--host", args.host, "--port", str(args.port)]
@@ -170,6 +171,19 @@ def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path
     # --- end live view ---
     return start("recorder", "tools.recording.recorder", argv, quiet)
 
+
+
+def recorder_metadata(argv: list[str], sc: Scenario) -> str:
+    """The recording's metadata records (tools.recording.recorder.run_metadata) from the scenario this launcher
+    has loaded, as JSON for the recorder's --meta-json: the recorder's receive process would otherwise import
+    and load the scenario again at its start (~0.3 s of CPU)."""
+    from tools.recording.recorder import build_parser, scenario_metadata
+
+    a = build_parser().parse_args(argv)
+    extra = dict(kv.split("=", 1) for kv in a.meta if "=" in kv)
+    overrides = {"law": a.law, "ctrl_hz": a.ctrl_hz, "seed": a.seed, "duration_s": a.run_duration}
+    dbc = Path(a.dbc) if a.dbc else codec.DBC_PATH
+    return json.dumps(scenario_metadata(a.bus, sc, a.config, overrides, extra, dbc), separators=(",", ":"))
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)

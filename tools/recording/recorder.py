@@ -356,13 +356,22 @@ class Recorder:
 def run_metadata(bus_spec: str, config: str | None, overrides: dict[str, Any], extra: dict[str, str],
                  dbc: Path) -> dict[str, dict[str, str]]:
     """Metadata records: run (bounds Kb1, Kb2, Ks and the settings analysis needs), config text, DBC, versions."""
-    meta: dict[str, dict[str, str]] = {}
-    run: dict[str, str] = {"bus": bus_spec, "started_utc": datetime.datetime.now(datetime.UTC).isoformat(),
-                           "host": platform.node(), **extra}
+    sc = None
     if config:
         from hil_contracts.scenario import load_scenario
 
         sc = load_scenario(config).with_overrides(**{k: v for k, v in overrides.items() if v is not None})
+    return scenario_metadata(bus_spec, sc, config, overrides, extra, dbc)
+
+
+def scenario_metadata(bus_spec: str, sc: Any, config: str | None, overrides: dict[str, Any], extra: dict[str, str],
+                      dbc: Path) -> dict[str, dict[str, str]]:
+    """run_metadata of a scenario already loaded (with its overrides): `bsm-hil run` makes the records itself and
+    hands them to the recorder (--meta-json), whose receive process then never imports the scenario loader."""
+    meta: dict[str, dict[str, str]] = {}
+    run: dict[str, str] = {"bus": bus_spec, "started_utc": datetime.datetime.now(datetime.UTC).isoformat(),
+                           "host": platform.node(), **extra}
+    if sc is not None:
         c = sc.controller
         run.update({"scenario": sc.name, "law": c.law, "rate_hz": repr(c.rate_hz), "seed": str(sc.run.seed),
                     "duration_s": repr(sc.run.duration_s), "encoder_cpr": str(sc.sensors.encoder_cpr),
@@ -415,7 +424,8 @@ def run_record(args: argparse.Namespace) -> int:
     extra = dict(kv.split("=", 1) for kv in args.meta if "=" in kv)
     overrides = {"law": args.law, "ctrl_hz": args.ctrl_hz, "seed": args.seed, "duration_s": args.run_duration}
     try:
-        meta = run_metadata(str(spec), args.config, overrides, extra, dbc)
+        meta = (json.loads(args.meta_json) if getattr(args, "meta_json", None)
+                else run_metadata(str(spec), args.config, overrides, extra, dbc))
     except (OSError, ValueError) as e:
         print(f"bsm-hil record: {e}", file=sys.stderr)
         return 2
