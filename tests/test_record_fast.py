@@ -212,3 +212,31 @@ def test_the_live_view_gets_every_message_the_file_gets(tmp_path):
     assert {"/ctrl/state", "/ctrl/margins", "/can/Encoder", "/can/rx"} <= set(in_file)
     for topic, msgs in in_file.items():
         assert [d for _, d in live.got.get(topic, [])] == [m[3] for m in msgs], topic
+
+
+@pytest.mark.parametrize("config", ["digital-1k.yaml", "odrive-two-axis.yaml", "cia402-two-axis.yaml"])
+def test_the_metadata_bsm_hil_run_hands_the_recorder_is_what_it_would_make(config):
+    """`bsm-hil run` makes the recording's metadata records from its loaded scenario (--meta-json): the same
+    records as the recorder's own run_metadata() from the same arguments (the start time apart)."""
+    import types
+
+    from tests.helpers import ROOT
+    from tools.commands.common import scenario
+    from tools.hil.children import recorder_metadata
+    from tools.recording.recorder import build_parser, run_metadata
+
+    cfg = str(ROOT / "config" / config)
+    sc = scenario(types.SimpleNamespace(config=cfg, law=None, ctrl_hz=None, seed=7, duration=3.0))
+    argv = ["--bus", "udp-netns:239.74.163.2", "--out", "x.mcap", "--config", cfg, "--meta", "timing=realtime",
+            "--meta", "clock=world", "--seed", "7", "--run-duration", "3.0"]
+    if sc.bus.profile == "odrive-cansimple":
+        argv += ["--dbc", str(codec.DBC_PATH.with_name("odrive_cansimple.dbc")), "--dbc-nodes", "2,3"]
+    handed = json.loads(recorder_metadata(argv, sc))
+    a = build_parser().parse_args(argv)
+    own = run_metadata(a.bus, a.config, {"law": a.law, "ctrl_hz": a.ctrl_hz, "seed": a.seed,
+                                          "duration_s": a.run_duration},
+                       dict(kv.split("=", 1) for kv in a.meta), Path(a.dbc) if a.dbc else codec.DBC_PATH)
+    for m in (handed, own):
+        assert m["run"].pop("started_utc")
+    assert handed == json.loads(json.dumps(own))
+    assert handed["run"]["seed"] == "7" and "text" in handed["config"]

@@ -162,7 +162,8 @@ def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path
                       ("--run-duration", args.duration)):
         if val is not None:
             argv += [flag, str(val)]
-    argv += ["--meta-json", recorder_metadata(argv, sc)]
+    meta = recorder_metadata(argv, sc)
+    argv += ["--meta-json", meta] if meta is not None else []
     # --- live view + status line (tools/recording/live.py): options handed to the recorder's writer process ---
     if getattr(args, "live", False):
         argv += ["--live", "--host", args.host, "--port", str(args.port)]
@@ -173,17 +174,21 @@ def start_recorder(args: Any, sc: Scenario, spec: BusSpec, out: Path, sock: Path
 
 
 
-def recorder_metadata(argv: list[str], sc: Scenario) -> str:
+def recorder_metadata(argv: list[str], sc: Scenario) -> str | None:
     """The recording's metadata records (tools.recording.recorder.run_metadata) from the scenario this launcher
     has loaded, as JSON for the recorder's --meta-json: the recorder's receive process would otherwise import
-    and load the scenario again at its start (~0.3 s of CPU)."""
+    and load the scenario again at its start (~0.3 s of CPU). None when a file cannot be read here (the config,
+    the DBC): the recorder then reads them itself and says what is wrong in its one line."""
     from tools.recording.recorder import build_parser, scenario_metadata
 
     a = build_parser().parse_args(argv)
     extra = dict(kv.split("=", 1) for kv in a.meta if "=" in kv)
     overrides = {"law": a.law, "ctrl_hz": a.ctrl_hz, "seed": a.seed, "duration_s": a.run_duration}
     dbc = Path(a.dbc) if a.dbc else codec.DBC_PATH
-    return json.dumps(scenario_metadata(a.bus, sc, a.config, overrides, extra, dbc), separators=(",", ":"))
+    try:
+        return json.dumps(scenario_metadata(a.bus, sc, a.config, overrides, extra, dbc), separators=(",", ":"))
+    except (OSError, ValueError):
+        return None
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
