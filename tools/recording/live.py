@@ -124,7 +124,7 @@ def open_door(host: str, port: int) -> str:
         try:
             import signal
 
-            from hil_contracts.process import die_with_parent
+            from hil_contracts.lifetime import die_with_parent
 
             signal.signal(signal.SIGTERM, _exit_on_signal)  # the parent's death: leave by the finally below
             die_with_parent()
@@ -248,6 +248,11 @@ class LiveSink(McapSink):
               sequence: int = 0) -> None:
         super().write(channel_id, log_time, data, publish_time, sequence)
         self._live_log[channel_id](data, log_time=log_time)
+
+    def write_same(self, log_time: int, publish_time: int, messages: tuple[tuple[int, bytes, int], ...]) -> None:
+        super().write_same(log_time, publish_time, messages)
+        for channel_id, data, _ in messages:
+            self._live_log[channel_id](data, log_time=log_time)
 
 
 # --- the terminal status line --------------------------------------------------------------------------

@@ -48,7 +48,7 @@ from typing import Any
 
 from can_dbc import codec
 from hil_contracts.args import OneLineParser
-from hil_contracts.process import die_with_parent
+from hil_contracts.lifetime import die_with_parent
 from tools import recording as ml
 from tools.recording.host import (
     BUS_RCVBUF,
@@ -71,16 +71,21 @@ from tools.recording.pipe import (
     K_META,
     K_NOTE,
     PIPE_REC,
+    STATS_LINE,
     parse_nodes,
     pipe_frame,
     pipe_frame_fields,
     pipe_record,
 )
-from tools.recording.record_writer import STATS_LINE, writer_main
 from tools.recording.rx_ns import FloatSource, ns_reader
 
 RX_BATCH_S = 0.002           # the receive thread gathers a batch this long between drains (senders hold ~8 ms)
 RX_BATCH_LONG_S = 0.005      # ... when net.unix.max_dgram_qlen was raised (private namespace): fewer wake-ups
+# ... and in a realtime run (the launcher's --meta timing=realtime): the senders' queues hold ~160 datagrams each,
+# 160 ms at 1 kHz, and the bus socket 32 MiB, so 20 ms batches leave 140 ms for the receive process's own pauses;
+# a wake-up costs ~30-60 us of CPU on this VM (bench_record_price.py), 200 a second at 5 ms. The live view and the
+# status line then lag the bus by at most this batch plus the writer's 3 ms hold-back.
+RX_BATCH_REALTIME_S = 0.02
 STOP_TIMEOUT_S = 600.0       # how long stop() waits for the writer to work off its backlog
 
 
@@ -351,13 +356,22 @@ class Recorder:
 def run_metadata(bus_spec: str, config: str | None, overrides: dict[str, Any], extra: dict[str, str],
                  dbc: Path) -> dict[str, dict[str, str]]:
     """Metadata records: run (bounds Kb1, Kb2, Ks and the settings analysis needs), config text, DBC, versions."""
-    meta: dict[str, dict[str, str]] = {}
-    run: dict[str, str] = {"bus": bus_spec, "started_utc": datetime.datetime.now(datetime.UTC).isoformat(),
-                           "host": platform.node(), **extra}
+    sc = None
     if config:
         from hil_contracts.scenario import load_scenario
 
         sc = load_scenario(config).with_overrides(**{k: v for k, v in overrides.items() if v is not None})
+    return scenario_metadata(bus_spec, sc, config, overrides, extra, dbc)
+
+
+def scenario_metadata(bus_spec: str, sc: Any, config: str | None, overrides: dict[str, Any], extra: dict[str, str],
+                      dbc: Path) -> dict[str, dict[str, str]]:
+    """run_metadata of a scenario already loaded (with its overrides): `bsm-hil run` makes the records itself and
+    hands them to the recorder (--meta-json), whose receive process then never imports the scenario loader."""
+    meta: dict[str, dict[str, str]] = {}
+    run: dict[str, str] = {"bus": bus_spec, "started_utc": datetime.datetime.now(datetime.UTC).isoformat(),
+                           "host": platform.node(), **extra}
+    if sc is not None:
         c = sc.controller
         run.update({"scenario": sc.name, "law": c.law, "rate_hz": repr(c.rate_hz), "seed": str(sc.run.seed),
                     "duration_s": repr(sc.run.duration_s), "encoder_cpr": str(sc.sensors.encoder_cpr),
@@ -410,7 +424,8 @@ def run_record(args: argparse.Namespace) -> int:
     extra = dict(kv.split("=", 1) for kv in args.meta if "=" in kv)
     overrides = {"law": args.law, "ctrl_hz": args.ctrl_hz, "seed": args.seed, "duration_s": args.run_duration}
     try:
-        meta = run_metadata(str(spec), args.config, overrides, extra, dbc)
+        meta = (json.loads(args.meta_json) if getattr(args, "meta_json", None)
+                else run_metadata(str(spec), args.config, overrides, extra, dbc))
     except (OSError, ValueError) as e:
         print(f"bsm-hil record: {e}", file=sys.stderr)
         return 2
@@ -441,8 +456,9 @@ def run_record(args: argparse.Namespace) -> int:
             return 2
         rec.stats["unix_max_dgram_qlen"] = qlen
         if qlen is not None and qlen >= 1024:  # telemetry queues hold far more than a long batch
-            rec.batch_s = RX_BATCH_LONG_S
+            rec.batch_s = RX_BATCH_REALTIME_S if extra.get("timing") == "realtime" else RX_BATCH_LONG_S
         rec.stats["priority"] = priority
+        rec.stats["rx_batch_s"] = rec.batch_s
         rec.start()
         print("READY", flush=True)
         end = None if args.duration is None else time.monotonic() + args.duration
@@ -486,6 +502,8 @@ def disk_full_line(stats: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--writer"]:
+        from tools.recording.record_writer import writer_main  # (the receive process never needs the writer's code)
+
         return writer_main(argv)
     return run_record(build_parser("python -m tools.recording.recorder").parse_args(argv))
 
