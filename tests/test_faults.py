@@ -89,7 +89,8 @@ def test_bsm_hil_faults_every_row_meets_its_bounds(tmp_path):
                        text=True, timeout=900, cwd=ROOT)  # re-runs on a noisy host take time
     assert p.returncode == 0, p.stdout + p.stderr
     rows = json.loads((tmp_path / "faults.json").read_text())
-    assert len(rows) >= 17 and all(not r["misses"] for r in rows)
+    assert len(rows) >= 17
+    assert all(not r["misses"] for r in rows), [(r["row"], r["misses"]) for r in rows if r["misses"]]
     assert "rows met their bounds" in p.stdout
     by = {r["inject"].split("@")[0].split(":")[0]: r for r in rows}
     # judged_ms: on the world clock (the default) the watchdog's time is world time (the world's pauses apart),

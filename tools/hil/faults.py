@@ -153,8 +153,16 @@ def _run(row: Row, out: Path, bus: str, clock: str = "world") -> tuple[int, floa
         cmd.append("--no-record")
     t0 = time.monotonic()
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out.mkdir(parents=True, exist_ok=True)  # a run refused before it started (exit 2) made no OUT
     (out / "faults-run.log").write_text(p.stdout + p.stderr)
     return p.returncode, time.monotonic() - t0
+
+
+def _refusal(out: Path) -> str:
+    """The last line the run printed (a refused run says why in one line: a capacity refusal, a bad config)."""
+    log = out / "faults-run.log"
+    lines = log.read_text().strip().splitlines() if log.exists() else []
+    return lines[-1][:300] if lines else ""
 
 
 def measure(row: Row, out: Path, rc: int, clock: str = "world") -> dict[str, Any]:
@@ -169,7 +177,7 @@ def measure(row: Row, out: Path, rc: int, clock: str = "world") -> dict[str, Any
     cev, eev, lev = _events(cj), _events(ej), _events(out / "injections.json")
     t_inj = _first(eev + lev, "inject ")
     if rc != 0:
-        miss.append(f"run exit code {rc}")
+        miss.append(f"run exit code {rc}" + (f": {why}" if (why := _refusal(out)) else ""))
     if t_inj is None:
         miss.append("no injection event logged")
         return res

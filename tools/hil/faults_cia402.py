@@ -79,6 +79,7 @@ def _run(row: CiaRow, out: Path, bus: str) -> subprocess.CompletedProcess:
            "--out", str(out), "--quiet", "--no-plots", "--cpu", "1", "--no-record", "--clock", "wall",
            "--inject", row.inject, *([] if row.fail_run else ["--no-fail"])]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out.mkdir(parents=True, exist_ok=True)  # a run refused before it started (exit 2) made no OUT
     (out / "faults-run.log").write_text(p.stdout + p.stderr)
     return p
 
@@ -95,6 +96,9 @@ def measure(row: CiaRow, out: Path, p: subprocess.CompletedProcess) -> dict[str,
     inj = _first(sorted(eev + lev), "inject ")
     if inj is None or not cinfo:
         miss.append("no injection event logged" if inj is None else "no controller log")
+        if p.returncode != 0:  # refused before it started: its one line says why (a capacity refusal, ...)
+            lines = (p.stdout + p.stderr).strip().splitlines()
+            miss.append(f"run exit code {p.returncode}" + (f": {lines[-1][:300]}" if lines else ""))
         return res
     t_inj = inj[0]
     fault = _first(cev, "-> FAULT")
