@@ -251,36 +251,36 @@ def fast_receiver(bus: can.BusABC):  # noqa: ANN201 - recv(timeout) -> Frame | c
 
 def fast_sender(bus: can.BusABC, timeout: float | None = None):  # noqa: ANN201 - send(fid, data) -> None
     """send(fid, data): one standard data frame, as `bus.send(can.Message(...), timeout)` would send it. On the
-    udp_netns bus (can_dbc.udp_bus) the datagram python-can's udp_multicast would write is packed straight from
-    the id and the data (the same msgpack map, byte for byte: tests/test_udp_bus.py) and sent from a duplicate
-    of the bus' own sending socket (the same source port, so the echo filter still drops it at home). Why:
-    building a can.Message and its dict costs 3-4 times the pack itself, once a frame, and a drive profile sends
-    two to four frames a period. Any other bus: the plain path. A failed send raises can.CanError, as there."""
+    udp_netns bus (can_dbc.udp_bus) the datagram python-can's udp_multicast would write is written straight from
+    the id and the data (the same msgpack map, byte for byte: tests/test_udp_bus.py; a prefix and a suffix per id
+    and length, computed once, as can_dbc.udp_wire does) from a duplicate of the bus' own sending socket (the same
+    source port, so the echo filter still drops it at home). Why: building a can.Message and its dict costs 3-4
+    times the pack itself, once a frame, and a drive profile sends two to four frames a period. That socket is
+    non-blocking whatever `timeout` says: Python polls before every sendto on a socket with a timeout (a syscall
+    a frame), and a multicast send on loopback never waits (the kernel hands the datagram to every member at
+    once); a full send buffer would be a failed send. Any other bus: the plain path with `timeout`. A failed send
+    raises can.CanError, as there."""
     tx, dest = getattr(bus, "_tx", None), getattr(bus, "_dest", None)
-    try:
-        import msgpack
-    except ImportError:
-        msgpack = None
-    if not isinstance(tx, socket.socket) or dest is None or msgpack is None:
+    if not isinstance(tx, socket.socket) or dest is None:
         def send(fid: int, data: bytes) -> None:
             bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False), timeout=timeout)
 
         return send
+    from can_dbc.udp_wire import _parts
+
     sock = socket.socket(tx.family, tx.type, fileno=os.dup(tx.fileno()))
-    sock.settimeout(timeout)
-    # python-can's pack_message map (udp_multicast/utils.py), in its key order: only id, dlc and data vary
-    frame = {"timestamp": 0.0, "arbitration_id": 0, "is_extended_id": False, "is_remote_frame": False,
-             "is_error_frame": False, "channel": None, "dlc": 0, "data": b"", "is_fd": False,
-             "bitrate_switch": False, "error_state_indicator": False}
-    pack = msgpack.Packer(use_bin_type=True).pack
+    sock.settimeout(0.0)
+    parts: dict[int, tuple[bytes, bytes]] = {}  # (id << 4 | length) -> pack_message's bytes around the data
     sendto = sock.sendto
 
     def send(fid: int, data: bytes) -> None:
-        if len(data) > 8:
-            raise can.CanOperationError(f"udp_netns: {len(data)} data bytes in a classic frame")
-        frame["arbitration_id"], frame["dlc"], frame["data"] = fid, len(data), data
+        p = parts.get(fid << 4 | len(data))
+        if p is None:
+            if len(data) > 8:
+                raise can.CanOperationError(f"udp_netns: {len(data)} data bytes in a classic frame")
+            p = parts[fid << 4 | len(data)] = _parts(fid, len(data))
         try:
-            sendto(pack(frame), dest)
+            sendto(p[0] + data + p[1], dest)
         except TimeoutError:
             raise can.CanTimeoutError() from None
         except OSError as e:

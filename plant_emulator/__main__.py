@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -52,7 +53,16 @@ def run() -> int:
             n_ticks = int(round(sc.run.duration_s * sc.controller.rate_hz)) + 1
             completed = emu.run_lockstep(n_ticks)
         else:
-            emu.run_realtime(args.duration)  # (a duration given: it ends by itself, unless a launcher runs it)
+            profile_to = os.environ.get("BSM_HIL_EMU_PROFILE")  # a CPU profile of the loop (docs/benchmarks.md)
+            if profile_to:
+                import cProfile
+                import time
+
+                prof = cProfile.Profile(time.thread_time)  # CPU time: a preempted emulator costs nothing
+                prof.runcall(emu.run_realtime, args.duration)
+                prof.dump_stats(profile_to)
+            else:
+                emu.run_realtime(args.duration)  # (a duration given: it ends by itself, unless a launcher runs it)
     finally:
         bus.shutdown()
         write_outputs(Path(args.out), "emulator", emu.truth_rows(), TRUTH_COLUMNS, {

@@ -28,6 +28,8 @@ from plant_emulator.cia402_inject import Cia402Injector
 from plant_emulator.cia402_node import Cia402Node
 from plant_emulator.drive_host import NONE, OFF, SYNC, TORQUE, DriveHost, paired_torques, start_state
 
+_MODE_DISPLAY = (0x6061, 0)  # modes of operation display: the dictionary's key, read on every frame
+
 
 class Cia402Drive:
     status_every_s = math.inf   # heartbeats come from the nodes' own watches (watchdog_due / check_watchdog)
@@ -60,7 +62,7 @@ class Cia402Drive:
     @staticmethod
     def node_enabled(n: Cia402Node) -> bool:
         """The node's power stage applies its target torque (OPERATION ENABLED, NMT OPERATIONAL, CST)."""
-        return n.state == co.OPERATION_ENABLED and n.nmt == co.NMT_OPERATIONAL and n.get(0x6061) == co.MODE_CST
+        return n.state == co.OPERATION_ENABLED and n.nmt == co.NMT_OPERATIONAL and n.value[_MODE_DISPLAY] == co.MODE_CST
 
     def enabled(self) -> tuple[bool, ...]:
         """Which nodes apply torque; each is a drive of its own (one enabled alone moves its joint)."""
@@ -68,7 +70,7 @@ class Cia402Drive:
 
     def joint_torques(self) -> tuple[float, ...]:
         k = self.joint_per_permille
-        return tuple(n.torque_permille * n.rated_torque_nm * k[j] for j, n in enumerate(self.nodes))
+        return tuple([n.torque_permille * n.rated_torque_nm * k[j] for j, n in enumerate(self.nodes)])
 
     def handle(self, msg: can.Message, now: float) -> int:
         """Route one frame to its node(s); the axis of an accepted RPDO1, -2 for SYNC, else -1."""
@@ -104,21 +106,38 @@ class Cia402Drive:
     def frame(self, msg: can.Message, w: float, now: float) -> int:  # noqa: ARG002
         """Each node is an independent drive: its RPDO1 sets its own joint's torque as soon as that node is enabled,
         whatever the other node does (a disabled node contributes zero); a node leaving OPERATION ENABLED takes its
-        torque off at once (OFF), the other keeps its own (`torque_kept`)."""
-        was = self.enabled()
-        j = self.handle(msg, w)
-        if j == -2:
+        torque off at once (OFF), the other keeps its own (`torque_kept`).
+
+        Why the frame's kind is looked at before the nodes' states: a SYNC (one a period) changes no node's state,
+        and an RPDO1 or SDO request changes only its own node's, so only that node is compared before and after
+        (three frames a period on every node cost most of the emulator's time when every frame compared all)."""
+        fid = msg.arbitration_id
+        plain = not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+        if fid == co.SYNC_ID and plain:
+            for n in self.nodes:
+                n.on_sync(w, answer=False)  # TPDO1 once the position of this SYNC is latched (answer_sync)
             return SYNC
-        now_on = self.enabled()
-        if any(a and not b for a, b in zip(was, now_on, strict=True)):
+        hit = self._of.get(fid) if plain else None
+        if hit is None:  # NMT (every node), the master's heartbeat, anything else: compared on every node
+            was = self.enabled()
+            self.handle(msg, w)
+            if any(a and not b for a, b in zip(was, self.enabled(), strict=True)):
+                self.tau = self.joint_torques()
+                return OFF
+            return NONE
+        node = self.nodes[hit[1]]
+        was_on = self.node_enabled(node)
+        j = self.handle(msg, w)
+        on = self.node_enabled(node)
+        if was_on and not on:
             self.tau = self.joint_torques()
             return OFF
-        if j >= 0 and now_on[j]:
+        if j >= 0 and on:
             self.tau = self.joint_torques()
             self.start_ok = any(self.tau)
             self.ref_instant = self.host.last_sent_world
-            if not any(now_on[j + 1:]):  # the last enabled node's command completes the cycle's (counted once)
-                self.c.torque_ok += 1
+            if not any(self.node_enabled(n) for n in self.nodes[j + 1:]):
+                self.c.torque_ok += 1  # the last enabled node's command completes the cycle's (counted once)
             self.watchdog = codec.WATCHDOG_OK
             return TORQUE
         return NONE

@@ -27,6 +27,7 @@ from can_dbc import cia402 as co
 
 PDO_INVALID = 0x8000_0000  # COB-ID bit 31: the PDO does not exist
 _WATCHED = frozenset({0x1006, 0x1016, 0x1017})  # the objects the watches read (cached: Cia402Node._watch_params)
+_MODE_DISPLAY, _MAX_TORQUE, _TARGET_TORQUE, _RATED_TORQUE = (0x6061, 0), (0x6072, 0), (0x6071, 0), (0x6076, 0)
 
 
 class Cia402Node:
@@ -77,14 +78,15 @@ class Cia402Node:
     @property
     def torque_permille(self) -> int:
         """The torque the power stage applies [per mille of 0x6076]: zero unless enabled in CST."""
-        if self.state != co.OPERATION_ENABLED or self.get(0x6061) != co.MODE_CST or self.nmt != co.NMT_OPERATIONAL:
+        v = self.value  # (the dictionary read directly: this runs for every node on every RPDO1)
+        if self.state != co.OPERATION_ENABLED or v[_MODE_DISPLAY] != co.MODE_CST or self.nmt != co.NMT_OPERATIONAL:
             return 0
-        lim = self.get(0x6072)
-        return max(-lim, min(lim, self.get(0x6071)))
+        lim, t = v[_MAX_TORQUE], v[_TARGET_TORQUE]
+        return -lim if t < -lim else (lim if t > lim else t)
 
     @property
     def rated_torque_nm(self) -> float:
-        return self.get(0x6076) / 1000.0  # 0x6076 is in mN.m
+        return self.value[_RATED_TORQUE] / 1000.0  # 0x6076 is in mN.m
 
     # --- NMT -------------------------------------------------------------------------------------
     def boot(self, now: float) -> None:

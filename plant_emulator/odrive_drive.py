@@ -205,11 +205,21 @@ class OdriveDrive:
         """Each axis is an independent drive: its Set_Input_Torque acts on its own joint as soon as that axis is
         in closed loop, whatever the other does; an axis leaving closed loop takes its own torque off at once
         (OFF), the other keeps its own (`torque_kept`)."""
-        was = [ax.closed_loop for ax in self.axes]
-        j = self.handle(msg, w)
-        if any(on and not ax.closed_loop for on, ax in zip(was, self.axes, strict=True)):
-            self.tau = self.joint_torques()
-            return OFF  # disarmed (IDLE / Estop): its torque off now
+        hit = self._axis_of.get(msg.arbitration_id)
+        if hit is not None and hit[1] == od.SET_INPUT_TORQUE:
+            # (two a period: a torque command changes only its own axis' state, so only that axis is compared)
+            ax = self.axes[hit[0]]
+            was_on = ax.closed_loop
+            j = self.handle(msg, w)
+            if was_on and not ax.closed_loop:
+                self.tau = self.joint_torques()
+                return OFF
+        else:
+            was = [ax.closed_loop for ax in self.axes]
+            j = self.handle(msg, w)
+            if any(on and not ax.closed_loop for on, ax in zip(was, self.axes, strict=True)):
+                self.tau = self.joint_torques()
+                return OFF  # disarmed (IDLE / Estop): its torque off now
         if j >= 0 and self.axes[j].closed_loop:
             self.tau = self.joint_torques()
             self.start_ok = any(self.tau)

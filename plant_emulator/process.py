@@ -54,6 +54,8 @@ class EmulatorProcess:
         self.sc = sc
         self.telemetry = telemetry or TelemetrySender(None)
         self.bus = bus
+        # on the udp bus non-blocking (no poll() before each sendto: can_dbc.transport.fast_sender); a send the
+        # kernel cannot take at once is counted in send_errors (never seen on loopback)
         self._send = fast_sender(bus, timeout=0.0005)
         self.recv = bus.recv  # realtime: the process binds a faster reader (can_dbc.transport.fast_receiver)
         self.period = 1.0 / sc.controller.rate_hz
@@ -74,6 +76,9 @@ class EmulatorProcess:
         self.spin_s = 60e-6  # realtime: wake this early for a sample's send and spin the rest (timer latency)
         self.applied = (-1.0, 0.0)              # newest torque: (sample index it answers, monotonic ns of its effect)
         self.sample_late_max = 0.0              # SYNC-sampled profiles: the latest a sample went out past its due [s]
+        # realtime wake-ups (emulator.json `loop`): frames handled, timer wake-ups that had work (a sample's send,
+        # a watchdog, a status), T/4 watch wake-ups that found nothing due, and the seconds spun before sends
+        self.loop_stats: list[float] = [0, 0, 0, 0.0]
         if sc.bus.profile == "cia402":
             from plant_emulator.cia402_drive import Cia402Drive
 
@@ -159,6 +164,8 @@ class EmulatorProcess:
             out["sample_late_max_ms"] = round(self.sample_late_max * 1e3, 3)
         if self.clock is not None:
             out["world_clock"] = self.clock.report(time.monotonic())
+            frames, timed, idle, spun = self.loop_stats
+            out["loop"] = {"frames": frames, "timer_wakeups": timed, "watch_wakeups": idle, "spun_s": round(spun, 4)}
         return out
 
     # --- lockstep ----------------------------------------------------------------------------

@@ -41,6 +41,31 @@ if TYPE_CHECKING:
 
 
 IDLE_WAKE_S = 0.01  # longest sleep with no event scheduled
+SPIN_MIN_S = 20e-6  # the least a send's wake-up comes early (SpinMargin)
+SPIN_ABOVE_S = 10e-6  # ... and how far above the latest timer lateness seen
+SPIN_DECAY_S = 20e-9  # that lateness forgets by this much per send (20 us a second at 1 kHz)
+
+
+class SpinMargin:
+    """How early the loop wakes before a sample's send, to spin the rest: the largest lateness of the recent timer
+    wake-ups (decaying 20 ns per send) plus 10 us, within [20 us, spin_max]. Why not always spin_max (60 us): on a
+    quiet host a timer wake-up is 5-15 us late, so 60 us early spun ~35 us of every period, over a tenth of the
+    emulator's CPU; a late wake-up (a noisy host) raises the margin at once, back to spin_max if it must."""
+
+    __slots__ = ("spin_max", "late")
+
+    def __init__(self, spin_max: float) -> None:
+        self.spin_max = spin_max
+        self.late = spin_max  # until the first wake-ups are seen: the full margin
+
+    def woke(self, late_s: float) -> float:
+        """A timer wake-up came `late_s` after its target; the margin for the next send."""
+        decayed = self.late - SPIN_DECAY_S
+        if late_s > self.spin_max:
+            late_s = self.spin_max  # a stall, not the timer: it raises the margin to spin_max, no further
+        self.late = late_s if late_s > decayed else decayed
+        m = self.late + SPIN_ABOVE_S
+        return self.spin_max if m > self.spin_max else (SPIN_MIN_S if m < SPIN_MIN_S else m)
 
 
 def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> None:  # noqa: ANN001
@@ -72,7 +97,9 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
     world_end = emu.sc.run.duration_s + 2 * period  # plant time at which the run's duration is covered
     announced = False
     enc = drive.encoder
-    spin = emu.spin_s
+    spin_max = emu.spin_s
+    spin = spin_max                                  # how early the loop wakes for a send (SpinMargin below)
+    margin = SpinMargin(spin_max)
     late_s = emu.pause_threshold_s                   # a sample sent later than this past its instant + delay_up
     prepared, pc1, pc2 = -1, 0, 0                    # sample index integrated ahead, and its counts
     control = getattr(prof, "period_control", None)  # the drive's own velocity/position loop (ODrive), if any
@@ -101,6 +128,16 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
         return at
 
     kept = getattr(prof, "torque_kept", None)  # independent drives: the ones still enabled keep their torque
+    # the profile's and the clock's methods, bound once: the loop runs several times a period
+    watchdog_due, check_watchdog, frame, check = prof.watchdog_due, prof.check_watchdog, prof.frame, clock.check
+    arrival_mono = clock.arrival_mono
+    # a profile whose check_watchdog also polls something of its own in time (CiA 402's timed injections): the
+    # check runs on every wake-up; otherwise it cannot trip before watchdog_due() (less a margin: the profiles'
+    # dues add 1 us to their strict comparisons)
+    polled = getattr(prof, "injector", None) is not None
+    stats = emu.loop_stats  # wake-ups by cause, and the time spun before sends (emulator.json `loop`)
+    # the watchdogs' due moves only when a frame was handled or a watchdog checked (it reads no clock): asked then
+    wd, wd_moved = math.inf, True
 
     def torque_off(w: float, origin: float) -> None:
         plant.advance_to(max(w - origin, plant.t))
@@ -112,16 +149,25 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
         now = monotonic()
         # the sample is taken when it is sent, delay_up after its instant (one wake-up per period): the plant is
         # integrated to the sampling instant itself, and a torque arriving meanwhile acts after it anyway
-        wake = min(next_sample + d_up, next_status, prof.watchdog_due())
+        if wd_moved:
+            wd, wd_moved = watchdog_due(), False
+        wake = next_sample + d_up
+        if next_status < wake:
+            wake = next_status
+        if wd < wake:
+            wake = wd
         if wake == math.inf:
             wake = world(now) + IDLE_WAKE_S  # nothing scheduled (no SYNC yet): wake to check the end and stop
         due_top = mono(wake)
+        # until this world instant a wake-up with no frame has nothing to do but see whether it came late (the
+        # T/4 watch below): no sample, status or watchdog is due before it
+        quiet = -math.inf if polled else min(wake, wd - 2e-6)
         if sync_world and host.started:
             wake = min(wake, world(now) + late_s)  # awake every T/4: an own stall is seen within a quarter period
             # stopped while working (after the last receive returned): late from that instant + T/4, not from the
             # next scheduled event (the SYNC watch's, up to 3 T ahead: that much of the stop was world time)
             due_top = min(due_top, t_worked + late_s)
-        if clock.check(now, due_top):             # an event was due long ago: a stall while working
+        if check(now, due_top):             # an event was due long ago: a stall while working
             paused_at = world(now)
         w = world(now)
         if end is not None and w >= end and not supervised:
@@ -131,22 +177,38 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
         if held is not None:
             msg, held = held, None  # a SYNC that came before the previous one's sample went out: handled after it
         else:
-            msg = (recv(wake - w - spin if wake - w > spin else 0.0) if send_next
+            timed = wake - w - spin if send_next else 0.0
+            msg = (recv(timed if timed > 0.0 else 0.0) if send_next
                    else recv(wake - w if wake > w else 0.0))
         if msg is None and send_next:
             # a sample is sent at its instant, not a timer's wake-up latency after it: woken `spin` early, the
             # remainder is spun (tens of microseconds a period)
             t_send = mono(wake)
+            t_spin = monotonic()
+            if timed > 0.0:  # a timer wait: how late it woke sets the next margin
+                spin = margin.woke(t_spin - (t_send - spin))
             while monotonic() < t_send:
                 pass
+            stats[3] += monotonic() - t_spin
         t_recv, now = now, monotonic()
         t_worked = now
         due = mono(wake)
         if msg is not None:
-            due = min(due, clock.arrival_mono(msg.timestamp, now))
-        if clock.check(now, max(t_recv, due)):
+            stats[0] += 1
+            a = arrival_mono(msg.timestamp, now)
+            if a < due:
+                due = a
+        if check(now, t_recv if t_recv > due else due):
             paused_at = world(now)
         w = world(now)
+        if (msg is None and not send_next and not force and w < quiet
+                and (announced or not host.started or w - origin < world_end)):
+            # the T/4 watch's wake-up (or a receive that returned early): nothing fell due, only its lateness
+            # counted (above). The rest of the loop would find nothing to do
+            stats[2] += 1
+            continue
+        if msg is None:
+            stats[1] += 1
         # a sample that fell due is taken first, at its own instant: a frame handled first would advance the plant
         if skip and w >= next_sample + d_up + period:  # wall clock: samples lost in a stall are skipped, no burst
             n = int((w - next_sample - d_up) // period)
@@ -194,7 +256,7 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
             if msg.arbitration_id == ENABLE_ID and not supervised:
                 supervised = not msg.is_extended_id
             arrival = max(w - (now - clock.arrival_mono(msg.timestamp, now)), paused_at)
-            code = prof.frame(msg, w, now)
+            code = frame(msg, w, now)
             if code == TORQUE:
                 if not host.started and prof.start_ok:
                     # t = 0 of the plant is the instant the controller's first sample describes (sampled + delay_up),
@@ -248,8 +310,10 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
             # and the send itself is quick (ODrive has no echo: it integrates at the send)
             plant.advance_to(max(next_sample - origin, plant.t))
             pc1, pc2, prepared = enc.to_counts(plant.a), enc.to_counts(plant.b), m
-        if prof.check_watchdog(w, host.started) and host.started:
-            torque_off(w, origin)
+        if polled or w >= wd - 2e-6 or msg is not None:  # (a frame may have moved a watchdog's due: checked)
+            wd_moved = True
+            if check_watchdog(w, host.started) and host.started:
+                torque_off(w, origin)
         if w >= next_status:
             prof.send_status()
             next_status += prof.status_every_s
