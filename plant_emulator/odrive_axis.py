@@ -135,9 +135,9 @@ class OdriveAxis:
                 self.torque_setpoint = v
             return None
         if cmd == od.SET_INPUT_VEL:
-            v = od.decode_pair_f32(data)
-            if v is not None and math.isfinite(v[0]) and math.isfinite(v[1]):
-                self.vel_setpoint, self.torque_ff = v
+            pair = od.decode_pair_f32(data)
+            if pair is not None and math.isfinite(pair[0]) and math.isfinite(pair[1]):
+                self.vel_setpoint, self.torque_ff = pair
                 self.setpoint_seen = True
             return None
         if cmd == od.SET_INPUT_POS:
@@ -183,10 +183,10 @@ class OdriveAxis:
             return None
         if cmd == od.ESTOP:
             self.error |= od.ERROR_ESTOP_REQUESTED
-            was = self.closed_loop
-            if was:
+            armed = self.closed_loop
+            if armed:
                 self._disarm(od.ERROR_ESTOP_REQUESTED)
-            return f"{name}: Estop -> ESTOP_REQUESTED" + (", CLOSED_LOOP_CONTROL -> IDLE" if was else "")
+            return f"{name}: Estop -> ESTOP_REQUESTED" + (", CLOSED_LOOP_CONTROL -> IDLE" if armed else "")
         return None
 
     def check_watchdog(self, now: float) -> str | None:

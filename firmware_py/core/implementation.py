@@ -21,8 +21,10 @@ COMPILED_MODULES = (
     "plant_emulator.emulator",
     "tools.sim.simulator",
     "can_dbc.lsb",  # the bus torque LSB, called twice a tick by the simulator's loop
-    # the realtime emulator's per-frame work that is plain typed state (issue 22 item 6): the CiA 402 node (three
-    # frames a period on each node) and the world clock (asked several times a frame)
-    "plant_emulator.cia402_node",
+    # the realtime emulator's per-frame work that is plain typed state (issue 22 item 6): the ODrive axis (two frames
+    # a period, its watchdog on every wake-up) and the world clock (asked several times a frame). Not the CiA 402
+    # node: tests replace its methods on an instance (a node that ignores its controlwords), which a compiled class
+    # refuses
+    "plant_emulator.odrive_axis",
     "plant_emulator.world_clock",
 )
