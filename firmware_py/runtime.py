@@ -24,13 +24,14 @@ from __future__ import annotations
 import math
 import time
 from array import array
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Final
 
 import can
 
 from can_dbc import codec
-from firmware_py.bus_io import BusIO, Counters, DriveIO
+from firmware_py.bus_io import BusIO, Counters
 from firmware_py.cia402_io import Cia402BusIO
 from firmware_py.core.controller import Controller
 from firmware_py.core.params import ControllerParams
@@ -44,10 +45,17 @@ from hil_contracts.telemetry import TelemetrySender
 if TYPE_CHECKING:
     from hil_contracts.scenario import BusProfileConfig
 
-INIT, WAITING_ENCODER, ENABLED, FAULT, ESTOPPED = (codec.STATE_INIT, codec.STATE_WAITING_ENCODER,
-                                                   codec.STATE_ENABLED, codec.STATE_FAULT, codec.STATE_ESTOPPED)
-STATE_NAMES = {INIT: "INIT", WAITING_ENCODER: "WAITING_ENCODER", ENABLED: "ENABLED", FAULT: "FAULT",
-               ESTOPPED: "ESTOPPED"}
+# plain ints (Final): compiled, a state test is a C integer compare, not a rich compare of IntEnum members
+INIT: Final = 0
+WAITING_ENCODER: Final = 1
+ENABLED: Final = 2
+FAULT: Final = 3
+ESTOPPED: Final = 4
+assert (INIT, WAITING_ENCODER, ENABLED, FAULT, ESTOPPED) == (codec.STATE_INIT, codec.STATE_WAITING_ENCODER,
+                                                             codec.STATE_ENABLED, codec.STATE_FAULT,
+                                                             codec.STATE_ESTOPPED)
+STATE_NAMES: dict[int, str] = {INIT: "INIT", WAITING_ENCODER: "WAITING_ENCODER", ENABLED: "ENABLED",
+                               FAULT: "FAULT", ESTOPPED: "ESTOPPED"}
 
 TICK_COLUMNS = TICK_LOG.names  # the per-tick log (preallocated, flat array of doubles)
 
@@ -76,22 +84,22 @@ class Firmware:
         pp = params.plausibility
         self.monitor = (EncoderMonitor(pp, params.model, params.rate_hz, self.enc_rad_per_count, params.torque_limit)
                         if pp.enabled else None)
-        self.counters = Counters()
+        # Any: compiled, the per-frame objects of the interpreted drive IO are reached by generic attribute access
+        self.counters: Any = Counters()
         self.profile = profile.profile if profile is not None else "bsm-hil"
         self.dry_run = dry_run
-        if dry_run:
-            bus = ListenOnlyBus(bus)
-        self.bus = bus
+        self.bus: Any = ListenOnlyBus(bus) if dry_run else bus
+        bus_: Any = self.bus
         self.events: list[tuple[float, str]] = []   # state changes (rare; not on the normal tick path)
-        self.io: DriveIO
+        self.io: Any  # a DriveIO (firmware_py.bus_io): BusIO, OdriveBusIO or Cia402BusIO
         if self.profile == "odrive-cansimple":
-            self.io = OdriveBusIO(bus, self.counters, profile, self._event, dry_run=dry_run,
+            self.io = OdriveBusIO(bus_, self.counters, profile, self._event, dry_run=dry_run,
                                   period_s=1.0 / params.rate_hz)
         elif self.profile == "cia402":
-            self.io = Cia402BusIO(bus, self.counters, profile, self._event, dry_run=dry_run,
+            self.io = Cia402BusIO(bus_, self.counters, profile, self._event, dry_run=dry_run,
                                   period_s=1.0 / params.rate_hz, torque_limit=tuple(params.torque_limit))
         else:
-            self.io = BusIO(bus, self.counters, self.enc_rad_per_count)
+            self.io = BusIO(bus_, self.counters, self.enc_rad_per_count)
             self.io.enable_wanted = dry_run
         self.period = 1.0 / params.rate_hz
         self.state = WAITING_ENCODER
@@ -112,8 +120,9 @@ class Firmware:
         self._idle_sample: tuple[int, float, float] | None = None  # the last sample seen while not ENABLED
         self._start_q = (0.0, 0.0)  # the sample the law started on
         self._reanchors = 0         # restarts left on a repeat of it (emulated CAN Simple: Firmware._reanchor)
-        self.recheck = self.recheck_none  # realtime sources bind their own re-check before the send
-        self.ticks = None         # the tick source of the running loop (firmware_py.loops)
+        # realtime sources bind their own re-check before the send
+        self.recheck: Callable[[int], bool] = self.recheck_none
+        self.ticks: Any = None    # the tick source of the running loop (firmware_py.loops)
 
     # --- the re-check just before a torque is sent (a tick stalled between its age check and the send) ---
     @property
@@ -343,18 +352,21 @@ class Firmware:
         140 ms after a re-enable (measured -17 N m at 40 ms). Before the first start the emulated plant is held
         still, so its samples do not differ and the first start is as before (bit-identical to sim)."""
         p = self._idle_sample
-        if p is not None and index - p[0] == 1 and (p[1] != q1 or p[2] != q2):
+        mon = self.monitor
+        if mon is not None and p is not None and index - p[0] == 1 and (p[1] != q1 or p[2] != q2):
             v1, v2 = (q1 - p[1]) / self.period, (q2 - p[2]) / self.period
-            vmax = self.monitor.vmax
+            vmax = mon.vmax
             if abs(v1) <= vmax[0] and abs(v2) <= vmax[1]:  # a plausible motion; a wild jump (a forged or corrupt
                 return v1, v2                              # sample) would start the residual observer diverging
         return self.ctrl.obs.x2[0], self.ctrl.obs.x2[1]
 
     def _implausible_text(self) -> str:
-        p = self.monitor.p
+        mon = self.monitor
+        assert mon is not None  # (called only when it rejected a sample)
+        p = mon.p
         return (f"{p.max_implausible} encoder samples within {p.window} beyond the joints' speed/acceleration "
                 f"limits (max_speed {list(p.max_speed)} rad/s, max_accel "
-                f"{[round(a) for a in self.monitor.amax]} rad/s^2)")
+                f"{[round(a) for a in mon.amax]} rad/s^2)")
 
     def _maybe_status(self) -> None:
         self._status_tick += 1

@@ -21,4 +21,7 @@ COMPILED_MODULES = (
     "plant_emulator.emulator",
     "tools.sim.simulator",
     "can_dbc.lsb",  # the bus torque LSB, called twice a tick by the simulator's loop
+    # the firmware's tick (the state machine, the checks, the tick record): not part of the pure core (it reads
+    # the clock), compiled beside it so that the realtime path around the law is C too (issue 25 item 1)
+    "firmware_py.runtime",
 )
