@@ -9,13 +9,20 @@ reported as one wrap, 256). The first frame ever is accepted with step `counter 
 
 from __future__ import annotations
 
-from can_dbc.codec import MAX_COUNTER_GAP, CounterStatus, classify_counter
+from typing import Final
 
-ACCEPT, REPEAT, OUT_OF_WINDOW, RESYNC = 0, 1, 2, 3
+from can_dbc.codec import MAX_COUNTER_GAP
+
+ACCEPT: Final = 0
+REPEAT: Final = 1
+OUT_OF_WINDOW: Final = 2
+RESYNC: Final = 3
+_MAX_GAP: Final = int(MAX_COUNTER_GAP)
 
 
 class CounterWindow:
-    __slots__ = ("last", "resync_run", "_run_counter", "_run")
+    """Compiled with the core (mypyc: firmware_py.core.implementation): one check per received sample or torque
+    frame, so the modular step is computed inline (codec.classify_counter's arithmetic, without its enum)."""
 
     def __init__(self, resync_run: int = 0) -> None:
         self.last = -1            # last accepted u8 counter (-1: none yet)
@@ -28,10 +35,10 @@ class CounterWindow:
         if self.last < 0:
             step = counter + 1
         else:
-            kind, step = classify_counter(self.last, counter)
-            if kind == CounterStatus.REPEAT:
+            step = (counter - self.last) & 0xFF  # codec.counter_gap: 1 in sequence, 0 a repeat
+            if step == 0:
                 return REPEAT, 0
-            if kind == CounterStatus.JUMP and step > MAX_COUNTER_GAP:
+            if step > _MAX_GAP:
                 if self.resync_run <= 0:
                     return OUT_OF_WINDOW, 0
                 in_run = self._run_counter >= 0 and counter == (self._run_counter + 1) & 0xFF

@@ -18,6 +18,7 @@ and the recorder read them as before.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import can
 
@@ -43,8 +44,9 @@ def _parts(fid: int, n: int) -> tuple[bytes, bytes]:
     return full[:k], full[k + n:]
 
 
-def fast_sender(bus: can.BusABC, timeout: float = 0.0005) -> Callable[[int, bytes], None]:
-    """send(fid, data) of a standard frame; raises can.CanError when it cannot be sent (as bus.send does)."""
+def fast_sender(bus: Any, timeout: float = 0.0005) -> Callable[[int, bytes], None]:
+    """send(fid, data) of a standard frame; raises can.CanError when it cannot be sent (as bus.send does).
+    (`bus` is Any: a can.BusABC or the dry run's ListenOnlyBus; compiled, an annotation is a runtime check.)"""
     tx, dest = getattr(bus, "_tx", None), getattr(bus, "_dest", None)
     if tx is None or dest is None:  # not the project's udp bus: python-can's own send
         def send(fid: int, data: bytes) -> None:

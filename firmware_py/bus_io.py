@@ -5,7 +5,7 @@ frames into a fresh sample, write() turns torques into frames; the state machine
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Any, Final, Protocol
 
 import can
 
@@ -43,23 +43,50 @@ class DriveIO(Protocol):
 
 
 class Counters:
-    """Every frame is counted once: accepted, or rejected for one reason."""
+    """Every frame is counted once: accepted, or rejected for one reason.
 
-    __slots__ = ("encoder_ok", "encoder_bad_crc", "encoder_bad_length", "encoder_repeat", "encoder_out_of_window",
-                 "encoder_lost", "encoder_superseded", "encoder_stale", "encoder_implausible", "encoder_resync",
-                 "unknown_id", "own_or_ignored", "enable", "estop", "misses", "torque_sent", "status_sent",
-                 "send_errors", "heartbeat", "drive_status")
+    Each counter is a declared int attribute (not a loop of setattr over __slots__): compiled (mypyc), an
+    increment from the tick is a C field update."""
+
+    NAMES = ("encoder_ok", "encoder_bad_crc", "encoder_bad_length", "encoder_repeat", "encoder_out_of_window",
+             "encoder_lost", "encoder_superseded", "encoder_stale", "encoder_implausible", "encoder_resync",
+             "unknown_id", "own_or_ignored", "enable", "estop", "misses", "torque_sent", "status_sent",
+             "send_errors", "heartbeat", "drive_status")
 
     def __init__(self) -> None:
-        for name in self.__slots__:
-            setattr(self, name, 0)
+        self.encoder_ok = 0
+        self.encoder_bad_crc = 0
+        self.encoder_bad_length = 0
+        self.encoder_repeat = 0
+        self.encoder_out_of_window = 0
+        self.encoder_lost = 0
+        self.encoder_superseded = 0
+        self.encoder_stale = 0
+        self.encoder_implausible = 0
+        self.encoder_resync = 0
+        self.unknown_id = 0
+        self.own_or_ignored = 0
+        self.enable = 0
+        self.estop = 0
+        self.misses = 0
+        self.torque_sent = 0
+        self.status_sent = 0
+        self.send_errors = 0
+        self.heartbeat = 0
+        self.drive_status = 0
 
     def as_dict(self) -> dict[str, int]:
-        return {name: getattr(self, name) for name in self.__slots__}
+        return {name: getattr(self, name) for name in self.NAMES}
 
 
 _decode_encoder = codec.decode_encoder_checked
-_FRAME_OK, _BAD_LENGTH = codec.FrameError.OK, codec.FrameError.BAD_LENGTH
+_FRAME_OK: Final = int(codec.FrameError.OK)
+_BAD_LENGTH: Final = int(codec.FrameError.BAD_LENGTH)
+# the ids as plain ints (Final): compiled, a classification is a C integer compare, not an IntEnum rich compare
+_ENCODER_ID: Final = int(codec.ENCODER_ID)
+_EMU_STATUS_ID: Final = int(codec.EMU_STATUS_ID)
+_TORQUE_ID: Final = int(codec.TORQUE_ID)
+_CTRL_STATUS_ID: Final = int(codec.CTRL_STATUS_ID)
 RESYNC_RUN = 3  # consecutive in-sequence frames, all out of the old window, that restart the counter
 
 
@@ -71,18 +98,20 @@ class BusIO:
     window, so RESYNC_RUN (3) consecutive in-sequence frames restart the count (`encoder_resync`; the gap is
     unknown). A resync while ENABLED faults (ENCODER_COUNTER): the samples in between are lost."""
 
-    RX_IGNORED = frozenset({codec.TORQUE_ID, codec.CTRL_STATUS_ID})
+    RX_IGNORED: frozenset[int] = frozenset({codec.TORQUE_ID, codec.CTRL_STATUS_ID})
 
     ready = True  # no drive to bring up on the project's own bus
     OWN_IDS = (codec.TORQUE_ID, codec.CTRL_STATUS_ID)  # what this controller sends (dropped in the kernel on udp)
     RX_IDS = (codec.ENCODER_ID, codec.EMU_STATUS_ID, codec.ENABLE_ID, codec.ESTOP_ID)  # all it needs (SocketCAN)
     has_counter = True
-    period_s = None  # samples are indexed by their counter (profiles without one index by receive time)
+    period_s: float | None = None  # samples are indexed by their counter (profiles without one index by receive time)
 
-    def __init__(self, bus: can.BusABC, counters: Counters, rad_per_count: float = 1.0) -> None:
-        self.bus = bus
-        self.recv = bus.recv  # the process binds a faster reader of the same bus (can_dbc.transport.fast_receiver)
-        self.send_frame = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
+    def __init__(self, bus: Any, counters: Counters, rad_per_count: float = 1.0) -> None:
+        # (Any: a can.BusABC, or the dry run's ListenOnlyBus; compiled, an annotation is also a runtime check)
+        self.bus: Any = bus
+        # the process binds a faster reader of the same bus (can_dbc.transport.fast_receiver)
+        self.recv: Any = bus.recv
+        self.send_frame: Any = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
         self.c = counters
         self.rad_per_count = rad_per_count
         self.last_counter = -1            # last accepted encoder SampleCounter (u8)
@@ -102,15 +131,15 @@ class BusIO:
         self._torque_counter = 0
         self._status_counter = 0
 
-    def handle(self, msg: can.Message) -> None:
-        """Classify one received frame; never raises."""
-        fid = msg.arbitration_id
+    def handle(self, msg: Any) -> None:
+        """Classify one received frame (a can.Message or a can_dbc.transport.Frame); never raises."""
+        fid: int = msg.arbitration_id
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.c.unknown_id += 1
             return
-        if fid == codec.ENCODER_ID:
+        if fid == _ENCODER_ID:
             self._encoder(msg)
-        elif fid == codec.EMU_STATUS_ID:
+        elif fid == _EMU_STATUS_ID:
             self._drive_status(msg)
         elif handle_operator_frame(self, msg):
             pass
@@ -119,9 +148,9 @@ class BusIO:
         else:
             self.c.unknown_id += 1
 
-    def _encoder(self, msg: can.Message) -> None:
+    def _encoder(self, msg: Any) -> None:
         status, value = _decode_encoder(msg.data)
-        if status != _FRAME_OK:
+        if status != _FRAME_OK or value is None:
             if status == _BAD_LENGTH:
                 self.c.encoder_bad_length += 1
             else:
@@ -153,7 +182,7 @@ class BusIO:
         self.rx_time = msg.timestamp
         self.fresh = True
 
-    def _drive_status(self, msg: can.Message) -> None:
+    def _drive_status(self, msg: Any) -> None:
         """The drive's status: a watchdog that has just tripped means our torque is not arriving (lost on the
         way, or we were too slow) while we may believe we are controlling: an edge, reported by service()."""
         v = codec.decode_emu_status(msg.data)
@@ -186,14 +215,14 @@ class BusIO:
     def send_torque(self, tau1: float, tau2: float, echo: int, enabled: bool) -> None:
         data = codec.encode_torque(tau1, tau2, self._torque_counter, echo & 0xFF, 1 if enabled else 0)
         self._torque_counter = (self._torque_counter + 1) & 0xFF
-        self._send(codec.TORQUE_ID, data)
+        self._send(_TORQUE_ID, data)
         self.c.torque_sent += 1
 
     def send_status(self, state: int, fault_bits: int, overruns: int, missed: int) -> None:
         data = codec.encode_ctrl_status(state, fault_bits, min(overruns, 0xFFFF), min(missed, 0xFF),
                                         self._status_counter)
         self._status_counter = (self._status_counter + 1) & 0xFF
-        self._send(codec.CTRL_STATUS_ID, data)
+        self._send(_CTRL_STATUS_ID, data)
         self.c.status_sent += 1
 
     def _send(self, fid: int, data: bytes) -> None:

@@ -24,4 +24,8 @@ COMPILED_MODULES = (
     # the firmware's tick (the state machine, the checks, the tick record): not part of the pure core (it reads
     # the clock), compiled beside it so that the realtime path around the law is C too (issue 25 item 1)
     "firmware_py.runtime",
+    "firmware_py.loops",         # its tick sources (the wait, the world clock's bookkeeping)
+    "firmware_py.bus_io",        # the bsm-hil profile's drive IO (frame classification, counters, sends)
+    "can_dbc.counter_window",    # the rolling-counter check of every sample and torque frame
+    "can_dbc.udp_wire",          # python-can's udp datagram parsed and written without msgpack's map
 )
