@@ -19,6 +19,7 @@ path and checked against cantools.)
 
 from __future__ import annotations
 
+import operator
 import struct
 from collections.abc import Callable
 from enum import IntEnum, IntFlag
@@ -26,6 +27,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from can_dbc import frame_fast as _ff
 from can_dbc.lsb import quantize_torque as _lsb_quantize
 
 DBC_PATH = Path(__file__).parent / "bsm_hil.dbc"
@@ -132,17 +134,8 @@ def load_database() -> Any:
 
 
 # --- CRC-8/SAE-J1850 -----------------------------------------------------------------------------
-def _make_crc_table() -> tuple[int, ...]:
-    table = []
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = ((c << 1) ^ 0x1D) & 0xFF if c & 0x80 else (c << 1) & 0xFF
-        table.append(c)
-    return tuple(table)
-
-
-_CRC_TABLE = _make_crc_table()
+_index = operator.index  # an int or a numpy integer as its int; a float raises TypeError, as `x & 0xFF` did
+_CRC_TABLE = _ff.CRC_TABLE  # (the table, the seed and the 7-byte CRC: can_dbc.frame_fast, compiled)
 _CRC_INIT = 0xFF
 _CRC_XOROUT = 0xFF
 
@@ -158,10 +151,7 @@ def crc8_sae_j1850(data: bytes | bytearray | memoryview) -> int:
 
 def _crc_seed(frame_id: int) -> int:
     """CRC register after the 2-byte little-endian ID, so frames only pay for their 7 data bytes."""
-    if not 0 <= frame_id <= 0x7FF:
-        raise ValueError(f"frame id {frame_id!r} is not an 11-bit identifier")
-    t = _CRC_TABLE
-    return t[t[_CRC_INIT ^ (frame_id & 0xFF)] ^ (frame_id >> 8)]
+    return _ff.crc_seed(_index(frame_id))
 
 
 def crc8(data: bytes | bytearray | memoryview, frame_id: int) -> int:
@@ -185,9 +175,7 @@ _SEED_CTRL_STATUS = _crc_seed(CTRL_STATUS_ID)
 _SEED_EMU_STATUS = _crc_seed(EMU_STATUS_ID)
 
 
-def _crc7(d: Any, s: int, t: tuple[int, ...] = _CRC_TABLE) -> int:
-    # Unrolled over bytes 0..6 from seed `s`: about 2x faster than a loop in CPython.
-    return t[t[t[t[t[t[t[s ^ d[0]] ^ d[1]] ^ d[2]] ^ d[3]] ^ d[4]] ^ d[5]] ^ d[6]] ^ 0xFF
+_crc7 = _ff.crc7  # bytes 0..6 from a seed, unrolled (compiled)
 
 
 # --- rejection reasons and rolling counters ------------------------------------------------------
@@ -246,12 +234,10 @@ _BYTE = tuple(bytes((i,)) for i in range(256))
 _PACK_ESTOP = struct.Struct("<BB4xB").pack  # Source, Reason, 4 zero bytes, Counter
 _PACK_ENABLE = struct.Struct("<B5xB").pack  # Request, 5 zero bytes, Counter
 _PACK_ENCODER = struct.Struct("<IHB").pack  # int24 pair split as u32 + u16, SampleCounter
-_PACK_TORQUE = struct.Struct("<hhBBB").pack  # Torque1, Torque2, Counter, EncoderEcho, Flags
 _PACK_CTRL_STATUS = struct.Struct("<BHHBB").pack  # State, FaultBits, Overruns, MissedEncoder, Counter
 _PACK_EMU_STATUS = struct.Struct("<BHBHB").pack  # Watchdog, RejectedFrames, AppliedTorqueCounter, Reserved, Counter
 _UNPACK_ESTOP = struct.Struct("<BB4xB").unpack_from
 _UNPACK_ENABLE = struct.Struct("<B5xB").unpack_from
-_UNPACK_ENCODER = struct.Struct("<Q").unpack_from
 _UNPACK_TORQUE = struct.Struct("<hhBBB").unpack_from
 _UNPACK_CTRL_STATUS = struct.Struct("<BHHBB").unpack_from
 _UNPACK_EMU_STATUS = struct.Struct("<BHB2xB").unpack_from  # Reserved skipped
@@ -284,13 +270,9 @@ def quantize_torque(tau: float) -> float:
 # --- encoders: 8 bytes with the CRC filled in; rolling counters are taken mod 256 ----------------
 def encode_torque(tau1: float, tau2: float, counter: int, echo: int, flags: int) -> bytes:
     """Torque frame (0x110). Torques rounded half-even to 0.001 N.m and saturated to +-32.767 N.m."""
-    r1 = tau1 / 0.001
-    r2 = tau2 / 0.001
-    # Saturate before round(): an inf never reaches round(); NaN fails both tests and round raises.
-    raw1 = 32767 if r1 >= 32767.0 else -32767 if r1 <= -32767.0 else round(r1)
-    raw2 = 32767 if r2 >= 32767.0 else -32767 if r2 <= -32767.0 else round(r2)
-    p = _PACK_TORQUE(raw1, raw2, counter & 0xFF, echo & 0xFF, flags)
-    return p + _BYTE[_crc7(p, _SEED_TORQUE)]
+    # (can_dbc.frame_fast, compiled: a numpy scalar is taken as its double, a numpy integer as its int)
+    return _ff.torque_frame(tau1 if type(tau1) is float else float(tau1), tau2 if type(tau2) is float else float(tau2),
+                            _index(counter), _index(echo), _index(flags), _SEED_TORQUE)
 
 
 def encode_encoder(counts1: int, counts2: int, sample_counter: int) -> bytes:
@@ -328,18 +310,9 @@ def encode_estop(source: int, reason: int, counter: int) -> bytes:
 # --- decoders: (FrameError, value | None), never raising for bytes-like input --------------------
 # Each checks the length first (so the CRC indexing cannot fail), then the CRC, then unpacks.
 def decode_encoder_checked(data: bytes | bytearray | memoryview) -> tuple[FrameError, tuple[int, int, int] | None]:
-    """Encoder frame -> (code, (counts1, counts2, sample_counter) or None)."""
-    if len(data) != 8:
-        return _REJECT_LENGTH
-    if _crc7(data, _SEED_ENCODER) != data[7]:
-        return _REJECT_CRC
-    (v,) = _UNPACK_ENCODER(data)
-    # Sign-extend each 24-bit field: (x ^ 0x800000) - 0x800000.
-    return _OK, (
-        ((v & 0xFFFFFF) ^ 0x800000) - 0x800000,
-        (((v >> 24) & 0xFFFFFF) ^ 0x800000) - 0x800000,
-        (v >> 48) & 0xFF,
-    )
+    """Encoder frame -> (code, (counts1, counts2, sample_counter) or None) (can_dbc.frame_fast, compiled)."""
+    code, v = _ff.encoder_values(data, _SEED_ENCODER)
+    return (_OK, v) if code == 0 else _REJECT_LENGTH if code == 1 else _REJECT_CRC
 
 
 def decode_torque_checked(

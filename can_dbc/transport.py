@@ -174,22 +174,20 @@ def bus_report(bus: can.BusABC) -> dict:
 
 
 def fast_receiver(bus: can.BusABC):  # noqa: ANN201 - recv(timeout) -> Frame | can.Message | None
-    """`bus.recv`, or for python-can's udp_multicast the same datagrams read straight from its socket: a
-    non-blocking recvmsg first (a queued frame costs no select), select only to wait, the kernel receive time
-    from SO_TIMESTAMPNS as python-can reads it, and msgpack's map into a `Frame` with only the checks the
+    """`bus.recv`, or for python-can's udp_multicast the same datagrams read straight from its socket: poll(0)
+    to drain, select to wait, recvmsg only on a queued datagram (no exception per empty queue), the kernel receive
+    time from SO_TIMESTAMPNS as python-can reads it, and msgpack's map into a `Frame` with only the checks the
     profiles rely on (the types and ranges of id and data; each profile checks the fields it uses). A datagram
     that is not a python-can frame (a foreign sender: random bytes, msgpack of another shape) is counted in
     `bus.malformed` and skipped; the wait goes on for the rest of `timeout`."""
-    import select
     import struct
-    import time
 
     mc = getattr(bus, "_multicast", None)
     sock = getattr(mc, "_socket", None)
     if not isinstance(sock, socket.socket) or not getattr(mc, "timestamp_nanosecond", False):
         return bus.recv
     try:
-        import msgpack
+        import msgpack  # noqa: F401 - the reader's generic path (can_dbc.udp_wire.UdpReceiver)
     except ImportError:
         return bus.recv
     if not hasattr(bus, "malformed"):
@@ -198,55 +196,10 @@ def fast_receiver(bus: can.BusABC):  # noqa: ANN201 - recv(timeout) -> Frame | c
     rsock.settimeout(0.0)
     anc = mc.received_ancillary_buffer_size
     ts = struct.Struct(mc.received_timestamp_struct)
-    from can_dbc.udp_wire import parse_standard as parse
+    from can_dbc.udp_wire import UdpReceiver
 
-    unpackb = msgpack.unpackb
-    recvmsg, sel = rsock.recvmsg, select.select
     echo = getattr(bus, "echo_port", None) if not getattr(bus, "echo_filtered", True) else None
-    monotonic = time.monotonic
-    bad = (IndexError, KeyError, TypeError, ValueError, AttributeError, struct.error, msgpack.UnpackException)
-
-    def recv(timeout: float | None = None) -> Frame | can.Message | None:
-        end = None
-        while True:
-            try:
-                data, ancdata, _, addr = recvmsg(4096, anc)
-            except BlockingIOError:
-                if timeout == 0.0:
-                    return None
-                if end is None and timeout is not None:
-                    end = monotonic() + timeout
-                wait = None if end is None else max(0.0, end - monotonic())
-                if not sel((rsock,), (), (), wait)[0]:
-                    return None
-                continue
-            f = parse(data, 0.0)  # python-can's own layout of a classic frame: no dict (can_dbc.udp_wire)
-            if f is not None and len(ancdata) == 1 and len(ancdata[0][2]) == ts.size:
-                sec, nsec = ts.unpack(ancdata[0][2])
-                f.timestamp = sec + nsec * 1e-9
-                if echo is None or addr[1] != echo:
-                    return f
-                continue
-            try:
-                d = unpackb(data, raw=False)
-                fid, payload = d["arbitration_id"], d["data"]
-                ext = d["is_extended_id"] is True
-                if (type(fid) is not int or type(payload) is not bytes or len(payload) > 64
-                        or not 0 <= fid <= (0x1FFFFFFF if ext else 0x7FF)):
-                    raise ValueError("not a CAN frame")
-                sec, nsec = ts.unpack(ancdata[0][2])
-                f = Frame(d, sec + nsec * 1e-9)
-                f.is_extended_id = ext
-                f.is_error_frame = d["is_error_frame"] is True
-                f.is_remote_frame = d["is_remote_frame"] is True
-                f.is_fd = d.get("is_fd") is True
-            except bad:
-                bus.malformed += 1  # a foreign datagram: counted, skipped
-            else:
-                if echo is None or addr[1] != echo:
-                    return f
-
-    return recv
+    return UdpReceiver(bus, rsock, anc, ts, echo)  # (can_dbc.udp_wire, compiled with the core)
 
 
 def fast_sender(bus: can.BusABC, timeout: float | None = None):  # noqa: ANN201 - send(fid, data) -> None

@@ -17,10 +17,14 @@ and the recorder read them as before.
 
 from __future__ import annotations
 
+import select
+import struct
+import time
 from collections.abc import Callable
 from typing import Any
 
 import can
+import msgpack
 
 from can_dbc.transport import Frame
 
@@ -105,3 +109,74 @@ def parse_standard(d: bytes, timestamp: float) -> Frame | None:
 
 
 _new = object.__new__
+
+
+class UdpReceiver:
+    """`recv(timeout)` of can_dbc.transport.fast_receiver: the bus' datagrams read from a duplicate of its socket
+    (`rsock`, non-blocking), each a `Frame` with the kernel's receive time (SO_TIMESTAMPNS, `ts` its layout), own
+    frames (`echo`: our sending port, where the kernel does not drop them) skipped, foreign datagrams counted in
+    `bus.malformed`. Compiled with the core: it runs two or three times a tick in both processes.
+
+    poll(0) to drain and select to wait come first, and recvmsg only on a queued datagram, so that the empty queue
+    of every drain and wait is not a BlockingIOError: building one calls strerror (gettext, a locale decode),
+    measured as ~1 % of the controller's CPU in perf, twice a tick."""
+
+    def __init__(self, bus: Any, rsock: Any, anc: int, ts: Any, echo: int | None) -> None:
+        self.bus = bus
+        self.rsock = rsock
+        self.anc = anc
+        self.ts = ts
+        self.ts_size: int = ts.size
+        self.echo = echo
+        self.poller: Any = select.poll()
+        self.poller.register(rsock, select.POLLIN)
+
+    def __call__(self, timeout: float | None = None) -> Any:
+        end = -1.0
+        rsock = self.rsock
+        while True:
+            if timeout is not None and timeout == 0.0:
+                if not self.poller.poll(0):
+                    return None
+            else:
+                if end < 0.0 and timeout is not None:
+                    end = time.monotonic() + timeout
+                wait = None if timeout is None else max(0.0, end - time.monotonic())
+                if not select.select((rsock,), (), (), wait)[0]:
+                    return None
+            try:
+                data, ancdata, _, addr = rsock.recvmsg(4096, self.anc)
+            except BlockingIOError:  # (taken by a reader of the same socket in between)
+                if timeout is not None and timeout == 0.0:
+                    return None
+                continue
+            f = parse_standard(data, 0.0)  # python-can's own layout of a classic frame: no dict
+            if f is not None and len(ancdata) == 1 and len(ancdata[0][2]) == self.ts_size:
+                sec, nsec = self.ts.unpack(ancdata[0][2])
+                f.timestamp = sec + nsec * 1e-9
+                if self.echo is None or addr[1] != self.echo:
+                    return f
+                continue
+            g = self._generic(data, ancdata)
+            if g is not None and (self.echo is None or addr[1] != self.echo):
+                return g
+
+    def _generic(self, data: bytes, ancdata: Any) -> Frame | None:
+        """msgpack's map with the checks the profiles rely on (types and ranges of id and data), or None (counted)."""
+        try:
+            d = msgpack.unpackb(data, raw=False)
+            fid, payload = d["arbitration_id"], d["data"]
+            ext = d["is_extended_id"] is True
+            if (type(fid) is not int or type(payload) is not bytes or len(payload) > 64
+                    or not 0 <= fid <= (0x1FFFFFFF if ext else 0x7FF)):
+                raise ValueError("not a CAN frame")
+            sec, nsec = self.ts.unpack(ancdata[0][2])
+            f = Frame(d, sec + nsec * 1e-9)
+            f.is_extended_id = ext
+            f.is_error_frame = d["is_error_frame"] is True
+            f.is_remote_frame = d["is_remote_frame"] is True
+            f.is_fd = d.get("is_fd") is True
+            return f
+        except (IndexError, KeyError, TypeError, ValueError, AttributeError, struct.error, msgpack.UnpackException):
+            self.bus.malformed += 1  # a foreign datagram: counted, skipped
+            return None

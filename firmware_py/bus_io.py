@@ -11,6 +11,7 @@ import can
 
 from can_dbc import codec
 from can_dbc.counter_window import OUT_OF_WINDOW, REPEAT, RESYNC, CounterWindow
+from can_dbc.frame_fast import crc_seed, encoder_values, torque_frame
 from can_dbc.udp_wire import fast_sender
 from firmware_py.operator_frames import handle_operator_frame
 
@@ -79,9 +80,10 @@ class Counters:
         return {name: getattr(self, name) for name in self.NAMES}
 
 
-_decode_encoder = codec.decode_encoder_checked
 _FRAME_OK: Final = int(codec.FrameError.OK)
 _BAD_LENGTH: Final = int(codec.FrameError.BAD_LENGTH)
+_SEED_ENCODER: Final = crc_seed(int(codec.ENCODER_ID))
+_SEED_TORQUE: Final = crc_seed(int(codec.TORQUE_ID))
 # the ids as plain ints (Final): compiled, a classification is a C integer compare, not an IntEnum rich compare
 _ENCODER_ID: Final = int(codec.ENCODER_ID)
 _EMU_STATUS_ID: Final = int(codec.EMU_STATUS_ID)
@@ -149,7 +151,7 @@ class BusIO:
             self.c.unknown_id += 1
 
     def _encoder(self, msg: Any) -> None:
-        status, value = _decode_encoder(msg.data)
+        status, value = encoder_values(msg.data, _SEED_ENCODER)  # (codec.decode_encoder_checked's, compiled)
         if status != _FRAME_OK or value is None:
             if status == _BAD_LENGTH:
                 self.c.encoder_bad_length += 1
@@ -213,7 +215,8 @@ class BusIO:
             self.handle(msg)
 
     def send_torque(self, tau1: float, tau2: float, echo: int, enabled: bool) -> None:
-        data = codec.encode_torque(tau1, tau2, self._torque_counter, echo & 0xFF, 1 if enabled else 0)
+        # (codec.encode_torque's, compiled: the frame without the interpreted codec's coercions)
+        data = torque_frame(tau1, tau2, self._torque_counter, echo & 0xFF, 1 if enabled else 0, _SEED_TORQUE)
         self._torque_counter = (self._torque_counter + 1) & 0xFF
         self._send(_TORQUE_ID, data)
         self.c.torque_sent += 1

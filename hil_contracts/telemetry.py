@@ -33,12 +33,13 @@ TRUTH_STRUCT = TRUTH.datagram()
 class TelemetrySender:
     """Fire-and-forget datagrams; `dropped` counts what could not be sent without blocking."""
 
-    __slots__ = ("path", "sock", "seq", "sent", "dropped")
+    __slots__ = ("path", "sock", "seq", "sent", "dropped", "connected")
 
     def __init__(self, path: str | None) -> None:
         self.path = path
         self.sock: socket.socket | None = None
         self.seq = self.sent = self.dropped = 0
+        self.connected = False  # connected to the recorder's bound path (see _send)
         if path:
             self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
             self.sock.setblocking(False)
@@ -54,13 +55,32 @@ class TelemetrySender:
                     continue
 
     def _send(self, data: bytes) -> None:
+        """Connected once the recorder's path is there: a sendto to a path converts it and looks it up in the kernel
+        on every datagram (measured in perf: ~4 % of the controller's CPU at 1 kHz). A recorder gone (ECONNREFUSED)
+        or replaced falls back to sendto by path, which connects again once it is answered."""
         if self.sock is None:
             return
         try:
-            self.sock.sendto(data, self.path)
+            if self.connected:
+                self.sock.send(data)
+            else:
+                self.sock.sendto(data, self.path)
+                self._connect()
             self.sent += 1
-        except OSError:  # EAGAIN (full), ENOENT/ECONNREFUSED (no recorder): drop, never block
+        except BlockingIOError:  # EAGAIN (the recorder's queue is full): drop, never block
             self.dropped += 1
+        except OSError:  # ENOENT/ECONNREFUSED (no recorder, or it went): drop; by path again from the next one
+            self.dropped += 1
+            self.connected = False
+
+    def _connect(self) -> None:
+        if self.sock is None or self.path is None:
+            return
+        try:
+            self.sock.connect(self.path)
+            self.connected = True
+        except OSError:
+            self.connected = False
 
     def ctrl(self, values: tuple[float, ...]) -> None:
         if self.sock is not None:

@@ -28,4 +28,5 @@ COMPILED_MODULES = (
     "firmware_py.bus_io",        # the bsm-hil profile's drive IO (frame classification, counters, sends)
     "can_dbc.counter_window",    # the rolling-counter check of every sample and torque frame
     "can_dbc.udp_wire",          # python-can's udp datagram parsed and written without msgpack's map
+    "can_dbc.frame_fast",        # the CRC, the torque frame and the encoder frame (can_dbc.codec calls them too)
 )
