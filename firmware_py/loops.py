@@ -50,7 +50,8 @@ def run(fw: Firmware, source) -> None:  # noqa: ANN001 - a tick source below
             if source.done:
                 break
             continue
-        fw.tick(*t)                # update() + write()
+        deadline_ns, lateness_ns, now_epoch = t
+        fw.tick(deadline_ns, lateness_ns, now_epoch)  # update() + write() (a native call, not a star-args one)
 
 
 def _wait_first_frame(fw: Firmware) -> None:

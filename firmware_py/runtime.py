@@ -40,7 +40,7 @@ from firmware_py.loops import ClockMode, LockstepTicks, WallClockTicks, WorldClo
 from firmware_py.profiles import FAULT_DRIVE, ListenOnlyBus, OdriveBusIO
 from hil_contracts.records import TICK_LOG
 from hil_contracts.rt import FixedRateClock
-from hil_contracts.telemetry import TelemetrySender
+from hil_contracts.telemetry import CTRL_STRUCT, TelemetrySender
 
 if TYPE_CHECKING:
     from hil_contracts.scenario import BusProfileConfig
@@ -58,6 +58,7 @@ STATE_NAMES: dict[int, str] = {INIT: "INIT", WAITING_ENCODER: "WAITING_ENCODER",
                                FAULT: "FAULT", ESTOPPED: "ESTOPPED"}
 
 TICK_COLUMNS = TICK_LOG.names  # the per-tick log (preallocated, flat array of doubles)
+_PACK_CTRL = CTRL_STRUCT.pack  # the tick's side-channel datagram (hil_contracts.telemetry)
 
 
 @dataclass
@@ -391,12 +392,13 @@ class Firmware:
                 rec.dq_hat[0], rec.dq_hat[1], rec.q_ref[0], rec.q_ref[1], rec.s[0], rec.s[1], rec.tau[0],
                 rec.tau[1], self.missed_in_row, age, res[0], res[1]))
             self.logged = i + 1
-        if self.telemetry.sock is not None:
-            self.telemetry.ctrl((
-                self.k, t, deadline_ns, lateness_ns, now - t_start, self.overruns, self.state, sample_index,
-                rec.q[0], rec.q[1], rec.q_hat[0], rec.q_hat[1], rec.dq_hat[0], rec.dq_hat[1], rec.q_ref[0],
-                rec.q_ref[1], rec.dq_ref[0], rec.dq_ref[1], rec.s[0], rec.s[1], rec.zeta[0], rec.zeta[1],
-                rec.k[0], rec.k[1], rec.lam1[0], rec.lam1[1], rec.lam2[0], rec.lam2[1], rec.tau_cmd[0],
+        tel = self.telemetry
+        if tel.sock is not None:  # records.CTRL_TICK's datagram, packed here: no tuple of 36, no interpreted frame
+            tel.send(_PACK_CTRL(
+                b"C", tel.next_seq(), self.k, t, deadline_ns, lateness_ns, now - t_start, self.overruns, self.state,
+                sample_index, rec.q[0], rec.q[1], rec.q_hat[0], rec.q_hat[1], rec.dq_hat[0], rec.dq_hat[1],
+                rec.q_ref[0], rec.q_ref[1], rec.dq_ref[0], rec.dq_ref[1], rec.s[0], rec.s[1], rec.zeta[0],
+                rec.zeta[1], rec.k[0], rec.k[1], rec.lam1[0], rec.lam1[1], rec.lam2[0], rec.lam2[1], rec.tau_cmd[0],
                 rec.tau_cmd[1], rec.tau[0], rec.tau[1], res[0], res[1], age, now))
 
     # --- loops (firmware_py.loops: read -> update -> write, the tick policy apart) --------------------

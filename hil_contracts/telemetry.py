@@ -54,10 +54,11 @@ class TelemetrySender:
                 except OSError:
                     continue
 
-    def _send(self, data: bytes) -> None:
+    def send(self, data: bytes) -> None:
         """Connected once the recorder's path is there: a sendto to a path converts it and looks it up in the kernel
         on every datagram (measured in perf: ~4 % of the controller's CPU at 1 kHz). A recorder gone (ECONNREFUSED)
-        or replaced falls back to sendto by path, which connects again once it is answered."""
+        or replaced falls back to sendto by path, which connects again once it is answered. (Public: the compiled
+        firmware packs its tick datagram itself, CTRL_STRUCT with `next_seq()`, without a tuple of 36 values.)"""
         if self.sock is None:
             return
         try:
@@ -73,6 +74,11 @@ class TelemetrySender:
             self.dropped += 1
             self.connected = False
 
+    def next_seq(self) -> int:
+        """The next datagram's sequence number (u32)."""
+        self.seq += 1
+        return self.seq & 0xFFFFFFFF
+
     def _connect(self) -> None:
         if self.sock is None or self.path is None:
             return
@@ -85,18 +91,18 @@ class TelemetrySender:
     def ctrl(self, values: tuple[float, ...]) -> None:
         if self.sock is not None:
             self.seq += 1
-            self._send(CTRL_STRUCT.pack(b"C", self.seq & 0xFFFFFFFF, *values))
+            self.send(CTRL_STRUCT.pack(b"C", self.seq & 0xFFFFFFFF, *values))
 
     def truth(self, values: tuple[float, ...]) -> None:
         if self.sock is not None:
             self.seq += 1
-            self._send(TRUTH_STRUCT.pack(b"T", self.seq & 0xFFFFFFFF, *values))
+            self.send(TRUTH_STRUCT.pack(b"T", self.seq & 0xFFFFFFFF, *values))
 
     def event(self, source: str, text: str) -> None:
         if self.sock is not None:
             self.seq += 1
             body = json.dumps({"t": time.time(), "source": source, "text": text}).encode()
-            self._send(_HDR.pack(b"E", self.seq & 0xFFFFFFFF) + body)
+            self.send(_HDR.pack(b"E", self.seq & 0xFFFFFFFF) + body)
 
     def close(self) -> None:
         if self.sock is not None:
