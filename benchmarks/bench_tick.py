@@ -18,13 +18,21 @@ Per tick, on CLOCK_MONOTONIC (the kernel's receive stamps of both datagrams conv
 Prints p50/p99/p99.9 per stage in us. No timed assertion. Run it twice side by side to compare two trees
 (PYTHONPATH=<other tree> python benchmarks/bench_tick.py).
 
+--stages adds a price list of the tick's parts after each round, each called 2000 times in a row in the same
+process (hot caches: a floor, not the realtime figure; the chain above is that): the udp read of one queued frame
+(recvmsg + parse), its classification (decode, CRC, counter window), the encoder monitor's check, the law, the
+residual monitor's step, the tick record (log row + telemetry datagram), the torque frame's encode + send, and
+the codec's encode and decode alone. CPU time per call (thread_time), so a loaded host inflates less.
+
 Usage: python benchmarks/bench_tick.py [--ticks 5000] [--config config/digital-1k.yaml] [--rounds 3] [--cpu 0]
+                                       [--stages]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import select
 import socket
 import struct
 import sys
@@ -168,6 +176,7 @@ def one_round(config: str, ticks: int) -> dict[str, np.ndarray]:
         rx[i] = rx_epoch * 1e9 - off_ns
         bus_t[i] = sec * 1e9 + nsec - off_ns
         wake[i], done[i], work[i] = t[0], done_ns, work_ns
+    prices = _prices(fw, plant_tx, dest, sink, tel_rx, ticks) if STAGES else {}
     bus.shutdown()
     for s in (ctrl_rx, sink, plant_tx, tel_rx):
         s.close()
@@ -175,7 +184,71 @@ def one_round(config: str, ticks: int) -> dict[str, np.ndarray]:
     rx, bus_t, wake, done, work = rx[ok], bus_t[ok], wake[ok], done[ok], work[ok]
     start = done - work
     return {"rx -> wake": wake - rx, "wake -> law start": start - wake, "law start -> done (tick work)": work,
-            "done -> on bus": bus_t - done, "rx -> on bus": bus_t - rx, "events": fw.events}
+            "done -> on bus": bus_t - done, "rx -> on bus": bus_t - rx, "events": fw.events, "prices": prices}
+
+
+STAGES = False
+N_PRICE = 2000
+
+
+def _flush(sock: socket.socket) -> None:
+    while True:
+        try:
+            sock.recv(4096, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return
+
+
+def _prices(fw, plant_tx, dest, sink, tel_rx, ticks: int) -> dict[str, float]:  # noqa: ANN001 - the round's parts
+    """Median CPU us per call of each part of the tick, N_PRICE calls each, on the round's own firmware."""
+    from can_dbc import codec
+
+    clock = time.thread_time_ns
+    io, out = fw.io, {}
+
+    def price(name: str, call, prep=None) -> None:  # noqa: ANN001
+        v = []
+        for i in range(N_PRICE):
+            arg = prep(i) if prep is not None else None
+            t0 = clock()
+            call(arg)
+            v.append(clock() - t0)
+            if i % 100 == 99:
+                _flush(sink)
+                _flush(tel_rx)
+        out[name] = float(np.median(v)) / 1e3
+
+    k0 = ticks + 10
+    datagrams = [pack_message(can.Message(arbitration_id=codec.ENCODER_ID, is_extended_id=False,
+                                          data=codec.encode_encoder(1000 + i, -1000 - i, (k0 + i) & 0xFF)))
+                 for i in range(N_PRICE)]
+    frames = []
+
+    def queued(i: int) -> None:
+        plant_tx.sendto(datagrams[i], dest)
+        while not select.select((io.recv.rsock if hasattr(io.recv, "rsock") else fw.bus._multicast._socket,),
+                                (), (), 0.1)[0]:
+            pass
+
+    price("udp read of a queued frame (recvmsg + parse)", lambda _: frames.append(io.recv(0.0)), queued)
+    price("classify it (decode, CRC, counters)", lambda i: io.handle(frames[i]), lambda i: i)
+    enc = codec.encode_encoder(1000, -1000, 5)
+    price("  codec decode alone", lambda _: codec.decode_encoder_checked(enc))
+    mon, ctrl = fw.monitor, fw.ctrl
+    q1, q2 = io.q()
+    if mon is not None:
+        price("encoder monitor check", lambda i: mon.check(io.sample_index + i + 1, q1, q2), lambda i: i)
+    price("the law (Controller.update)", lambda i: ctrl.update((fw.k + i) * fw.period, q1, q2), lambda i: i)
+    if mon is not None:
+        price("residual monitor step", lambda _: mon.step(q1, q2, 0.1, -0.1))
+    fw.cfg.max_ticks = fw.logged  # (the record's price without filling the log past the round)
+    price("tick record: telemetry datagram (+ log row)", lambda _: fw._log(0, 0, 0, 1, 0.0001, 1))
+    fw.cfg.max_ticks = fw.logged + N_PRICE
+    price("tick record: log row + telemetry datagram", lambda _: fw._log(0, 0, 0, 1, 0.0001, 1))
+    price("torque frame encode + send", lambda _: io.send_torque(1.2345, -0.5, 7, True))
+    price("  codec encode alone", lambda _: codec.encode_torque(1.2345, -0.5, 3, 7, 1))
+    price("  the send alone (datagram, syscall)", lambda _: io.send_frame(codec.TORQUE_ID, enc))
+    return out
 
 
 def main() -> int:
@@ -184,7 +257,10 @@ def main() -> int:
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--cpu", type=int, default=0, help="pin here at SCHED_FIFO 80 (as bsm-hil run's loop; root)")
+    ap.add_argument("--stages", action="store_true", help="a hot-cache price list of the tick's parts per round")
     a = ap.parse_args()
+    global STAGES
+    STAGES = a.stages
     import firmware_py
     from hil_contracts.rt import setup_realtime
 
@@ -203,6 +279,8 @@ def main() -> int:
             v = np.sort(res[name][skip:]) / 1e3
             print(f"   {name:30s} p50 {np.percentile(v, 50):7.2f}  p99 {np.percentile(v, 99):7.2f}  "
                   f"p99.9 {np.percentile(v, 99.9):7.2f} us")
+        for name, us in res["prices"].items():
+            print(f"   price: {name:46s} {us:6.2f} us CPU (median, hot)")
     return 0
 
 
