@@ -15,15 +15,27 @@ Per piece of length h with torque tau (times relative to the current tick k T):
     d += h d' + h^2/2 d'';  d' += h d''      (d'' only with eso_order 3)
 which is the exact transition of the Kalman observer's integrator chain for a constant model
 term, so the gain of firmware_py.core.observer.kalman_gain matches what is propagated.
-Plain floats; the ring is bounded; nothing allocates beyond a few tuples per tick.
+Plain floats; the ring is bounded; nothing allocates beyond a few tuples per tick. The state is a
+`TimelineState` of ten typed float fields rather than a list: compiled, a list stores every float as a
+boxed object (an allocation per store, an unboxing per load, ~18 of each per piece), the fields are C
+doubles (the same values: only where they are kept changes).
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 
 from firmware_py.core.dynamics import ArmDynamics
+
+
+class TimelineState:
+    """The propagated state (q1, q2, v1, v2, d1, d2, d'1, d'2, d''1, d''2) as typed fields."""
+
+    __slots__ = ("q1", "q2", "v1", "v2", "d1", "d2", "e1", "e2", "g1", "g2")
+
+    def __init__(self) -> None:
+        self.q1 = self.q2 = self.v1 = self.v2 = self.d1 = self.d2 = 0.0
+        self.e1 = self.e2 = self.g1 = self.g2 = 0.0
 
 
 class Timeline:
@@ -31,7 +43,7 @@ class Timeline:
 
     State layout: (q1, q2, v1, v2, d1, d2, d'1, d'2, d''1, d''2)."""
 
-    __slots__ = ("dt", "du", "dd", "dyn", "ring")
+    __slots__ = ("dt", "du", "dd", "dyn", "_r1", "_r2", "_head", "_n")
 
     def __init__(self, dyn: ArmDynamics, dt: float, sample_delay: float, actuator_delay: float) -> None:
         self.dyn = dyn
@@ -39,24 +51,31 @@ class Timeline:
         self.du = sample_delay
         self.dd = actuator_delay
         n = int(math.ceil((sample_delay + actuator_delay) / dt)) + 3
-        self.ring: deque[tuple[float, float]] = deque([(0.0, 0.0)] * n, maxlen=n)
+        # the ring as two float lists and a head index (ring[k] = (_r1, _r2)[(_head + k) % n], ring[0] the newest):
+        # compiled, a deque is a generic object whose appendleft and [k] are interpreter calls on boxed tuples
+        self._n = n
+        self._r1: list[float] = [0.0] * n
+        self._r2: list[float] = [0.0] * n
+        self._head = 0
 
     def reset(self) -> None:
         """Nothing was sent before the first tick: zero torque acts."""
-        n = self.ring.maxlen or 1
-        self.ring.extend([(0.0, 0.0)] * n)
+        for k in range(self._n):
+            self._r1[k] = self._r2[k] = 0.0
 
     def push(self, tau1: float, tau2: float) -> None:
         """The torque sent at the current tick (ring[0] is then the current tick's torque)."""
-        self.ring.appendleft((tau1, tau2))
+        h = self._head - 1 if self._head > 0 else self._n - 1
+        self._r1[h], self._r2[h] = tau1, tau2
+        self._head = h
 
-    def propagate(self, x: list[float], t0: float, t1: float, newest: int) -> None:
+    def propagate(self, x: TimelineState, t0: float, t1: float, newest: int) -> None:
         """Advance state x in place from t0 to t1 (relative to the current tick's time).
 
         `newest` is the tick offset of ring[0]: 0 after the current tick's push, -1 before it (then the
         current tick's own torque is not known and t1 must not pass Dd)."""
-        dt, dd, ring = self.dt, self.dd, self.ring
-        last = len(ring) - 1
+        dt, dd, r1, r2, head, n = self.dt, self.dd, self._r1, self._r2, self._head, self._n
+        last = n - 1
         dyn = self.dyn  # dyn.accel called directly: a native call when compiled
         t = t0
         while t1 - t > 1e-12:
@@ -64,19 +83,21 @@ class Timeline:
             t_end = min(t1, dd - (i - 1) * dt)
             h = t_end - t
             idx = i + newest
-            tau1, tau2 = ring[idx if idx <= last else last] if idx >= 0 else ring[0]
-            q1, q2, v1, v2, d1, d2, e1, e2, g1, g2 = x
+            k = (head + (idx if idx <= last else last)) % n if idx >= 0 else head
+            tau1, tau2 = r1[k], r2[k]
+            q1, q2, v1, v2, d1, d2 = x.q1, x.q2, x.v1, x.v2, x.d1, x.d2
+            e1, e2, g1, g2 = x.e1, x.e2, x.g1, x.g2
             f1, f2 = dyn.accel(q1, q2, v1, v2, tau1, tau2)
             a1, a2 = f1 + d1, f2 + d2
             h2 = 0.5 * h * h
             h3 = h2 * h / 3.0
             h4 = 0.25 * h3 * h
-            x[0] = q1 + h * v1 + h2 * a1 + h3 * e1 + h4 * g1
-            x[1] = q2 + h * v2 + h2 * a2 + h3 * e2 + h4 * g2
-            x[2] = v1 + h * a1 + h2 * e1 + h3 * g1
-            x[3] = v2 + h * a2 + h2 * e2 + h3 * g2
-            x[4] = d1 + h * e1 + h2 * g1
-            x[5] = d2 + h * e2 + h2 * g2
-            x[6] = e1 + h * g1
-            x[7] = e2 + h * g2
+            x.q1 = q1 + h * v1 + h2 * a1 + h3 * e1 + h4 * g1
+            x.q2 = q2 + h * v2 + h2 * a2 + h3 * e2 + h4 * g2
+            x.v1 = v1 + h * a1 + h2 * e1 + h3 * g1
+            x.v2 = v2 + h * a2 + h2 * e2 + h3 * g2
+            x.d1 = d1 + h * e1 + h2 * g1
+            x.d2 = d2 + h * e2 + h2 * g2
+            x.e1 = e1 + h * g1
+            x.e2 = e2 + h * g2
             t = t_end
