@@ -33,12 +33,13 @@ TRUTH_STRUCT = TRUTH.datagram()
 class TelemetrySender:
     """Fire-and-forget datagrams; `dropped` counts what could not be sent without blocking."""
 
-    __slots__ = ("path", "sock", "seq", "sent", "dropped")
+    __slots__ = ("path", "sock", "seq", "sent", "dropped", "connected")
 
     def __init__(self, path: str | None) -> None:
         self.path = path
         self.sock: socket.socket | None = None
         self.seq = self.sent = self.dropped = 0
+        self.connected = False  # connected to the recorder's bound path (see _send)
         if path:
             self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
             self.sock.setblocking(False)
@@ -53,30 +54,55 @@ class TelemetrySender:
                 except OSError:
                     continue
 
-    def _send(self, data: bytes) -> None:
+    def send(self, data: bytes) -> None:
+        """Connected once the recorder's path is there: a sendto to a path converts it and looks it up in the kernel
+        on every datagram (measured in perf: ~4 % of the controller's CPU at 1 kHz). A recorder gone (ECONNREFUSED)
+        or replaced falls back to sendto by path, which connects again once it is answered. (Public: the compiled
+        firmware packs its tick datagram itself, CTRL_STRUCT with `next_seq()`, without a tuple of 36 values.)"""
         if self.sock is None:
             return
         try:
-            self.sock.sendto(data, self.path)
+            if self.connected:
+                self.sock.send(data)
+            else:
+                self.sock.sendto(data, self.path)
+                self._connect()
             self.sent += 1
-        except OSError:  # EAGAIN (full), ENOENT/ECONNREFUSED (no recorder): drop, never block
+        except BlockingIOError:  # EAGAIN (the recorder's queue is full): drop, never block
             self.dropped += 1
+        except OSError:  # ENOENT/ECONNREFUSED (no recorder, or it went): drop; by path again from the next one
+            self.dropped += 1
+            self.connected = False
+
+    def next_seq(self) -> int:
+        """The next datagram's sequence number (u32)."""
+        self.seq += 1
+        return self.seq & 0xFFFFFFFF
+
+    def _connect(self) -> None:
+        if self.sock is None or self.path is None:
+            return
+        try:
+            self.sock.connect(self.path)
+            self.connected = True
+        except OSError:
+            self.connected = False
 
     def ctrl(self, values: tuple[float, ...]) -> None:
         if self.sock is not None:
             self.seq += 1
-            self._send(CTRL_STRUCT.pack(b"C", self.seq & 0xFFFFFFFF, *values))
+            self.send(CTRL_STRUCT.pack(b"C", self.seq & 0xFFFFFFFF, *values))
 
     def truth(self, values: tuple[float, ...]) -> None:
         if self.sock is not None:
             self.seq += 1
-            self._send(TRUTH_STRUCT.pack(b"T", self.seq & 0xFFFFFFFF, *values))
+            self.send(TRUTH_STRUCT.pack(b"T", self.seq & 0xFFFFFFFF, *values))
 
     def event(self, source: str, text: str) -> None:
         if self.sock is not None:
             self.seq += 1
             body = json.dumps({"t": time.time(), "source": source, "text": text}).encode()
-            self._send(_HDR.pack(b"E", self.seq & 0xFFFFFFFF) + body)
+            self.send(_HDR.pack(b"E", self.seq & 0xFFFFFFFF) + body)
 
     def close(self) -> None:
         if self.sock is not None:

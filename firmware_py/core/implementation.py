@@ -10,7 +10,7 @@ from __future__ import annotations
 # numpy integers that its callers may pass (a compiled `int` parameter takes exactly int); only its torque
 # LSB arithmetic (can_dbc.lsb), which the codec calls with a float it converted itself.
 COMPILED_MODULES = (
-    "firmware_py.core.numeric",
+    "firmware_py.core.numeric",  # finite(): math.isfinite is not a mypyc primitive
     "firmware_py.core.dynamics",
     "firmware_py.core.reference",
     "firmware_py.core.observer",
@@ -28,4 +28,12 @@ COMPILED_MODULES = (
     # refuses
     "plant_emulator.odrive_axis",
     "plant_emulator.world_clock",
+    # the firmware's tick (the state machine, the checks, the tick record): not part of the pure core (it reads
+    # the clock), compiled beside it so that the realtime path around the law is C too (issue 25 item 1)
+    "firmware_py.runtime",
+    "firmware_py.loops",         # its tick sources (the wait, the world clock's bookkeeping)
+    "firmware_py.bus_io",        # the bsm-hil profile's drive IO (frame classification, counters, sends)
+    "can_dbc.counter_window",    # the rolling-counter check of every sample and torque frame
+    "can_dbc.udp_wire",          # python-can's udp datagram parsed and written without msgpack's map
+    "can_dbc.frame_fast",        # the CRC, the torque frame and the encoder frame (can_dbc.codec calls them too)
 )
