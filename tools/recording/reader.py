@@ -26,6 +26,7 @@ try:  # 2.5-5x faster than json.loads on our messages; the analysis of an hour-l
 except ImportError:  # pragma: no cover - orjson is a dependency; json gives the same result, slower
     _loads = json.loads
 
+from tools.recording.fastcols import columns as fast_columns
 from tools.recording.format import (
     CHUNK_HEAD,
     EVENT_SCHEMA_NAME,
@@ -186,32 +187,26 @@ class _Collector:
         self.log_time: list[np.ndarray] = []
         self.cols: dict[str, list[np.ndarray]] = {}
         self.n = 0
-        self.numeric: bool | None = None  # every value a number (a float block per batch)
 
-    def add(self, log_time: np.ndarray, bodies: list[bytes], sequence: np.ndarray | None = None) -> None:
-        rows = _loads(b"[" + b",".join(bodies) + b"]")
+    def add(self, log_time: np.ndarray, buf: bytes, starts: np.ndarray, ends: np.ndarray,
+            sequence: np.ndarray | None = None) -> None:
+        """The messages buf[starts[i]:ends[i]]: read by the compiled walker when they are in our writer's exact
+        form (fastcols: the same columns), else parsed the generic way."""
+        columns = fast_columns(buf, starts, ends)
+        if columns is None:
+            rows = _loads(b"[" + b",".join([buf[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)])
+                          + b"]")
+            columns = _generic_columns(rows) if rows else {}
+            n = len(rows)
+        else:
+            n = len(starts)
         self.log_time.append(log_time)
         if self.sequence is not None and sequence is not None:
             self.sequence.append(sequence)
         nprev = self.n
-        self.n += len(rows)
-        if not rows:
+        self.n += n
+        if not n:
             return
-        keys = tuple(rows[0])
-        if tuple(rows[-1]) == keys and len(set(map(len, rows))) == 1:  # one layout (our writers)
-            values = [tuple(r.values()) for r in rows]
-            if self.numeric is not False and _all_numbers(values[0]):
-                try:
-                    block = np.array(values, dtype=float)  # null -> NaN
-                    columns = {k: block[:, i] for i, k in enumerate(keys)}
-                    self.numeric = True
-                except (TypeError, ValueError):
-                    columns = dict(zip(keys, map(_array, zip(*values, strict=True)), strict=True))
-            else:
-                columns = dict(zip(keys, map(_array, zip(*values, strict=True)), strict=True))
-        else:  # heterogeneous rows (a foreign writer): field by field
-            names = dict.fromkeys(k for r in rows for k in r)
-            columns = {k: _array(tuple(r.get(k) for r in rows)) for k in names}
         for k, col_values in columns.items():
             col = self.cols.get(k)
             if col is None:
@@ -219,7 +214,7 @@ class _Collector:
             col.append(col_values)
         for k, col in self.cols.items():
             if k not in columns:
-                col.append(_missing(len(rows)))
+                col.append(_missing(n))
 
     def table(self) -> Table:
         cols = {"log_time": np.concatenate(self.log_time) if self.log_time else np.zeros(0, np.int64)}
@@ -229,6 +224,25 @@ class _Collector:
             cols["sequence"] = np.concatenate(self.sequence) if self.sequence else np.zeros(0, np.int64)
             return events_table(Table(self.topic, cols))
         return Table(self.topic, cols)
+
+
+def _generic_columns(rows: list[Any]) -> dict[str, np.ndarray]:
+    """Columns of parsed messages (orjson rows), whatever their writer."""
+    keys = tuple(rows[0])
+    if tuple(rows[-1]) == keys and len(set(map(len, rows))) == 1:  # one layout (our writers)
+        values = [tuple(r.values()) for r in rows]
+        if _all_numbers(values[0]):
+            try:
+                block = np.array(values, dtype=float)  # null -> NaN
+                columns = {k: block[:, i] for i, k in enumerate(keys)}
+            except (TypeError, ValueError):
+                columns = dict(zip(keys, map(_array, zip(*values, strict=True)), strict=True))
+        else:
+            columns = dict(zip(keys, map(_array, zip(*values, strict=True)), strict=True))
+    else:  # heterogeneous rows (a foreign writer): field by field
+        names = dict.fromkeys(k for r in rows for k in r)
+        columns = {k: _array(tuple(r.get(k) for r in rows)) for k in names}
+    return columns
 
 
 def events_table(t: Table) -> Table:
@@ -512,13 +526,10 @@ class _Walker:
                 col = self.collectors[cid] = _Collector(ch.topic, ch.schema_name == EVENT_SCHEMA_NAME)
             sel = o[chan == cid] if len(ids) > 1 else o
             lengths = _gather_u64(arr, sel + 1).astype(np.int64)
-            starts_l = (sel + 31).tolist()
-            ends_l = (sel + 9 + lengths).tolist()
             seq = None
             if col.sequence is not None:
                 seq = np.ascontiguousarray(arr[(sel + 11)[:, None] + np.arange(4)]).view("<u4").ravel().astype(np.int64)
-            col.add(_gather_u64(arr, sel + 15).astype(np.int64),
-                    [buf[a:b] for a, b in zip(starts_l, ends_l, strict=True)], seq)
+            col.add(_gather_u64(arr, sel + 15).astype(np.int64), buf, sel + 31, sel + 9 + lengths, seq)
 
     def _channel(self, buf: Any, pos: int) -> None:
         cid, sid = struct.unpack_from("<HH", buf, pos)
