@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import sys
 
-from setuptools import setup
+from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -30,12 +30,27 @@ def _note(why: str) -> None:
 class OptionalBuildExt(build_ext):
     """A failed compile leaves the interpreted core in place instead of failing the install."""
 
+    def build_extension(self, ext: Extension) -> None:
+        if ext.name != READER_EXT:
+            return super().build_extension(ext)
+        try:  # the reader's walker alone: without it `analyze` parses every message the generic way, slower
+            return super().build_extension(ext)
+        except Exception as exc:  # noqa: BLE001
+            print(f"bsm-hil: the MCAP reader's compiled walker was not built ({type(exc).__name__}: {exc}); "
+                  "analyze reads the same columns the generic way", file=sys.stderr)
+            return None
+
     def run(self) -> None:
         try:
             super().run()
         except Exception as exc:  # noqa: BLE001 - any compiler failure means: no compiled core
             _note(f"the C build failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})")
 
+
+# the MCAP reader's walker (tools/recording/_jsoncols.c): plain C with the Python API, no mypyc; the reader
+# falls back to its generic path (the same columns) when it is absent
+READER_EXT = "tools.recording._jsoncols"
+READER = [Extension(READER_EXT, ["tools/recording/_jsoncols.c"], extra_compile_args=["-O2"])]
 
 BUILDS = ("build_ext", "build", "bdist_wheel", "editable_wheel", "develop", "install")
 
@@ -46,6 +61,10 @@ def ext_modules() -> list:
     if os.environ.get("BSM_HIL_PURE_PYTHON") == "1":
         _note("BSM_HIL_PURE_PYTHON=1")
         return []
+    return READER + _core()
+
+
+def _core() -> list:
     try:
         from mypyc.build import mypycify
     except ImportError as exc:

@@ -130,3 +130,31 @@ def ws_collect(ws, deadline: float, topic: str, count: int, sub_id: int = 1) -> 
             assert sid == sub
             got.append(data[13:])
     return channels, got
+
+
+RUNLOG_FIELDS = ("library", "profile", "metadata", "channels", "counts", "truncated", "finished", "records",
+                 "stop_reason", "attachments")
+
+
+def same_column(x, y) -> bool:  # noqa: ANN001 - numpy arrays
+    """Two reader columns alike: dtype, shape and values (floats bit for bit, so -0.0 is not 0.0; NaN where NaN)."""
+    import numpy as np
+
+    if x.dtype != y.dtype or x.shape != y.shape:
+        return False
+    if x.dtype.kind == "O":
+        return all(a == b or (a != a and b != b) for a, b in zip(x.tolist(), y.tolist(), strict=True))
+    if x.dtype.kind == "f":
+        return bool(np.array_equal(x, y, equal_nan=True) and np.array_equal(np.signbit(x), np.signbit(y)))
+    return bool(np.array_equal(x, y))
+
+
+def assert_same_runlog(a, b) -> None:  # noqa: ANN001 - tools.recording.reader.RunLog
+    """Two reads of a file alike: every RunLog field, the tables in the same order with the same columns."""
+    for f in RUNLOG_FIELDS:
+        assert getattr(a, f) == getattr(b, f), f
+    assert list(a.tables) == list(b.tables)
+    for topic, t in a.tables.items():
+        assert list(t.columns) == list(b.tables[topic].columns), topic
+        for c in t.columns:
+            assert same_column(t[c], b.tables[topic][c]), (topic, c)

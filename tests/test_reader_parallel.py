@@ -6,16 +6,14 @@ from __future__ import annotations
 
 import shutil
 
-import numpy as np
 import pytest
 
+from tests.helpers import assert_same_runlog as _assert_same
 from tools import analysis as an
 from tools.recording import parallel, reader
 from tools.recording.synth import Synthetic, write_synthetic_run
 from tools.sim.forked import parallel_ok
 
-FIELDS = ("library", "profile", "metadata", "channels", "counts", "truncated", "finished", "records", "stop_reason",
-          "attachments")
 TOPICS = {"/can/rx", "/ctrl/state", "/plant/truth", "/events"}
 
 
@@ -30,24 +28,6 @@ def run_file(tmp_path_factory):
 @pytest.fixture(autouse=True)
 def _any_size(monkeypatch):
     monkeypatch.setattr(parallel, "PARALLEL_MIN_BYTES", 0)  # split even a small file
-
-
-def _same_column(x: np.ndarray, y: np.ndarray) -> bool:
-    if x.dtype != y.dtype or x.shape != y.shape:
-        return False
-    if x.dtype.kind == "O":
-        return all(a == b or (a != a and b != b) for a, b in zip(x.tolist(), y.tolist(), strict=True))
-    return bool(np.array_equal(x, y, equal_nan=x.dtype.kind == "f"))
-
-
-def _assert_same(a: reader.RunLog, b: reader.RunLog) -> None:
-    for f in FIELDS:
-        assert getattr(a, f) == getattr(b, f), f
-    assert list(a.tables) == list(b.tables)
-    for topic, t in a.tables.items():
-        assert list(t.columns) == list(b.tables[topic].columns), topic
-        for c in t.columns:
-            assert _same_column(t[c], b.tables[topic][c]), (topic, c)
 
 
 def test_the_plan_cuts_whole_chunks_in_order(run_file):

@@ -124,9 +124,12 @@ typedef struct {
     char *data;
     Py_ssize_t stride;   /* bytes from one row's value to the next's */
     Py_ssize_t width;    /* u: the widest row */
+    const char *prev;    /* s: the row before's text, whose str is reused when this row's is the same */
+    Py_ssize_t prev_len;
 } Field;
 
 static PyObject *parse(PyObject *self, PyObject *args) {
+    (void)self;
     Py_buffer buf, starts, ends;
     PyObject *keys;
     const char *kinds;
@@ -144,7 +147,7 @@ static PyObject *parse(PyObject *self, PyObject *args) {
     if (fields == NULL) { PyErr_NoMemory(); goto done; }
     Py_ssize_t nf = 0;
     for (f = 0; f < k; f++) nf += kinds[f] == 'f';
-    if (nf == k) {  /* every field a number: one row-major n x k float64 block, as the generic path's np.array */
+    if (nf == k) {  /* every field a number: one k x n float64 block (the generic path's columns, contiguous) */
         block = PyByteArray_FromStringAndSize(NULL, n * k * 8);
         if (block == NULL) goto done;
     }
@@ -158,8 +161,8 @@ static PyObject *parse(PyObject *self, PyObject *args) {
         Py_ssize_t item = fd->kind == 'b' ? 1 : fd->kind == 'u' ? MAX_U8_ROW : 8;
         fd->stride = item;
         if (block != NULL) {
-            fd->data = PyByteArray_AS_STRING(block) + f * 8;
-            fd->stride = k * 8;
+            fd->data = PyByteArray_AS_STRING(block) + f * n * 8;
+            fd->stride = 8;
             continue;
         }
         if (fd->kind == 's') fd->out = PyList_New(n);
@@ -211,8 +214,16 @@ static PyObject *parse(PyObject *self, PyObject *args) {
                     q++;
                 }
                 if (q >= len) goto mismatch;
-                PyObject *str = PyUnicode_DecodeUTF8(s + p + 1, q - p - 1, "strict");
-                if (str == NULL) { PyErr_Clear(); goto mismatch; }
+                PyObject *str;
+                if (r > 0 && fd->prev_len == q - p - 1 && memcmp(fd->prev, s + p + 1, (size_t)fd->prev_len) == 0) {
+                    str = PyList_GET_ITEM(fd->out, r - 1);  /* the same text as the row before: one object */
+                    Py_INCREF(str);
+                } else {
+                    str = PyUnicode_DecodeUTF8(s + p + 1, q - p - 1, "strict");
+                    if (str == NULL) { PyErr_Clear(); goto mismatch; }
+                }
+                fd->prev = s + p + 1;
+                fd->prev_len = q - p - 1;
                 PyList_SET_ITEM(fd->out, r, str);
                 used = q + 1 - p;
                 break;
@@ -271,13 +282,146 @@ done:
     return result;
 }
 
+/* u64_at(buf, offsets) -> bytearray of the little-endian uint64 at each offset (an MCAP record's length or time),
+   or None when an offset is outside buf: numpy's gather of 8 bytes each costs ~10x more. */
+static PyObject *u64_at(PyObject *self, PyObject *args) {
+    Py_buffer buf, offs;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*", &buf, &offs)) return NULL;
+    Py_ssize_t n = offs.len / 8;
+    PyObject *out = PyByteArray_FromStringAndSize(NULL, n * 8);
+    if (out != NULL) {
+        const int64_t *o = offs.buf;
+        char *d = PyByteArray_AS_STRING(out);
+        for (Py_ssize_t i = 0; i < n; i++) {
+            if (o[i] < 0 || o[i] > buf.len - 8) { Py_DECREF(out); out = Py_None; Py_INCREF(out); break; }
+            memcpy(d + i * 8, (const char *)buf.buf + o[i], 8);
+        }
+    }
+    PyBuffer_Release(&buf);
+    PyBuffer_Release(&offs);
+    return out;
+}
+
+/* walk_chunk(chunk, index_offsets) -> (ids, counts, offsets, ends, log_times, sequences) or None.
+
+The message records of a decompressed chunk, grouped by channel id (ascending; file order within one), as the
+reader's numpy path finds them: `offsets` (record starts), `ends` (start + 9 + declared length), the log time
+and the sequence, int64 each. `index_offsets` (int64; empty when the chunk has no message index) are the
+offsets its MessageIndex records give: they must be exactly the walked messages, each once, else None. None
+too for a chunk that declares schemas or channels, a message record too short for its header, or more than
+MAX_CHANNELS channels: the reader's own path then handles the chunk. */
+#define MAX_CHANNELS 64
+#define OP_MESSAGE 0x05
+#define OP_SCHEMA 0x03
+#define OP_CHANNEL 0x04
+
+static uint64_t le64(const unsigned char *p) { uint64_t v; memcpy(&v, p, 8); return v; }
+
+static PyObject *walk_chunk(PyObject *self, PyObject *args) {
+    Py_buffer buf, index;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*y*", &buf, &index)) return NULL;
+    PyObject *result = NULL, *arrays[4] = {NULL, NULL, NULL, NULL};
+    unsigned char *seen = NULL;
+    const unsigned char *b = buf.buf;
+    Py_ssize_t len = buf.len, nidx = index.len / 8, n = 0, pos = 0;
+    int ids[MAX_CHANNELS], nids = 0;
+    Py_ssize_t counts[MAX_CHANNELS], fill[MAX_CHANNELS];
+    if (nidx) {
+        seen = PyMem_Calloc((size_t)len + 1, 1);  /* 1: a message starts here; 2: the index named it */
+        if (seen == NULL) { PyErr_NoMemory(); goto done; }
+    }
+    while (pos + 9 <= len) {  /* pass 1: count per channel */
+        unsigned char op = b[pos];
+        uint64_t ln = le64(b + pos + 1);
+        if (op == OP_SCHEMA || op == OP_CHANNEL) goto fallback;
+        if (op == OP_MESSAGE) {
+            if (pos + 31 > len) goto fallback;
+            int cid = b[pos + 9] | (b[pos + 10] << 8), j;
+            for (j = 0; j < nids && ids[j] != cid; j++) {}
+            if (j == nids) {
+                if (nids == MAX_CHANNELS) goto fallback;
+                ids[nids] = cid;
+                counts[nids++] = 0;
+            }
+            counts[j]++;
+            n++;
+            if (seen) seen[pos] = 1;
+        }
+        if (ln > (uint64_t)(len - pos - 9)) break;
+        pos += 9 + (Py_ssize_t)ln;
+    }
+    if (nidx) {
+        if (nidx != n) goto fallback;
+        const int64_t *ix = index.buf;
+        for (Py_ssize_t i = 0; i < nidx; i++) {
+            if (ix[i] < 0 || ix[i] >= len || seen[ix[i]] != 1) goto fallback;
+            seen[ix[i]] = 2;
+        }
+    }
+    for (int i = 1; i < nids; i++) {  /* ids ascending, as np.unique gives them */
+        int id = ids[i];
+        Py_ssize_t c = counts[i];
+        int j = i - 1;
+        for (; j >= 0 && ids[j] > id; j--) { ids[j + 1] = ids[j]; counts[j + 1] = counts[j]; }
+        ids[j + 1] = id;
+        counts[j + 1] = c;
+    }
+    for (int i = 0; i < 4; i++) {
+        arrays[i] = PyByteArray_FromStringAndSize(NULL, n * 8);
+        if (arrays[i] == NULL) goto done;
+    }
+    int64_t *off = (int64_t *)PyByteArray_AS_STRING(arrays[0]), *end = (int64_t *)PyByteArray_AS_STRING(arrays[1]);
+    int64_t *lt = (int64_t *)PyByteArray_AS_STRING(arrays[2]), *sq = (int64_t *)PyByteArray_AS_STRING(arrays[3]);
+    Py_ssize_t acc = 0;
+    for (int i = 0; i < nids; i++) { fill[i] = acc; acc += counts[i]; }
+    pos = 0;
+    while (pos + 9 <= len) {  /* pass 2: the same walk, filling */
+        uint64_t ln = le64(b + pos + 1);
+        if (b[pos] == OP_MESSAGE) {
+            int cid = b[pos + 9] | (b[pos + 10] << 8), j;
+            for (j = 0; ids[j] != cid; j++) {}
+            Py_ssize_t k = fill[j]++;
+            uint32_t s32;
+            memcpy(&s32, b + pos + 11, 4);
+            off[k] = pos;
+            end[k] = (int64_t)((uint64_t)pos + 9 + ln);
+            lt[k] = (int64_t)le64(b + pos + 15);
+            sq[k] = s32;
+        }
+        if (ln > (uint64_t)(len - pos - 9)) break;
+        pos += 9 + (Py_ssize_t)ln;
+    }
+    PyObject *idl = PyList_New(nids), *cnl = PyList_New(nids);
+    if (idl == NULL || cnl == NULL) { Py_XDECREF(idl); Py_XDECREF(cnl); goto done; }
+    for (int i = 0; i < nids; i++) {
+        PyList_SET_ITEM(idl, i, PyLong_FromLong(ids[i]));
+        PyList_SET_ITEM(cnl, i, PyLong_FromSsize_t(counts[i]));
+    }
+    result = Py_BuildValue("(NNOOOO)", idl, cnl, arrays[0], arrays[1], arrays[2], arrays[3]);
+    goto done;
+fallback:
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    for (int i = 0; i < 4; i++) Py_XDECREF(arrays[i]);
+    PyMem_Free(seen);
+    PyBuffer_Release(&buf);
+    PyBuffer_Release(&index);
+    return result;
+}
+
 static PyMethodDef methods[] = {
+    {"walk_chunk", walk_chunk, METH_VARARGS,
+     "walk_chunk(chunk, index_offsets) -> (ids, counts, offsets, ends, log_times, sequences) or None"},
+    {"u64_at", u64_at, METH_VARARGS, "u64_at(buf, offsets) -> bytearray of the uint64 at each offset, or None"},
     {"parse", parse, METH_VARARGS,
      "parse(buf, starts, ends, keys, kinds) -> tuple of columns (one float64 block when every kind is 'f'), or None "
      "when a message is not exactly of that form"},
     {NULL, NULL, 0, NULL},
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_jsoncols", NULL, -1, methods};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_jsoncols", NULL, -1, methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__jsoncols(void) { return PyModule_Create(&module); }

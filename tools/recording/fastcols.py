@@ -55,22 +55,38 @@ def _layout(first: bytes) -> tuple[tuple[str, ...], tuple[bytes, ...], bytes] | 
         return None
     if type(row) is not dict or not row:
         return None
-    vals = tuple(row.values())
-    numeric = all(type(v) in (int, float) or v is None for v in vals)  # reader._all_numbers: the float block
-    kinds = [_kind(v, numeric) for v in vals]
-    if None in kinds:
-        return None
     keys = tuple(row)
-    prefixes = _PREFIXES.get(keys)
-    if prefixes is None:
-        if len(_PREFIXES) > 256:  # a file of ever new layouts: keep the cache bounded
-            _PREFIXES.clear()
-        prefixes = _PREFIXES[keys] = tuple((b"{" if i == 0 else b",") + orjson.dumps(k) + b":"
-                                           for i, k in enumerate(keys))
+    vals = tuple(row.values())
+    types = tuple(map(type, vals))
+    if list in types:  # a list's kind also depends on its items
+        types += tuple(all(type(x) is int for x in v) for v in vals if type(v) is list)
+    got = _LAYOUTS.get((keys, types))
+    if got is None:
+        numeric = all(type(v) in (int, float) or v is None for v in vals)  # reader._all_numbers: the float block
+        kinds = [_kind(v, numeric) for v in vals]
+        if None in kinds:
+            return None
+        if len(_LAYOUTS) > 256:  # a file of ever new layouts: keep the cache bounded
+            _LAYOUTS.clear()
+        got = _LAYOUTS[(keys, types)] = _build(keys, kinds)
+    return got
+
+
+def _build(keys: tuple[str, ...], kinds: list[str | None]) -> tuple[tuple[str, ...], tuple[bytes, ...], bytes]:
+    prefixes = tuple((b"{" if i == 0 else b",") + orjson.dumps(k) + b":" for i, k in enumerate(keys))
     return keys, prefixes, ("".join(kinds) + "}").encode()  # type: ignore[arg-type]
 
 
-_PREFIXES: dict[tuple[str, ...], tuple[bytes, ...]] = {}
+# (keys, value types of the first message) -> its layout: the same few per file, worked out once
+_LAYOUTS: dict[tuple, tuple[tuple[str, ...], tuple[bytes, ...], bytes]] = {}
+
+
+def u64_at(buf: bytes, offsets: np.ndarray) -> np.ndarray | None:
+    """The little-endian uint64 at each offset of buf, or None (no extension, or an offset outside buf)."""
+    if _jsoncols is None:
+        return None
+    out = _jsoncols.u64_at(buf, np.ascontiguousarray(offsets, dtype=np.int64))
+    return None if out is None else np.frombuffer(out, dtype="<u8")
 
 
 def columns(buf: bytes, starts: np.ndarray, ends: np.ndarray) -> dict[str, np.ndarray] | None:
@@ -87,8 +103,8 @@ def columns(buf: bytes, starts: np.ndarray, ends: np.ndarray) -> dict[str, np.nd
     if out is None:
         return None
     if isinstance(out, bytearray):  # every field a number: the float block, its columns views as the generic's
-        block = np.frombuffer(out, dtype=np.float64).reshape(n, len(keys))
-        return {k: block[:, i] for i, k in enumerate(keys)}
+        block = np.frombuffer(out, dtype=np.float64).reshape(len(keys), n)
+        return {k: block[i] for i, k in enumerate(keys)}
     cols: dict[str, np.ndarray] = {}
     for key, kind, v in zip(keys, kinds.decode(), out, strict=False):
         if kind == "f":
@@ -103,3 +119,18 @@ def columns(buf: bytes, starts: np.ndarray, ends: np.ndarray) -> dict[str, np.nd
             data, width = v
             cols[key] = np.frombuffer(data, dtype=np.uint8).reshape(n, U8_ROW)[:, :width].copy()
     return cols
+
+
+def walk_chunk(buf: bytes, index_offsets: np.ndarray) -> tuple[list[int], list[int], np.ndarray, np.ndarray,
+                                                              np.ndarray, np.ndarray] | None:
+    """A decompressed chunk's message records grouped by channel (_jsoncols.c walk_chunk): channel ids ascending,
+    their counts, and per message (grouped so) its offset, end, log time and sequence; None when the extension is
+    absent or declines the chunk (its own schemas or channels, an index that is not exactly its messages)."""
+    if _jsoncols is None:
+        return None
+    got = _jsoncols.walk_chunk(buf, np.ascontiguousarray(index_offsets, dtype=np.int64))
+    if got is None:
+        return None
+    ids, counts, *arrays = got
+    off, end, log_time, seq = (np.frombuffer(a, dtype=np.int64) for a in arrays)
+    return ids, counts, off, end, log_time, seq

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import mmap
+import operator
 import os
 import struct
 import zlib
@@ -27,6 +28,8 @@ except ImportError:  # pragma: no cover - orjson is a dependency; json gives the
     _loads = json.loads
 
 from tools.recording.fastcols import columns as fast_columns
+from tools.recording.fastcols import u64_at as fast_u64_at
+from tools.recording.fastcols import walk_chunk as fast_walk_chunk
 from tools.recording.format import (
     CHUNK_HEAD,
     EVENT_SCHEMA_NAME,
@@ -298,14 +301,17 @@ def _array(values: tuple) -> np.ndarray:
     return np.array(values, dtype=object)
 
 
+_NDIM, _DTYPE = operator.attrgetter("ndim"), operator.attrgetter("dtype")
+
+
 def _concat(parts: list[np.ndarray]) -> np.ndarray:
     if len(parts) == 1:
         return parts[0]
-    if any(p.ndim == 2 for p in parts):
+    if 2 in set(map(_NDIM, parts)):
         width = max(p.shape[1] if p.ndim == 2 else 0 for p in parts)
         parts = [p if p.ndim == 2 and p.shape[1] == width else _pad2(p, width) for p in parts]
         return np.concatenate(parts)
-    kinds = {p.dtype.kind for p in parts}
+    kinds = {d.kind for d in set(map(_DTYPE, parts))}
     if len(kinds) > 1 and "O" not in kinds:
         return np.concatenate([p.astype(float) for p in parts])
     return np.concatenate(parts)
@@ -319,6 +325,9 @@ def _pad2(p: np.ndarray, width: int) -> np.ndarray:
 
 
 def _gather_u64(arr: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    got = fast_u64_at(arr, offs)  # compiled: ~10x cheaper; None without it or with an offset out of arr
+    if got is not None:
+        return got
     return np.ascontiguousarray(arr[offs[:, None] + np.arange(8)]).view("<u8").ravel()
 
 
@@ -495,6 +504,8 @@ class _Walker:
             pos += 9 + ln
 
     def _records(self, buf: bytes, index: list[tuple[int, np.ndarray]] | None = None) -> None:
+        if self._walked(buf, index):
+            return
         arr = np.frombuffer(buf, dtype=np.uint8)
         o = None
         if index:
@@ -517,19 +528,44 @@ class _Walker:
         self.log.records += len(o)
         ids, counts = np.unique(chan, return_counts=True)
         for cid, cnt in zip(ids.tolist(), counts.tolist(), strict=True):
-            self.channel_counts[cid] = self.channel_counts.get(cid, 0) + cnt
-            col = self.collectors.get(cid)
+            col = self._collector(cid, cnt)
             if col is None:
-                ch = self.log.channels.get(cid)
-                if ch is None or (self.wanted is not None and ch.topic not in self.wanted):
-                    continue
-                col = self.collectors[cid] = _Collector(ch.topic, ch.schema_name == EVENT_SCHEMA_NAME)
+                continue
             sel = o[chan == cid] if len(ids) > 1 else o
             lengths = _gather_u64(arr, sel + 1).astype(np.int64)
             seq = None
             if col.sequence is not None:
                 seq = np.ascontiguousarray(arr[(sel + 11)[:, None] + np.arange(4)]).view("<u4").ravel().astype(np.int64)
             col.add(_gather_u64(arr, sel + 15).astype(np.int64), buf, sel + 31, sel + 9 + lengths, seq)
+
+    def _collector(self, cid: int, count: int) -> _Collector | None:
+        """Counts a chunk's `count` messages of channel `cid`; its collector, or None when it is not wanted."""
+        self.channel_counts[cid] = self.channel_counts.get(cid, 0) + count
+        col = self.collectors.get(cid)
+        if col is None:
+            ch = self.log.channels.get(cid)
+            if ch is None or (self.wanted is not None and ch.topic not in self.wanted):
+                return None
+            col = self.collectors[cid] = _Collector(ch.topic, ch.schema_name == EVENT_SCHEMA_NAME)
+        return col
+
+    def _walked(self, buf: bytes, index: list[tuple[int, np.ndarray]] | None) -> bool:
+        """The chunk's messages found by the compiled walker (fastcols.walk_chunk: what the numpy path below finds,
+        ~20 numpy calls a chunk fewer); False when it declines the chunk (then the path below reads it)."""
+        offsets = np.concatenate([pairs[:, 1] for _, pairs in index]) if index else np.zeros(0, np.int64)
+        got = fast_walk_chunk(buf, offsets) if not index or len(offsets) else None
+        if got is None:
+            return False
+        ids, counts, off, end, log_time, seq = got
+        self.log.records += len(off)
+        hi = 0
+        for cid, cnt in zip(ids, counts, strict=True):
+            lo, hi = hi, hi + cnt
+            col = self._collector(cid, cnt)
+            if col is None:
+                continue
+            col.add(log_time[lo:hi], buf, off[lo:hi] + 31, end[lo:hi], None if col.sequence is None else seq[lo:hi])
+        return True
 
     def _channel(self, buf: Any, pos: int) -> None:
         cid, sid = struct.unpack_from("<HH", buf, pos)
