@@ -303,14 +303,14 @@ static PyObject *u64_at(PyObject *self, PyObject *args) {
     return out;
 }
 
-/* walk_chunk(chunk, index_offsets) -> (ids, counts, offsets, ends, log_times, sequences) or None.
+/* walk_chunk(chunk, index_pairs) -> (ids, counts, offsets, ends, log_times, sequences) or None.
 
 The message records of a decompressed chunk, grouped by channel id (ascending; file order within one), as the
 reader's numpy path finds them: `offsets` (record starts), `ends` (start + 9 + declared length), the log time
-and the sequence, int64 each. `index_offsets` (int64; empty when the chunk has no message index) are the
-offsets its MessageIndex records give: they must be exactly the walked messages, each once, else None. None
-too for a chunk that declares schemas or channels, a message record too short for its header, or more than
-MAX_CHANNELS channels: the reader's own path then handles the chunk. */
+and the sequence, int64 each. `index_pairs` are the chunk's MessageIndex entries as read, (log time, offset)
+little-endian u64 pairs (empty when the chunk has none): their offsets must be exactly the walked messages,
+each once, else None. None too for a chunk that declares schemas or channels, a message record too short for
+its header, or more than MAX_CHANNELS channels: the reader's own path then handles the chunk. */
 #define MAX_CHANNELS 64
 #define OP_MESSAGE 0x05
 #define OP_SCHEMA 0x03
@@ -323,13 +323,13 @@ static PyObject *walk_chunk(PyObject *self, PyObject *args) {
     (void)self;
     if (!PyArg_ParseTuple(args, "y*y*", &buf, &index)) return NULL;
     PyObject *result = NULL, *arrays[4] = {NULL, NULL, NULL, NULL};
-    unsigned char *seen = NULL;
+    unsigned char *seen = NULL;  /* two bitmaps: a message starts at this byte; the index named it */
     const unsigned char *b = buf.buf;
-    Py_ssize_t len = buf.len, nidx = index.len / 8, n = 0, pos = 0;
+    Py_ssize_t len = buf.len, nidx = index.len / 16, n = 0, pos = 0, words = buf.len / 8 + 1;
     int ids[MAX_CHANNELS], nids = 0;
     Py_ssize_t counts[MAX_CHANNELS], fill[MAX_CHANNELS];
     if (nidx) {
-        seen = PyMem_Calloc((size_t)len + 1, 1);  /* 1: a message starts here; 2: the index named it */
+        seen = PyMem_Calloc((size_t)words * 2, 1);
         if (seen == NULL) { PyErr_NoMemory(); goto done; }
     }
     while (pos + 9 <= len) {  /* pass 1: count per channel */
@@ -347,17 +347,21 @@ static PyObject *walk_chunk(PyObject *self, PyObject *args) {
             }
             counts[j]++;
             n++;
-            if (seen) seen[pos] = 1;
+            if (seen) seen[pos >> 3] |= (unsigned char)(1u << (pos & 7));
         }
         if (ln > (uint64_t)(len - pos - 9)) break;
         pos += 9 + (Py_ssize_t)ln;
     }
     if (nidx) {
         if (nidx != n) goto fallback;
-        const int64_t *ix = index.buf;
+        const unsigned char *ix = index.buf;
+        unsigned char *named = seen + words;
         for (Py_ssize_t i = 0; i < nidx; i++) {
-            if (ix[i] < 0 || ix[i] >= len || seen[ix[i]] != 1) goto fallback;
-            seen[ix[i]] = 2;
+            uint64_t o = le64(ix + i * 16 + 8);
+            if (o >= (uint64_t)len) goto fallback;
+            unsigned char bit = (unsigned char)(1u << (o & 7));
+            if (!(seen[o >> 3] & bit) || (named[o >> 3] & bit)) goto fallback;  /* not a message, or named twice */
+            named[o >> 3] |= bit;
         }
     }
     for (int i = 1; i < nids; i++) {  /* ids ascending, as np.unique gives them */
@@ -414,7 +418,7 @@ done:
 
 static PyMethodDef methods[] = {
     {"walk_chunk", walk_chunk, METH_VARARGS,
-     "walk_chunk(chunk, index_offsets) -> (ids, counts, offsets, ends, log_times, sequences) or None"},
+     "walk_chunk(chunk, index_pairs) -> (ids, counts, offsets, ends, log_times, sequences) or None"},
     {"u64_at", u64_at, METH_VARARGS, "u64_at(buf, offsets) -> bytearray of the uint64 at each offset, or None"},
     {"parse", parse, METH_VARARGS,
      "parse(buf, starts, ends, keys, kinds) -> tuple of columns (one float64 block when every kind is 'f'), or None "

@@ -121,14 +121,15 @@ def columns(buf: bytes, starts: np.ndarray, ends: np.ndarray) -> dict[str, np.nd
     return cols
 
 
-def walk_chunk(buf: bytes, index_offsets: np.ndarray) -> tuple[list[int], list[int], np.ndarray, np.ndarray,
-                                                              np.ndarray, np.ndarray] | None:
+def walk_chunk(buf: bytes, index_pairs: bytes) -> tuple[list[int], list[int], np.ndarray, np.ndarray, np.ndarray,
+                                                        np.ndarray] | None:
     """A decompressed chunk's message records grouped by channel (_jsoncols.c walk_chunk): channel ids ascending,
     their counts, and per message (grouped so) its offset, end, log time and sequence; None when the extension is
-    absent or declines the chunk (its own schemas or channels, an index that is not exactly its messages)."""
+    absent or declines the chunk (its own schemas or channels, an index that is not exactly its messages).
+    `index_pairs`: the chunk's MessageIndex entries, (log time, offset) little-endian u64 pairs, b"" for none."""
     if _jsoncols is None:
         return None
-    got = _jsoncols.walk_chunk(buf, np.ascontiguousarray(index_offsets, dtype=np.int64))
+    got = _jsoncols.walk_chunk(buf, index_pairs)
     if got is None:
         return None
     ids, counts, *arrays = got

@@ -155,13 +155,23 @@ def parse_size(text: str) -> int:
     return n
 
 
+_ZSTD: list[Any] = []
+
+
+def _zstd() -> Any:
+    """One zstd decompression context per process, reused: a new one per chunk cost ~40 % of decompressing it."""
+    if not _ZSTD:
+        import zstandard
+
+        _ZSTD.append(zstandard.ZstdDecompressor())
+    return _ZSTD[0]
+
+
 def _decompress(compression: str, data: Any, size: int) -> bytes:
     """At most `size` bytes out (the chunk's declared size, already checked against MAX_CHUNK_BYTES)."""
     if compression == "zstd":
-        import zstandard
-
         # streamed, never decompress(): that allocates what the frame header declares, whatever max_output_size
-        reader = zstandard.ZstdDecompressor().stream_reader(bytes(data), read_across_frames=True)
+        reader = _zstd().stream_reader(bytes(data), read_across_frames=True)
         parts, n = [], 0
         while n <= size:
             part = reader.read(size + 1 - n)
@@ -356,7 +366,8 @@ class _Walker:
         self.span = span
         self.defined_in_chunk = 0       # schema/channel records inside chunks (foreign writers)
         self._in_chunk = False
-        self._pending: tuple[bytes, list[tuple[int, np.ndarray]]] | None = None
+        # a chunk, and its MessageIndex records as read: (channel id, its (log time, offset) u64 pairs' bytes)
+        self._pending: tuple[bytes, list[tuple[int, bytes]]] | None = None
 
     def run(self, tables: bool = True) -> None:
         with open(self.path, "rb") as f:
@@ -418,8 +429,9 @@ class _Walker:
                         (nbytes,) = U32.unpack_from(mm, body + 2)
                         # a copy (bytes slice), never a view: no buffer export may outlive mm.close()
                         raw = mm[body + 6:body + 6 + (nbytes // 16) * 16]
-                        pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2)
-                        self._pending[1].append((cid, pairs.astype(np.int64)))
+                        if len(raw) % 16:  # cut by the file's end: numpy's error, here, names this record
+                            np.frombuffer(raw, dtype="<u8").reshape(-1, 2)
+                        self._pending[1].append((cid, raw))
                     pos = end
                     continue
                 self._flush()
@@ -503,13 +515,14 @@ class _Walker:
                 self.defined_in_chunk += self._in_chunk
             pos += 9 + ln
 
-    def _records(self, buf: bytes, index: list[tuple[int, np.ndarray]] | None = None) -> None:
+    def _records(self, buf: bytes, index: list[tuple[int, bytes]] | None = None) -> None:
         if self._walked(buf, index):
             return
         arr = np.frombuffer(buf, dtype=np.uint8)
         o = None
         if index:
-            o = np.sort(np.concatenate([pairs[:, 1] for _, pairs in index]))
+            o = np.sort(np.concatenate([np.frombuffer(raw, dtype="<u8").reshape(-1, 2)[:, 1].astype(np.int64)
+                                        for _, raw in index]))
             if len(o) and (o[-1] + 31 > len(buf) or np.any(arr[o] != OP_MESSAGE)):
                 o = None  # an index that does not fit this chunk: walk it instead
         if o is not None:
@@ -549,11 +562,11 @@ class _Walker:
             col = self.collectors[cid] = _Collector(ch.topic, ch.schema_name == EVENT_SCHEMA_NAME)
         return col
 
-    def _walked(self, buf: bytes, index: list[tuple[int, np.ndarray]] | None) -> bool:
+    def _walked(self, buf: bytes, index: list[tuple[int, bytes]] | None) -> bool:
         """The chunk's messages found by the compiled walker (fastcols.walk_chunk: what the numpy path below finds,
         ~20 numpy calls a chunk fewer); False when it declines the chunk (then the path below reads it)."""
-        offsets = np.concatenate([pairs[:, 1] for _, pairs in index]) if index else np.zeros(0, np.int64)
-        got = fast_walk_chunk(buf, offsets) if not index or len(offsets) else None
+        pairs = b"".join([raw for _, raw in index]) if index else b""
+        got = fast_walk_chunk(buf, pairs) if not index or pairs else None
         if got is None:
             return False
         ids, counts, off, end, log_time, seq = got
