@@ -9,16 +9,24 @@ steps. Figures only, never an assertion.
 instead, side by side: the chunks read by one process (read_run) and by all CPUs (tools.recording.parallel, what
 analyze does), their ratio, and `bsm-hil analyze RUN.mcap` as a user runs it, the whole command.
 
+--file RUN.mcap --against /work/main times `bsm-hil analyze RUN.mcap` of that tree (its .venv/bin/bsm-hil) and of
+this one, interleaved (--repeat N pairs), each the whole command: wall time and CPU-s (user + sys of the command
+and the processes it forks; a fair measure on a loaded host, where wall time is not), their ratios, and whether
+the two report.json are the same figure for figure (their own timings, timing_s, aside).
+
 Usage: python benchmarks/bench_analyze.py [--records 7000000] [--keep] [--no-plots]
        python benchmarks/bench_analyze.py --file /tmp/bsm-hour.mcap [--no-serial]
+       python benchmarks/bench_analyze.py --file /tmp/bsm-hour.mcap --against /work/main [--repeat 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -32,6 +40,7 @@ from tools import recording as ml  # noqa: E402
 from tools.recording.parallel import read_run_parallel  # noqa: E402
 from tools.recording.synth import Synthetic, write_synthetic_run  # noqa: E402
 
+ROOT = Path(__file__).resolve().parent.parent
 RECORDS_PER_CYCLE = 7.4
 REFERENCE = "target: ~7 million records (one hour at 1 kHz of frames) analysed in <= 60 s"
 
@@ -43,7 +52,11 @@ def main() -> None:
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--file", help="time this recording: serial vs parallel read, and bsm-hil analyze end to end")
     ap.add_argument("--no-serial", action="store_true", help="with --file: skip the one-process read")
+    ap.add_argument("--against", metavar="TREE", help="with --file: time TREE's bsm-hil analyze beside this tree's")
+    ap.add_argument("--repeat", type=int, default=1, help="with --against: pairs of runs, interleaved")
     args = ap.parse_args()
+    if args.file and args.against:
+        return side_by_side(Path(args.file), Path(args.against), args.repeat, args.no_plots)
     if args.file:
         return one_hour(Path(args.file), args.no_serial, args.no_plots)
     cycles = math.ceil(args.records / RECORDS_PER_CYCLE)
@@ -112,6 +125,46 @@ def one_hour(path: Path, no_serial: bool, no_plots: bool) -> None:
         t_cli = time.perf_counter() - t0
     print(f"  bsm-hil analyze (the whole command{', no plots' if no_plots else ''}) {t_cli:.1f} s, exit {rc} "
           f"(target <= 60 s); load average after {os.getloadavg()[0]:.1f}")
+
+
+
+def _analyze(bsm_hil: str, path: Path, out: Path, no_plots: bool) -> tuple[float, float, int]:
+    """One `bsm-hil analyze` as a user runs it: (wall s, CPU-s of it and its forked readers, exit code)."""
+    cmd = [bsm_hil, "analyze", str(path), "--out", str(out), "--quiet"] + (["--no-plots"] if no_plots else [])
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    rc = subprocess.run(cmd, stdout=subprocess.DEVNULL).returncode
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), rc
+
+
+def _figures(out: Path) -> dict:
+    r = json.loads((out / "report.json").read_text())
+    for run in r.get("runs", [r]):
+        run.pop("timing_s", None)
+    return r
+
+
+def side_by_side(path: Path, other: Path, repeat: int, no_plots: bool) -> None:
+    ours = str(Path(sys.executable).with_name("bsm-hil"))
+    theirs = str(other / ".venv" / "bin" / "bsm-hil")
+    print(f"bench_analyze: {len(os.sched_getaffinity(0))} CPUs; {path} ({path.stat().st_size / 1e6:.0f} MB); "
+          f"load average {os.getloadavg()[0]:.1f}; target (issue 25 item 5): one hour analysed in <= 60 s")
+    rows: dict[str, list[tuple[float, float, int]]] = {"theirs": [], "ours": []}
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(repeat):
+            for name, exe in (("theirs", theirs), ("ours", ours)):
+                out = Path(d) / f"{name}{i}"
+                rows[name].append(_analyze(exe, path, out, no_plots))
+                wall, cpu, rc = rows[name][-1]
+                label = f"{other} (before)" if name == "theirs" else f"{ROOT} (this tree)"
+                print(f"  run {i + 1}: {label:40s} {wall:7.1f} s wall, {cpu:7.1f} CPU-s, exit {rc}; "
+                      f"load average {os.getloadavg()[0]:.1f}", flush=True)
+        same = _figures(Path(d) / "theirs0") == _figures(Path(d) / "ours0") if rows["ours"][0][2] == 0 else False
+    for k, (a, b) in enumerate(zip(rows["ours"], rows["theirs"], strict=True)):
+        print(f"  pair {k + 1}: this tree / before = {a[0] / b[0]:.2f} in wall time, {a[1] / b[1]:.2f} in CPU-s")
+    print(f"  report.json figure for figure the same as before's (timing_s aside): {'yes' if same else 'NO'}")
 
 
 if __name__ == "__main__":
