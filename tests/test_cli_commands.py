@@ -28,9 +28,9 @@ def test_version_prints_the_package_version():
                        cwd=ROOT)
     version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
     assert r.returncode == 0, r.stderr
-    from tools.core_build import describe
+    from tools.core_build import describe, reader_walker
 
-    assert r.stdout == f"bsm-hil {version}, control core {describe()}\n"
+    assert r.stdout == f"bsm-hil {version}, control core {describe()}; {reader_walker()}\n"
 
 
 def test_schema_prints_to_stdout_with_indent_2(capsys):

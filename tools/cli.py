@@ -37,9 +37,9 @@ class _Version(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
 
     def __call__(self, parser: argparse.ArgumentParser, *_args) -> None:  # noqa: ANN002
-        from tools.core_build import describe
+        from tools.core_build import describe, reader_walker
 
-        print(f"bsm-hil {version()}, control core {describe()}")
+        print(f"bsm-hil {version()}, control core {describe()}; {reader_walker()}")
         parser.exit(0)
 
 

@@ -61,6 +61,21 @@ def describe() -> str:
     return f"partly compiled ({n} of {total} modules: a stale build? reinstall)"
 
 
+READER_WALKER = "tools.recording._jsoncols"  # setup.py READER_EXT: the MCAP reader's walker (C, not mypyc)
+
+
+def reader_walker() -> str:
+    """One phrase: whether `analyze` reads our writer's messages with the compiled walker, and whether that is
+    stale (its .c edited after the build: the old walker runs until `pip install --no-deps -e .`)."""
+    origin = _origin(READER_WALKER)
+    if origin is None:
+        return "MCAP reader walker absent (the generic path: the same columns, ~5x slower)"
+    src = os.path.join(os.path.dirname(origin), "_jsoncols.c")
+    if os.path.exists(src) and os.stat(src).st_mtime > os.stat(origin).st_mtime:
+        return "MCAP reader walker compiled but STALE: rebuild with `pip install --no-deps -e .`"
+    return "MCAP reader walker compiled"
+
+
 # the project's packages, every one a compiled module may import: what an interpreted copy must hold
 PACKAGES = ("firmware_py", "plant_emulator", "hil_contracts", "can_dbc", "tools")
 
