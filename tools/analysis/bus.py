@@ -10,7 +10,7 @@ import numpy as np
 from can_dbc import codec
 from tools import recording as ml
 from tools.analysis.load import Frames, RunData
-from tools.analysis.stats import stats
+from tools.analysis.stats import distinct, stats
 
 # byte holding the rolling counter of each contract frame (docs/bus.md)
 COUNTER_BYTE = {codec.ESTOP_ID: 6, codec.ENABLE_ID: 6, codec.ENCODER_ID: 6, codec.TORQUE_ID: 4,
@@ -51,7 +51,7 @@ def frames_section(rd: RunData) -> dict[str, Any]:
     dur = (fr.t_ns.max() - fr.t_ns.min()) / 1e9 if len(fr) > 1 else 0.0
     per_id: dict[str, Any] = {}
     keys = fr.id + np.where(fr.is_extended, 1 << 32, 0)
-    for key in np.unique(keys).tolist():
+    for key in distinct(keys).tolist():
         sel = keys == key
         fid, ext = key & 0x1FFFFFFF, bool(key >> 32)
         sub = fr.select(sel)
@@ -116,6 +116,6 @@ def bus_load_section(rd: RunData, bitrate: float) -> dict[str, Any]:
                 _, inv = np.unique(np.floor(t / w).astype(np.int64), return_inverse=True)
                 per = np.bincount(inv.ravel(), weights=bits)
                 out[f"load_peak_{int(w * 1000)}ms"] = round(float(per.max()) / w / bitrate, 5)
-        ids = np.unique(fr.id)
+        ids = distinct(fr.id)
         out["bits_per_s_by_id"] = {f"0x{i:03X}": round(float(bits[fr.id == i].sum()) / dur, 1) for i in ids.tolist()}
     return out

@@ -13,6 +13,7 @@ from can_dbc import codec
 from tools import recording as ml
 from tools.analysis.bus import crc_ok
 from tools.analysis.load import RunData, _state_rows
+from tools.analysis.stats import distinct
 
 ENABLED = codec.STATE_ENABLED
 
@@ -146,7 +147,7 @@ def telemetry_section(rd: RunData) -> dict[str, Any]:
     for name, table, src in (("controller", rd.state, "controller"), ("emulator", rd.truth, "emulator")):
         if table is None or len(table) == 0 or "seq" not in table:
             continue
-        seq = np.unique(np.concatenate([table["seq"].astype(np.int64), np.array(ev_seq[src], dtype=np.int64)]))
+        seq = distinct(np.concatenate([table["seq"].astype(np.int64), np.array(ev_seq[src], dtype=np.int64)]))
         expected = int(seq.max() - seq.min() + 1)
         out[name] = {"received": int(len(seq)), "first_seq": int(seq.min()), "last_seq": int(seq.max()),
                      "lost_in_sequence": expected - len(seq)}

@@ -30,3 +30,10 @@ def log_histogram(x_us: np.ndarray, lo: float = 0.1) -> dict[str, list[float]]:
     edges = np.concatenate([[0.0], np.geomspace(lo, hi * 1.0001, 41)])
     counts, _ = np.histogram(np.clip(x, 0, None), bins=edges)
     return {"edges_us": [round(float(e), 4) for e in edges], "counts": counts.astype(int).tolist()}
+
+
+def distinct(a: np.ndarray) -> np.ndarray:
+    """np.unique of an integer array (sorted distinct values, same dtype), by one sort: numpy 2.4's np.unique
+    hashes, ~100x slower when most values differ (3.6 M sequence numbers of an hour: 6.5 s against 0.06 s)."""
+    s = np.sort(a, kind="stable")
+    return s[np.concatenate([[True], s[1:] != s[:-1]])] if len(s) else s
