@@ -157,11 +157,16 @@ FLOATS = [0.1, -0.016507648209025293, 1e-300, 5e-324, 1.7976931348623157e308, -0
 @pytest.mark.parametrize("seed", [1, 2])
 def test_numbers_read_bit_for_bit_as_orjson_reads_them(seed):
     rng = np.random.default_rng(seed)
-    vals = list(rng.standard_normal(400) * 10.0 ** rng.integers(-30, 30, 400)) + FLOATS
+    vals = list(rng.standard_normal(4000) * 10.0 ** rng.integers(-30, 30, 4000)) + list(rng.random(2000)) + FLOATS
     bodies = [orjson.dumps({"seq": i, "x": float(v), "n": None if i % 7 == 0 else int(rng.integers(-2**62, 2**62)),
                             "big": 2**60 + i, "z": 0 if i % 2 else -0.0})
               for i, v in enumerate(vals)]
     bodies += [b'{"seq":1,"x":1E+5,"n":-0,"big":18446744073709551616,"z":1e5}']  # literals orjson never writes
+    # halfway cases of the 128-bit division path (ties to even) and its edges (10**-21, 10**-22, 19 digits)
+    bodies += [b'{"seq":%d,"x":%s,"n":0,"big":0,"z":0}' % (i, x) for i, x in enumerate((
+        b"18014398509481986.0", b"18014398509481990.0", b"18014398509481986.5", b"9007199254740993.0",
+        b"9007199254740995.0", b"0.1000000000000000055511151231257827", b"9999999999999999999e-21",
+        b"1234567890123456789e-22", b"0.000000000000000000001", b"-0.016507648209025293"))]
     got = fastcols.columns(*_batch(bodies))
     assert got is not None
     want = _generic_cols(bodies)

@@ -49,6 +49,29 @@ static int parse_int(const char *s, Py_ssize_t n, Py_ssize_t *used, int64_t *out
     return 1;
 }
 
+/* m / 10**k correctly rounded (to nearest, ties to even), 1 <= m < 2**64, 1 <= k <= 21: exact integer division
+   of m * 2**s by 10**k with s chosen so that the quotient has 55 bits, then rounded to 53 with the remainder as
+   the sticky bit. 1 and *out, or 0 (no such s: the caller converts the text instead). Why: a 17-digit mantissa
+   is over 2**53, beyond the one-operation fast path, and about half of our writer's noisy values have one;
+   Python's own conversion costs several times more. */
+static int exact_div(uint64_t m, int k, double *out) {
+    __uint128_t d = 1;
+    for (int i = 0; i < k; i++) d *= 10;
+    int bm = 64 - __builtin_clzll(m);
+    uint64_t dhi = (uint64_t)(d >> 64);
+    int bd = dhi ? 128 - __builtin_clzll(dhi) : 64 - __builtin_clzll((uint64_t)d);
+    int s = 55 + bd - bm;
+    if (s < 0 || s + bm > 128) return 0;
+    __uint128_t n = (__uint128_t)m << s;
+    __uint128_t q = n / d;
+    int sticky = (n - q * d) != 0;
+    if (q >> 55) { sticky |= (int)(q & 1); q >>= 1; s--; }  /* q in [2**54, 2**55) */
+    uint64_t mant = (uint64_t)(q >> 2), rem = (uint64_t)(q & 3);
+    if (rem > 2 || (rem == 2 && (sticky || (mant & 1)))) mant++;
+    *out = ldexp((double)mant, 2 - s);  /* mant == 2**53 after a carry is exact as a double too */
+    return 1;
+}
+
 /* A JSON number or null at s[0..n) as the generic path has it: 1 and *out, or 0 (not one it reads exactly). */
 static int parse_number(const char *s, Py_ssize_t n, Py_ssize_t *used, double *out) {
     if (n >= 4 && memcmp(s, "null", 4) == 0) { *out = Py_NAN; *used = 4; return 1; }
@@ -104,6 +127,10 @@ static int parse_number(const char *s, Py_ssize_t n, Py_ssize_t *used, double *o
         d = exp10 < 0 ? d / POW10[-exp10] : d * POW10[exp10];
         *out = neg ? -d : d;
         return 1;
+    }
+    if (digits <= 19 && m > 0 && exp10 < 0 && exp10 >= -21) {
+        double d;
+        if (exact_div(m, -exp10, &d)) { *out = neg ? -d : d; return 1; }
     }
     char tmp[MAX_NUMBER + 1];  /* else Python's own correctly rounded conversion */
     memcpy(tmp, s, (size_t)i);
