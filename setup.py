@@ -50,7 +50,8 @@ class OptionalBuildExt(build_ext):
 # the MCAP reader's walker (tools/recording/_jsoncols.c): plain C with the Python API, no mypyc; the reader
 # falls back to its generic path (the same columns) when it is absent
 READER_EXT = "tools.recording._jsoncols"
-READER = [Extension(READER_EXT, ["tools/recording/_jsoncols.c"], extra_compile_args=["-O2"])]
+READER = [Extension(READER_EXT, ["tools/recording/_jsoncols.c"], extra_compile_args=["-O2"],
+                    libraries=["m"] if os.name == "posix" else [])]
 
 BUILDS = ("build_ext", "build", "bdist_wheel", "editable_wheel", "develop", "install")
 
