@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import mmap
+import operator
 import os
 import struct
 import zlib
@@ -26,6 +27,9 @@ try:  # 2.5-5x faster than json.loads on our messages; the analysis of an hour-l
 except ImportError:  # pragma: no cover - orjson is a dependency; json gives the same result, slower
     _loads = json.loads
 
+from tools.recording.fastcols import columns as fast_columns
+from tools.recording.fastcols import u64_at as fast_u64_at
+from tools.recording.fastcols import walk_chunk as fast_walk_chunk
 from tools.recording.format import (
     CHUNK_HEAD,
     EVENT_SCHEMA_NAME,
@@ -151,13 +155,23 @@ def parse_size(text: str) -> int:
     return n
 
 
+_ZSTD: list[Any] = []
+
+
+def _zstd() -> Any:
+    """One zstd decompression context per process, reused: a new one per chunk cost ~40 % of decompressing it."""
+    if not _ZSTD:
+        import zstandard
+
+        _ZSTD.append(zstandard.ZstdDecompressor())
+    return _ZSTD[0]
+
+
 def _decompress(compression: str, data: Any, size: int) -> bytes:
     """At most `size` bytes out (the chunk's declared size, already checked against MAX_CHUNK_BYTES)."""
     if compression == "zstd":
-        import zstandard
-
         # streamed, never decompress(): that allocates what the frame header declares, whatever max_output_size
-        reader = zstandard.ZstdDecompressor().stream_reader(bytes(data), read_across_frames=True)
+        reader = _zstd().stream_reader(bytes(data), read_across_frames=True)
         parts, n = [], 0
         while n <= size:
             part = reader.read(size + 1 - n)
@@ -186,32 +200,26 @@ class _Collector:
         self.log_time: list[np.ndarray] = []
         self.cols: dict[str, list[np.ndarray]] = {}
         self.n = 0
-        self.numeric: bool | None = None  # every value a number (a float block per batch)
 
-    def add(self, log_time: np.ndarray, bodies: list[bytes], sequence: np.ndarray | None = None) -> None:
-        rows = _loads(b"[" + b",".join(bodies) + b"]")
+    def add(self, log_time: np.ndarray, buf: bytes, starts: np.ndarray, ends: np.ndarray,
+            sequence: np.ndarray | None = None) -> None:
+        """The messages buf[starts[i]:ends[i]]: read by the compiled walker when they are in our writer's exact
+        form (fastcols: the same columns), else parsed the generic way."""
+        columns = fast_columns(buf, starts, ends)
+        if columns is None:
+            rows = _loads(b"[" + b",".join([buf[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)])
+                          + b"]")
+            columns = _generic_columns(rows) if rows else {}
+            n = len(rows)
+        else:
+            n = len(starts)
         self.log_time.append(log_time)
         if self.sequence is not None and sequence is not None:
             self.sequence.append(sequence)
         nprev = self.n
-        self.n += len(rows)
-        if not rows:
+        self.n += n
+        if not n:
             return
-        keys = tuple(rows[0])
-        if tuple(rows[-1]) == keys and len(set(map(len, rows))) == 1:  # one layout (our writers)
-            values = [tuple(r.values()) for r in rows]
-            if self.numeric is not False and _all_numbers(values[0]):
-                try:
-                    block = np.array(values, dtype=float)  # null -> NaN
-                    columns = {k: block[:, i] for i, k in enumerate(keys)}
-                    self.numeric = True
-                except (TypeError, ValueError):
-                    columns = dict(zip(keys, map(_array, zip(*values, strict=True)), strict=True))
-            else:
-                columns = dict(zip(keys, map(_array, zip(*values, strict=True)), strict=True))
-        else:  # heterogeneous rows (a foreign writer): field by field
-            names = dict.fromkeys(k for r in rows for k in r)
-            columns = {k: _array(tuple(r.get(k) for r in rows)) for k in names}
         for k, col_values in columns.items():
             col = self.cols.get(k)
             if col is None:
@@ -219,7 +227,7 @@ class _Collector:
             col.append(col_values)
         for k, col in self.cols.items():
             if k not in columns:
-                col.append(_missing(len(rows)))
+                col.append(_missing(n))
 
     def table(self) -> Table:
         cols = {"log_time": np.concatenate(self.log_time) if self.log_time else np.zeros(0, np.int64)}
@@ -229,6 +237,25 @@ class _Collector:
             cols["sequence"] = np.concatenate(self.sequence) if self.sequence else np.zeros(0, np.int64)
             return events_table(Table(self.topic, cols))
         return Table(self.topic, cols)
+
+
+def _generic_columns(rows: list[Any]) -> dict[str, np.ndarray]:
+    """Columns of parsed messages (orjson rows), whatever their writer."""
+    keys = tuple(rows[0])
+    if tuple(rows[-1]) == keys and len(set(map(len, rows))) == 1:  # one layout (our writers)
+        values = [tuple(r.values()) for r in rows]
+        if _all_numbers(values[0]):
+            try:
+                block = np.array(values, dtype=float)  # null -> NaN
+                columns = {k: block[:, i] for i, k in enumerate(keys)}
+            except (TypeError, ValueError):
+                columns = dict(zip(keys, map(_array, zip(*values, strict=True)), strict=True))
+        else:
+            columns = dict(zip(keys, map(_array, zip(*values, strict=True)), strict=True))
+    else:  # heterogeneous rows (a foreign writer): field by field
+        names = dict.fromkeys(k for r in rows for k in r)
+        columns = {k: _array(tuple(r.get(k) for r in rows)) for k in names}
+    return columns
 
 
 def events_table(t: Table) -> Table:
@@ -284,14 +311,17 @@ def _array(values: tuple) -> np.ndarray:
     return np.array(values, dtype=object)
 
 
+_NDIM, _DTYPE = operator.attrgetter("ndim"), operator.attrgetter("dtype")
+
+
 def _concat(parts: list[np.ndarray]) -> np.ndarray:
     if len(parts) == 1:
         return parts[0]
-    if any(p.ndim == 2 for p in parts):
+    if 2 in set(map(_NDIM, parts)):
         width = max(p.shape[1] if p.ndim == 2 else 0 for p in parts)
         parts = [p if p.ndim == 2 and p.shape[1] == width else _pad2(p, width) for p in parts]
         return np.concatenate(parts)
-    kinds = {p.dtype.kind for p in parts}
+    kinds = {d.kind for d in set(map(_DTYPE, parts))}
     if len(kinds) > 1 and "O" not in kinds:
         return np.concatenate([p.astype(float) for p in parts])
     return np.concatenate(parts)
@@ -305,6 +335,9 @@ def _pad2(p: np.ndarray, width: int) -> np.ndarray:
 
 
 def _gather_u64(arr: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    got = fast_u64_at(arr, offs)  # compiled: ~10x cheaper; None without it or with an offset out of arr
+    if got is not None:
+        return got
     return np.ascontiguousarray(arr[offs[:, None] + np.arange(8)]).view("<u8").ravel()
 
 
@@ -333,7 +366,8 @@ class _Walker:
         self.span = span
         self.defined_in_chunk = 0       # schema/channel records inside chunks (foreign writers)
         self._in_chunk = False
-        self._pending: tuple[bytes, list[tuple[int, np.ndarray]]] | None = None
+        # a chunk, and its MessageIndex records as read: (channel id, its (log time, offset) u64 pairs' bytes)
+        self._pending: tuple[bytes, list[tuple[int, bytes]]] | None = None
 
     def run(self, tables: bool = True) -> None:
         with open(self.path, "rb") as f:
@@ -395,8 +429,9 @@ class _Walker:
                         (nbytes,) = U32.unpack_from(mm, body + 2)
                         # a copy (bytes slice), never a view: no buffer export may outlive mm.close()
                         raw = mm[body + 6:body + 6 + (nbytes // 16) * 16]
-                        pairs = np.frombuffer(raw, dtype="<u8").reshape(-1, 2)
-                        self._pending[1].append((cid, pairs.astype(np.int64)))
+                        if len(raw) % 16:  # cut by the file's end: numpy's error, here, names this record
+                            np.frombuffer(raw, dtype="<u8").reshape(-1, 2)
+                        self._pending[1].append((cid, raw))
                     pos = end
                     continue
                 self._flush()
@@ -480,11 +515,14 @@ class _Walker:
                 self.defined_in_chunk += self._in_chunk
             pos += 9 + ln
 
-    def _records(self, buf: bytes, index: list[tuple[int, np.ndarray]] | None = None) -> None:
+    def _records(self, buf: bytes, index: list[tuple[int, bytes]] | None = None) -> None:
+        if self._walked(buf, index):
+            return
         arr = np.frombuffer(buf, dtype=np.uint8)
         o = None
         if index:
-            o = np.sort(np.concatenate([pairs[:, 1] for _, pairs in index]))
+            o = np.sort(np.concatenate([np.frombuffer(raw, dtype="<u8").reshape(-1, 2)[:, 1].astype(np.int64)
+                                        for _, raw in index]))
             if len(o) and (o[-1] + 31 > len(buf) or np.any(arr[o] != OP_MESSAGE)):
                 o = None  # an index that does not fit this chunk: walk it instead
         if o is not None:
@@ -503,22 +541,44 @@ class _Walker:
         self.log.records += len(o)
         ids, counts = np.unique(chan, return_counts=True)
         for cid, cnt in zip(ids.tolist(), counts.tolist(), strict=True):
-            self.channel_counts[cid] = self.channel_counts.get(cid, 0) + cnt
-            col = self.collectors.get(cid)
+            col = self._collector(cid, cnt)
             if col is None:
-                ch = self.log.channels.get(cid)
-                if ch is None or (self.wanted is not None and ch.topic not in self.wanted):
-                    continue
-                col = self.collectors[cid] = _Collector(ch.topic, ch.schema_name == EVENT_SCHEMA_NAME)
+                continue
             sel = o[chan == cid] if len(ids) > 1 else o
             lengths = _gather_u64(arr, sel + 1).astype(np.int64)
-            starts_l = (sel + 31).tolist()
-            ends_l = (sel + 9 + lengths).tolist()
             seq = None
             if col.sequence is not None:
                 seq = np.ascontiguousarray(arr[(sel + 11)[:, None] + np.arange(4)]).view("<u4").ravel().astype(np.int64)
-            col.add(_gather_u64(arr, sel + 15).astype(np.int64),
-                    [buf[a:b] for a, b in zip(starts_l, ends_l, strict=True)], seq)
+            col.add(_gather_u64(arr, sel + 15).astype(np.int64), buf, sel + 31, sel + 9 + lengths, seq)
+
+    def _collector(self, cid: int, count: int) -> _Collector | None:
+        """Counts a chunk's `count` messages of channel `cid`; its collector, or None when it is not wanted."""
+        self.channel_counts[cid] = self.channel_counts.get(cid, 0) + count
+        col = self.collectors.get(cid)
+        if col is None:
+            ch = self.log.channels.get(cid)
+            if ch is None or (self.wanted is not None and ch.topic not in self.wanted):
+                return None
+            col = self.collectors[cid] = _Collector(ch.topic, ch.schema_name == EVENT_SCHEMA_NAME)
+        return col
+
+    def _walked(self, buf: bytes, index: list[tuple[int, bytes]] | None) -> bool:
+        """The chunk's messages found by the compiled walker (fastcols.walk_chunk: what the numpy path below finds,
+        ~20 numpy calls a chunk fewer); False when it declines the chunk (then the path below reads it)."""
+        pairs = b"".join([raw for _, raw in index]) if index else b""
+        got = fast_walk_chunk(buf, pairs) if not index or pairs else None
+        if got is None:
+            return False
+        ids, counts, off, end, log_time, seq = got
+        self.log.records += len(off)
+        hi = 0
+        for cid, cnt in zip(ids, counts, strict=True):
+            lo, hi = hi, hi + cnt
+            col = self._collector(cid, cnt)
+            if col is None:
+                continue
+            col.add(log_time[lo:hi], buf, off[lo:hi] + 31, end[lo:hi], None if col.sequence is None else seq[lo:hi])
+        return True
 
     def _channel(self, buf: Any, pos: int) -> None:
         cid, sid = struct.unpack_from("<HH", buf, pos)
