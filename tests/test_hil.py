@@ -171,12 +171,18 @@ def test_external_drive_mode_runs_only_the_controller_and_reports_without_truth(
     # mechanics, not timing: a host stall may fault the controller early (then it sends zero torque to the end);
     # a real drive cannot pause, so this mode stays on the wall clock and any stall faults it, by design
     c = hil["controller"]
-    if hil["ticks_with_law"] <= 20 and (set(c["fault_bits"]) & {"ENCODER_TIMEOUT", "OVERRUN_LIMIT"}
-                                        or any("SYNC lost" in t for _, t in c["events"])):
+    stall_fault = bool(set(c["fault_bits"]) & {"ENCODER_TIMEOUT", "OVERRUN_LIMIT"}
+                       or any("SYNC lost" in t for _, t in c["events"]))
+    if hil["ticks_with_law"] <= 20 and stall_fault:
         pytest.xfail(f"a host stall faulted the wall-clock external-drive run after {hil['ticks_with_law']} ticks "
                      f"({c['fault_bits']}, {hil.get('host_stalls')})")
-    assert hil["ticks_with_law"] > 20 and hil["torque_frames"]["sent"] > 300, (hil["controller"],
-                                                                              hil.get("host_stalls"))
+    assert hil["ticks_with_law"] > 20, (hil["controller"], hil.get("host_stalls"))
+    if stall_fault and (hil.get("host_stalls") or {}).get("detected"):
+        # faulted by a stall the run's own detector saw, after the law ran: a torque went out on every law tick up
+        # to the fault (a clean-clone CI run: ENCODER_TIMEOUT after 199 ticks, 5 samples missed in a stall)
+        assert hil["torque_frames"]["sent"] >= hil["ticks_with_law"], (hil["controller"], hil.get("host_stalls"))
+    else:
+        assert hil["torque_frames"]["sent"] > 300, (hil["controller"], hil.get("host_stalls"))
     assert m["ground_truth"] is False and m["all_true_constraints_held"] is None
     assert "margin_delta1" in m["joints"][0] and "margin_delta2_true" not in m["joints"][0]
     drive = json.loads((tmp_path / "drive" / "emulator.json").read_text())
