@@ -376,8 +376,9 @@ def _get(doc, path):
     return doc
 
 
-def _cli_case(argv: list[str], timeout_s: float = 10.0) -> int:
-    """One in-process CLI call: its exit code; one line on stderr when it fails, no traceback, no hang."""
+def _cli_case(argv: list[str], timeout_s: float = 30.0) -> int:
+    """One in-process CLI call: its exit code; one line on stderr when it fails, no traceback, no hang (30 s: a
+    hang detector, not a speed test; one 0.01 s sim case took over 10 s at load 7)."""
     import contextlib
     import io
     import signal
