@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-BATCH_NS = 2_000_000
 
 
 def _cpu_us(fn, n: int, repeat: int = 5) -> float:
@@ -94,6 +93,9 @@ def price_writer(seconds: float) -> dict[str, dict[str, float]]:
     from tools import recording as ml
     from tools.recording.record_writer import RecordWriter
 
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_record_writer import feed_in_batches
+
     res = {}
     for kind, (_, dbc, nodes) in KINDS.items():
         recs = _stream(kind, seconds)
@@ -103,14 +105,7 @@ def price_writer(seconds: float) -> dict[str, dict[str, float]]:
                 decoder = ml.FrameDecoder(codec.DBC_PATH.with_name(dbc) if dbc else None, 8192, nodes)
                 w = RecordWriter(Path(d) / "run.mcap", decoder, "udp-netns", ml.CHUNK_SIZE, RUN_META)
                 c0 = time.process_time()
-                i = 0
-                while i < len(recs):
-                    end_t = recs[i][0] + BATCH_NS
-                    j = i
-                    while j < len(recs) and recs[j][0] < end_t:
-                        j += 1
-                    w.feed(recs[i:j])
-                    i = j
+                feed_in_batches(w, recs)
                 w.feed([], final=True)
                 w.sink.flush()
                 cpu = time.process_time() - c0

@@ -92,6 +92,18 @@ def items(profile: str, seconds: float, seed: int = 0) -> list[tuple[int, int, b
     return out
 
 
+def feed_in_batches(w: RecordWriter, recs: list[tuple[int, int, bytes]]) -> None:
+    """Feed the records in the 2 ms batches the receive process hands over (BATCH_NS of record time each)."""
+    i = 0
+    while i < len(recs):
+        end_t = recs[i][0] + BATCH_NS
+        j = i
+        while j < len(recs) and recs[j][0] < end_t:
+            j += 1
+        w.feed(recs[i:j])
+        i = j
+
+
 def run(profile: str, seconds: float, calls: bool) -> dict[str, float]:
     recs = items(profile, seconds)
     _, dbc, nodes = PROFILES[profile]
@@ -102,14 +114,7 @@ def run(profile: str, seconds: float, calls: bool) -> dict[str, float]:
         if prof:
             prof.enable()
         w = RecordWriter(Path(d) / "run.mcap", decoder, "udp-netns", ml.CHUNK_SIZE, RUN_META)
-        i = 0
-        while i < len(recs):  # the 2 ms batches the receive process hands over
-            end_t = recs[i][0] + BATCH_NS
-            j = i
-            while j < len(recs) and recs[j][0] < end_t:
-                j += 1
-            w.feed(recs[i:j])
-            i = j
+        feed_in_batches(w, recs)
         stats = w.close(None)
         if prof:
             prof.disable()
