@@ -247,3 +247,23 @@ def test_a_run_whose_controller_faulted_exits_1_unless_no_fail(tmp_path):
     assert r.returncode == 1 and "exit 1: controller FAULT" in r.stderr, r.stderr
     r = bsm("run", "--no-fail", *args, "--out", str(tmp_path / "b"))
     assert r.returncode == 0, r.stderr
+
+
+def test_join_logs_takes_the_last_truth_row_of_a_sample_and_skips_samples_without_one(paper):
+    """The tick log joined to the truth by sample index: a tick whose sample the emulator never logged has no row, a
+    sample logged twice joins its last row, the ticks that did not run the law (index -1) none."""
+    from firmware_py.runtime import TICK_COLUMNS
+    from plant_emulator.process import TRUTH_COLUMNS
+    from tools.hil.launcher import join_logs
+    from tools.sim.simulator import COLUMNS
+
+    ci, ti = TICK_COLUMNS.index, TRUTH_COLUMNS.index
+    ctrl = np.arange(6 * len(TICK_COLUMNS), dtype=float).reshape(6, -1)
+    ctrl[:, ci("sample_index")] = [3, -1, 7, 5, 3, 9]
+    truth = np.arange(4 * len(TRUTH_COLUMNS), dtype=float).reshape(4, -1) + 0.5
+    truth[:, ti("index")] = [5, 3, 7, 3]  # sample 3 twice (the later row wins), sample 9 never
+    rows = join_logs(paper, ctrl, truth)
+    assert rows.shape == (4, len(COLUMNS))
+    assert list(rows[:, COLUMNS.index("t")]) == list(ctrl[[0, 2, 3, 4], ci("t")])
+    assert list(rows[:, COLUMNS.index("q1")]) == list(truth[[3, 2, 0, 3], ti("q1")])
+    assert list(rows[:, COLUMNS.index("s2")]) == list(ctrl[[0, 2, 3, 4], ci("s2")])

@@ -46,3 +46,34 @@ def test_who_stalled_splits_the_emulator_alone_the_controller_alone_and_both():
     s = who_stalled(emu, ctl)
     assert s["emulator_alone"]["n"] == 2 and s["both"]["n"] == 1 and s["controller_alone"]["n"] == 1
     assert s["both"]["longest_ms"] == 5.0 and s["emulator_alone"]["longest_ms"] == 30.0
+
+
+def test_who_stalled_matches_the_sum_over_every_other_stall():
+    """The windowed search counts a stall as shared exactly when the plain sum over all the other process's stalls
+    does (long and zero-length stalls, exact and near coincidences, stalls far apart)."""
+    import random
+
+    from tools.hil.stalls import who_stalled
+
+    def reference(emulator_pauses, controller_stalls, slack_s=1e-3):
+        emu, ctl = sorted(emulator_pauses), sorted(controller_stalls)
+
+        def shared(a, others):
+            lo, hi = a[0] - slack_s, a[0] + a[1] + slack_s
+            return sum(max(0.0, min(hi, b[0] + b[1]) - max(lo, b[0])) for b in others) >= 0.5 * a[1]
+
+        return ([e for e in emu if shared(e, ctl)], [e for e in emu if not shared(e, ctl)],
+                [c for c in ctl if not shared(c, emu)])
+
+    rng = random.Random(3)
+    for _ in range(200):
+        def stalls(k):
+            return [(rng.uniform(0, 1), rng.choice((0.0, 0.001, rng.uniform(0, 0.01), rng.uniform(0, 0.3))))
+                    for _ in range(k)]
+        emu, ctl = stalls(rng.randint(0, 40)), stalls(rng.randint(0, 40))
+        ctl += [(t + rng.choice((0.0, 5e-4, -1e-3, 1e-3)), d) for t, d in emu[:4]]
+        both, emu_only, ctl_only = reference(emu, ctl)
+        s = who_stalled(emu, ctl)
+        assert (s["both"]["n"], s["emulator_alone"]["n"], s["controller_alone"]["n"]) == (
+            len(both), len(emu_only), len(ctl_only))
+        assert s["both"]["total_ms"] == round(1e3 * sum(d for _, d in both), 3)

@@ -9,6 +9,7 @@ followed one closely, so a constraint verdict or a fault can be read against the
 
 from __future__ import annotations
 
+import bisect
 from typing import Any
 
 import numpy as np
@@ -89,10 +90,18 @@ def who_stalled(emulator_pauses: list, controller_stalls: list, slack_s: float =
     overlaps a stall of the other (within `slack_s`: the two notice a common stall at slightly different times)."""
     emu = sorted((float(t), float(d)) for t, d in emulator_pauses)
     ctl = sorted((float(t), float(d)) for t, d in controller_stalls)
+    starts = {id(emu): [b[0] for b in emu], id(ctl): [b[0] for b in ctl]}
+    longest = {id(emu): max((b[1] for b in emu), default=0.0), id(ctl): max((b[1] for b in ctl), default=0.0)}
 
     def shared(a: tuple[float, float], others: list[tuple[float, float]]) -> bool:
+        # only the others that can overlap [lo, hi] (a start within the longest other's duration before lo, up
+        # to hi; a microsecond wider against rounding), in their sorted order: the others add 0.0 each, so the
+        # sum is the one over all of them, bit for bit, without a run of 4000 pauses costing 4000 x 4000 terms
         lo, hi = a[0] - slack_s, a[0] + a[1] + slack_s
-        cover = sum(max(0.0, min(hi, b[0] + b[1]) - max(lo, b[0])) for b in others)
+        st = starts[id(others)]
+        first = bisect.bisect_left(st, lo - longest[id(others)] - 1e-6)
+        last = bisect.bisect_right(st, hi + 1e-6)
+        cover = sum(max(0.0, min(hi, b[0] + b[1]) - max(lo, b[0])) for b in others[first:last])
         return cover >= 0.5 * a[1]
 
     both = [e for e in emu if shared(e, ctl)]
