@@ -15,7 +15,15 @@ from pathlib import Path
 from can_dbc.transport import bus_report, fast_receiver, filter_bus
 from firmware_py.loops import ClockMode
 from firmware_py.runtime import STATE_NAMES, TICK_COLUMNS, Firmware, FirmwareConfig
-from hil_contracts.process import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
+from hil_contracts.process import (
+    LogRows,
+    load,
+    main_guard,
+    on_stop_signals,
+    open_process_bus,
+    process_parser,
+    write_outputs,
+)
 from hil_contracts.rt import cpu_seconds, setup_realtime
 from hil_contracts.scenario import ConfigError
 from hil_contracts.telemetry import TelemetrySender
@@ -85,7 +93,8 @@ def run() -> int:
                   flush=True)
         fw.send_final_zero()
         bus.shutdown()
-        write_outputs(Path(args.out), "controller", fw.tick_rows(), TICK_COLUMNS, {
+        # the tick log as it is kept (LogRows: no numpy in this process; fw.tick_rows() is the same rows as an array)
+        write_outputs(Path(args.out), "controller", LogRows(fw.log, fw.logged, len(TICK_COLUMNS)), TICK_COLUMNS, {
             "counters": fw.counters.as_dict(), "overruns": fw.clock.overruns if fw.clock else 0,
             "final_state": STATE_NAMES[fw.state], "fault_bits": fw.fault_bits, "events": fw.events,
             "rt_setup": rt, "started": t0, "clock": clock.value if args.timing == "realtime" else "lockstep",

@@ -7,11 +7,12 @@ import contextlib
 import io
 import json
 import signal
+import struct
 import sys
+from array import array
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from can_dbc.transport import BusSpecError, open_bus
 from hil_contracts.args import OneLineParser
@@ -52,14 +53,40 @@ class LogWriteError(OSError):
     the one line and the process exits 1, after the final zero torque it has already sent."""
 
 
-def _npy_bytes(rows: np.ndarray) -> memoryview:
-    """The .npy file's bytes, written by one os-level write (np.save's own short write loses the errno: ENOSPC)."""
+@dataclass(frozen=True)
+class LogRows:
+    """A process's row log as it keeps it (array('d'), `rows` x `cols` doubles in row order), written to its .npy
+    without numpy: the controller and the emulator import numpy only to write this one file (~0.1 CPU-s of each
+    process's start, and its memory), so `npy()` writes the bytes np.save would write, header and all (format
+    1.0, the shape's growth room, 64-byte alignment; tests/test_process_outputs.py compares them with np.save)."""
+
+    buf: array
+    rows: int
+    cols: int
+
+    def npy(self) -> bytes:
+        order = "<" if sys.byteorder == "little" else ">"
+        header = f"{{'descr': '{order}f8', 'fortran_order': False, 'shape': ({self.rows}, {self.cols}), }}"
+        header += " " * (21 - len(repr(self.rows)))  # numpy's GROWTH_AXIS_MAX_DIGITS: room for a longer shape
+        pad = 64 - ((6 + 2 + 2 + len(header) + 1) % 64)
+        head = b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header) + 1 + pad) + header.encode("latin1")
+        data = memoryview(self.buf)[:self.rows * self.cols]
+        return head + b" " * pad + b"\n" + data.tobytes()
+
+
+def _npy_bytes(rows: Any) -> bytes | memoryview:
+    """The .npy file's bytes, written by one os-level write (np.save's own short write loses the errno: ENOSPC).
+    `rows`: a LogRows (no numpy needed) or a numpy array."""
+    if isinstance(rows, LogRows):
+        return rows.npy()
+    import numpy as np
+
     buf = io.BytesIO()
     np.save(buf, rows)
     return buf.getbuffer()
 
 
-def write_outputs(out: Path, name: str, rows: np.ndarray, columns: tuple[str, ...], info: dict) -> None:
+def write_outputs(out: Path, name: str, rows: Any, columns: tuple[str, ...], info: dict) -> None:
     """NAME.json (small: counters, events, the verdict's inputs) first, then NAME.npy. Each is written whole or not
     at all: on a failed write (ENOSPC, EDQUOT, EFBIG, EROFS) the partial file is removed, the other one is still
     tried, and a LogWriteError names what is missing; never a traceback from a full disk."""

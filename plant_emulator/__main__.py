@@ -9,7 +9,15 @@ from pathlib import Path
 from can_dbc.transport import bus_report, fast_receiver, filter_bus
 from hil_contracts.injection_spec import InjectionError
 from hil_contracts.injection_spec import parse as parse_injection
-from hil_contracts.process import load, main_guard, on_stop_signals, open_process_bus, process_parser, write_outputs
+from hil_contracts.process import (
+    LogRows,
+    load,
+    main_guard,
+    on_stop_signals,
+    open_process_bus,
+    process_parser,
+    write_outputs,
+)
 from hil_contracts.rt import cpu_seconds, setup_realtime
 from hil_contracts.telemetry import TelemetrySender
 from plant_emulator.process import TRUTH_COLUMNS, make_emulator
@@ -65,7 +73,8 @@ def run() -> int:
                 emu.run_realtime(args.duration)  # (a duration given: it ends by itself, unless a launcher runs it)
     finally:
         bus.shutdown()
-        write_outputs(Path(args.out), "emulator", emu.truth_rows(), TRUTH_COLUMNS, {
+        # the truth log as it is kept (LogRows: no numpy in this process; emu.truth_rows() is the same as an array)
+        write_outputs(Path(args.out), "emulator", LogRows(emu.truth, emu.rows, len(TRUTH_COLUMNS)), TRUTH_COLUMNS, {
             "counters": emu.c.as_dict(), "events": emu.events, "completed": completed,
             "profile": sc.bus.profile, **emu.report(), "injected": emu.injected, "cpu_s": cpu_seconds(),
             "bus_rx": bus_report(bus), "telemetry": {"sent": emu.telemetry.sent, "dropped": emu.telemetry.dropped}})
