@@ -17,10 +17,15 @@ import os
 import socket
 from dataclasses import dataclass
 from pathlib import Path
-
-import can
+from typing import TYPE_CHECKING
 
 from can_dbc.netns_id import HOST_NETNS_ENV, NETNS_ENV, current_netns, in_private_netns  # noqa: F401
+
+if TYPE_CHECKING:
+    import can
+
+# python-can is imported where a bus is opened or a frame built, not with this module: a process that only parses a
+# spec (the recorder on the udp-netns bus: tools.recording.host.listen_socket) never pays its ~0.14 CPU-s import
 
 DEFAULT_UDP_GROUP = "239.74.163.2"  # IPv4 multicast, routed to lo inside the private namespace
 
@@ -73,6 +78,8 @@ def parse_bus_spec(spec: str) -> BusSpec:
 def open_bus(spec: BusSpec | str, receive_own_messages: bool = False, fd: bool = False) -> can.BusABC:
     """Open the bus; every failure is a one-line BusSpecError. fd: SocketCAN in CAN FD mode (udp_multicast
     carries FD frames always)."""
+    import can
+
     if isinstance(spec, str):
         spec = parse_bus_spec(spec)
     try:
@@ -109,6 +116,8 @@ def send_only(bus: can.BusABC) -> None:
     SocketCAN a filter that matches nothing we use (extended id 0). Best effort: a bus without either is left."""
     import struct
 
+    import can
+
     mc = getattr(bus, "_multicast", None)
     sock = getattr(mc, "_socket", None)
     if sock is not None and getattr(mc, "ip_version", 4) == 4:
@@ -128,6 +137,8 @@ def send_only(bus: can.BusABC) -> None:
 def receive_only(bus: can.BusABC, ids: tuple[int, ...]) -> bool:
     """Kernel receive filters where the bus has them (SocketCAN can_filters): only these standard ids reach
     the process. Returns whether a filter was set (udp_multicast and the virtual bus have none)."""
+    import can
+
     if not (getattr(bus, "channel_info", "").startswith("socketcan") or type(bus).__name__ == "SocketcanBus"):
         return False
     try:
@@ -213,6 +224,8 @@ def fast_sender(bus: can.BusABC, timeout: float | None = None):  # noqa: ANN201 
     a frame), and a multicast send on loopback never waits (the kernel hands the datagram to every member at
     once); a full send buffer would be a failed send. Any other bus: the plain path with `timeout`. A failed send
     raises can.CanError, as there."""
+    import can
+
     tx, dest = getattr(bus, "_tx", None), getattr(bus, "_dest", None)
     if not isinstance(tx, socket.socket) or dest is None:
         def send(fid: int, data: bytes) -> None:

@@ -9,7 +9,6 @@ import platform
 import socket
 import struct
 import time
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +35,8 @@ def realtime_minus_monotonic_ns(samples: int = 7) -> int:
 
 
 def versions() -> dict[str, str]:
+    from importlib import metadata as importlib_metadata  # (~0.04 CPU-s: only where versions are recorded)
+
     out = {"python": platform.python_version(), "platform": platform.platform()}
     for dist in ("bsm-hil", "python-can", "cantools", "mcap", "numpy", "zstandard", "msgpack"):
         try:
@@ -126,3 +127,53 @@ def raise_priority(rt_priority: int) -> str:
         return "unchanged (no permission)"
 
 
+class ListenSocket:
+    """The udp-netns bus as the recorder hears it, without python-can: one UDP socket joined to the group with the
+    options python-can's udp_multicast sets on its own (SO_REUSEADDR and SO_REUSEPORT, SO_TIMESTAMPNS, bound to the
+    group's port, IP_ADD_MEMBERSHIP), and nothing sent. Why: the receive process reads that socket directly
+    (rx_ns.ns_reader, through `_multicast._socket` as on python-can's bus), so python-can would be imported (~0.14
+    CPU-s, a third of the process's start) only to open it. Only inside a private namespace, as open_bus."""
+
+    def __init__(self, group: str, port: int = 43113) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            sock.bind(("", port))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                            socket.inet_pton(socket.AF_INET, group) + struct.pack("@I", socket.INADDR_ANY))
+        except OSError:
+            sock.close()
+            raise
+        self._multicast = type("Multicast", (), {"_socket": sock, "group": group, "ip_version": 4,
+                                                  "timestamp_nanosecond": True})()
+        self.channel_info = f"udp_netns {group} (listen only, the recorder's)"
+
+    def fileno(self) -> int:
+        return self._multicast._socket.fileno()
+
+    def recv(self, timeout: float | None = None) -> None:  # noqa: ARG002 - (read through ns_reader, never here)
+        raise OSError("the recorder's udp-netns socket is read through its kernel-timestamp reader")
+
+    def shutdown(self) -> None:
+        self._multicast._socket.close()
+
+
+def listen_socket(spec: Any) -> ListenSocket | None:
+    """A ListenSocket for a udp-netns spec with an IPv4 group (msgpack there to parse its datagrams), else None
+    (the caller opens the bus with python-can, can_dbc.transport.open_bus)."""
+    from can_dbc.transport import DEFAULT_UDP_GROUP, in_private_netns
+
+    if getattr(spec, "kind", None) != "udp-netns" or not in_private_netns():
+        return None  # (outside a private namespace open_bus refuses, with its one line)
+    try:
+        import msgpack  # noqa: F401 - rx_ns parses the datagrams with it
+    except ImportError:
+        return None
+    group = spec.channel or DEFAULT_UDP_GROUP
+    try:
+        socket.inet_pton(socket.AF_INET, group)
+    except OSError:
+        return None  # an IPv6 group: python-can's bus
+    return ListenSocket(group)

@@ -185,7 +185,9 @@ class RecordWriter:
     def __init__(self, out: Path, decoder: ml.FrameDecoder, channel: str, chunk_size: int,
                  meta: dict[str, dict[str, str]], dbc: Path | None = None, live: Any = None,
                  status_tty: str | None = None, reserve_bytes: int = 0) -> None:
-        library = f"bsm-hil recorder {versions()['bsm-hil']}; MCAP writer {ml.McapSink.__module__}.McapSink"
+        # the version the receive process recorded in the metadata (versions() again here: ~0.05 CPU-s of imports)
+        version = meta.get("versions", {}).get("bsm-hil") or versions()["bsm-hil"]
+        library = f"bsm-hil recorder {version}; MCAP writer {ml.McapSink.__module__}.McapSink"
         if live is not None:  # the live view: the same messages, also to the Foxglove server (tools/recording/live.py)
             from tools.recording.live import LiveSink
 

@@ -59,6 +59,7 @@ from tools.recording.host import (
     TIMESPEC,
     bus_socket,
     enlarge_rcvbuf,
+    listen_socket,
     raise_priority,
     raise_unix_qlen,
     realtime_minus_monotonic_ns,
@@ -200,10 +201,9 @@ class Recorder:
 
     def _drain_bus(self, out: bytearray) -> int:
         """Everything the bus socket holds now (non-blocking) into `out`; returns how many frames."""
-        import can
-
         if self._read_ns is not None:
             return self._drain_ns(out)
+        import can
         bus = self.bus
         n = 0
         while True:
@@ -432,8 +432,11 @@ def run_record(args: argparse.Namespace) -> int:
     cpr = int(meta["run"]["encoder_cpr"]) if "encoder_cpr" in meta["run"] else None
     qlen = raise_unix_qlen() if args.telemetry else None
     telemetry_sock = None
-    try:
-        bus = open_bus(spec, fd=extra.get("arm_layout") == "fd")  # an arm over CAN FD: SocketCAN in FD mode
+    try:  # udp-netns: the group's socket without python-can (host.ListenSocket); any other bus: python-can's
+        bus = listen_socket(spec) or open_bus(spec, fd=extra.get("arm_layout") == "fd")  # (an arm's FD SocketCAN)
+    except OSError as e:
+        print(f"bsm-hil record: {spec}: cannot open ({e})", file=sys.stderr)
+        return 2
     except BusSpecError as e:
         print(f"bsm-hil record: {e}", file=sys.stderr)
         return 2
