@@ -70,6 +70,8 @@ class LogRows:
         header += " " * (21 - len(repr(self.rows)))  # numpy's GROWTH_AXIS_MAX_DIGITS: room for a longer shape
         pad = 64 - ((6 + 2 + 2 + len(header) + 1) % 64)
         head = b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header) + 1 + pad) + header.encode("latin1")
+        if len(self.buf) < self.rows * self.cols:  # (np.frombuffer's count would refuse it too)
+            raise ValueError(f"LogRows: {self.rows} x {self.cols} rows, but the log holds {len(self.buf)} values")
         data = memoryview(self.buf)[:self.rows * self.cols]
         return head + b" " * pad + b"\n" + data.tobytes()
 

@@ -27,3 +27,8 @@ def test_write_outputs_of_log_rows_loads_back_as_the_rows(tmp_path):
     write_outputs(tmp_path, "controller", LogRows(buf, 2, 13), tuple("abcdefghijklm"), {"counters": {}})
     got = np.load(tmp_path / "controller.npy")
     assert got.shape == (2, 13) and got.dtype == np.float64 and list(got.ravel()) == list(buf[:26])
+
+
+def test_log_rows_past_the_log_are_refused():
+    with pytest.raises(ValueError, match="3 x 13 rows, but the log holds 26"):
+        LogRows(array("d", [0.0] * 26), 3, 13).npy()
