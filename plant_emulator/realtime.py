@@ -20,6 +20,11 @@ plus delay_down, at the latest at the next SYNC's nominal instant (time after it
 plant runs the loop wakes at least every T/4, so its own stall is seen within a quarter period and the
 drives' watches (SYNC loss, the master's heartbeat) count only the silence the emulator observed awake.
 
+On the world clock a sample's send later than its instant (below the pause threshold) slips the world by its
+lateness (WorldClock.slip), so that the frame goes out delay_up after its sampling instant in world time: the
+emulator's own send path (timer wake-up, code, preemption) never adds to the loop's latency, the controller's
+does, all of it. A SYNC-triggered profile has no schedule to be late to (the master's SYNC re-anchors its world).
+
 A torque frame acts `delay_down` after its kernel arrival time (the modelled transport, not the moment the
 emulator got round to it), unless the world paused since (then from the pause) or the plant has already
 integrated past that instant (then at once).
@@ -104,6 +109,7 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
     prepared, pc1, pc2 = -1, 0, 0                    # sample index integrated ahead, and its counts
     control = getattr(prof, "period_control", None)  # the drive's own velocity/position loop (ODrive), if any
     sync_world = on_sync and clock.pauses_world      # the world advances one period per SYNC (CiA 402)
+    slip_sends = clock.pauses_world and not on_sync  # the world waits for a late send (WorldClock.slip)
     last_sync_w = -math.inf                          # world instant of the newest SYNC (sync_world)
     cycle_end = math.inf                             # its nominal successor's instant: a torque acts by then
     held: can.Message | None = None                  # a SYNC held until the pending sample is out (sync_world)
@@ -227,6 +233,16 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
             host.m_last = m
             host.sample_world[m & 0xFF] = next_sample
             host.last_sent_world = next_sample
+            if slip_sends:
+                # the emulator's own lateness at the send (the timer, the code since, a preemption; above the
+                # threshold check() has paused the world already) is not the world's: the world waits for the frame,
+                # which is then on the bus delay_up after its sampling instant, as on a real bus
+                now = monotonic()
+                late = now - mono(next_sample + d_up)
+                if late > 0.0:
+                    clock.slip(late)
+                    w = next_sample + d_up
+                    paused_at = max(paused_at, w)  # a frame that came meanwhile arrived at the send, as across a pause
             prof.send_sample(c1, c2, m)  # the frame first, the bookkeeping after it
             emu.log_truth(m, t_plant, c1, c2, int(mono(next_sample) * 1e9))
             if on_sync and w - next_sample - d_up > late_s:

@@ -13,6 +13,11 @@ the drives receive: a SYNC later than a period plus the threshold after the prev
 emulator's own pauses already taken out) means the master was stalled (alone, or with the emulator in a host
 stall): the excess is a world pause too (`pause_sync`), listed apart (`sync_pauses`), since it is the master's.
 
+A send that leaves later than its instant by less than the threshold (the emulator's own send path: the timer's
+wake-up, the code before the system call, a preemption in between) is a world pause too, a `slip` (`send_slips`,
+`send_slipped_s`), counted apart and never listed: the frame is then on the bus `delay_up` after its sampling
+instant in world time, as on a real bus, instead of carrying the emulator's lateness into the loop's latency.
+
 `WallClock` (threshold infinite) is the strict mode: the world runs on through a stall; the emulator then skips
 the samples it could not take (counted) and the plant integrates the elapsed time.
 """
@@ -27,7 +32,7 @@ MAX_LISTED = 5000  # pauses kept with their times (all are counted; CiA 402 has 
 
 class WorldClock:
     __slots__ = ("t0", "paused", "threshold", "pauses", "count", "longest", "epoch_minus_mono", "sync_pauses",
-                 "sync_count", "sync_paused")
+                 "sync_count", "sync_paused", "slips", "slipped")
 
     def __init__(self, t0: float, threshold_s: float) -> None:
         self.t0 = t0
@@ -40,6 +45,8 @@ class WorldClock:
         self.sync_pauses: list[tuple[float, float]] = []  # the master's SYNC late: (epoch at its start, s)
         self.sync_count = 0
         self.sync_paused = 0.0
+        self.slips = 0            # sends the world waited for (slip): counted, never listed
+        self.slipped = 0.0
 
     @property
     def pauses_world(self) -> bool:
@@ -67,6 +74,12 @@ class WorldClock:
         if len(self.pauses) < MAX_LISTED:
             self.pauses.append((start + self.epoch_minus_mono, length))
 
+    def slip(self, length: float) -> None:
+        """The world waits `length` s for a send of the emulator's that is late by less than the threshold."""
+        self.paused += length
+        self.slips += 1
+        self.slipped += length
+
     def anchor(self, mono: float, world: float) -> None:
         """World instant `world` is monotonic `mono` from now on (a SYNC read: the master's grid), the pauses
         counted so far unchanged: the origin moves, not the pause total."""
@@ -93,9 +106,9 @@ class WorldClock:
         wall = now - self.t0
         return {"mode": "world" if self.pauses_world else "wall",
                 "pause_threshold_s": self.threshold if self.pauses_world else None,
-                "pauses": self.count, "paused_s": self.paused, "longest_pause_s": self.longest,
+                "pauses": self.count, "paused_s": self.paused - self.slipped, "longest_pause_s": self.longest,
                 "real_time_factor": (wall - self.paused) / wall if wall > 0 else None,
-                "pause_list": self.pauses,
+                "pause_list": self.pauses, "send_slips": self.slips, "send_slipped_s": self.slipped,
                 **({"sync_pauses": self.sync_count, "sync_paused_s": self.sync_paused,
                     "sync_pause_list": self.sync_pauses} if self.sync_count else {})}
 
