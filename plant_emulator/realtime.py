@@ -21,9 +21,10 @@ plant runs the loop wakes at least every T/4, so its own stall is seen within a 
 drives' watches (SYNC loss, the master's heartbeat) count only the silence the emulator observed awake.
 
 On the world clock a sample's send later than its instant (below the pause threshold) slips the world by its
-lateness (WorldClock.slip), so that the frame goes out delay_up after its sampling instant in world time: the
-emulator's own send path (timer wake-up, code, preemption) never adds to the loop's latency, the controller's
-does, all of it. A SYNC-triggered profile has no schedule to be late to (the master's SYNC re-anchors its world).
+lateness (WorldClock.slip), so that the frame is on the bus delay_up after its sampling instant in world time
+(when it went: the kernel's transmit stamp, plant_emulator.tx_stamps): the emulator's own send path (timer
+wake-up, code, system call, preemption) never adds to the loop's latency, the controller's does, all of it. A
+SYNC-triggered profile has no schedule to be late to (the master's SYNC re-anchors its world).
 
 A torque frame acts `delay_down` after its kernel arrival time (the modelled transport, not the moment the
 emulator got round to it), unless the world paused since (then from the pause) or the plant has already
@@ -39,6 +40,7 @@ from typing import TYPE_CHECKING
 from can_dbc.cia402 import SYNC_ID
 from can_dbc.codec import ENABLE_ID
 from plant_emulator.drive_host import OFF, SYNC, TORQUE
+from plant_emulator.tx_stamps import tx_stamper
 from plant_emulator.world_clock import WorldClock
 
 if TYPE_CHECKING:
@@ -49,6 +51,8 @@ IDLE_WAKE_S = 0.01  # longest sleep with no event scheduled
 SPIN_MIN_S = 20e-6  # the least a send's wake-up comes early (SpinMargin)
 SPIN_ABOVE_S = 10e-6  # ... and how far above the latest timer lateness seen
 SPIN_DECAY_S = 20e-9  # that lateness forgets by this much per send (20 us a second at 1 kHz)
+LEAD_PULL = 0.05     # world clock: the fraction of the slips so far the next send's lead takes back
+LEAD_MAX_S = 100e-6  # ... and the most a send starts early
 
 
 class SpinMargin:
@@ -110,6 +114,8 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
     control = getattr(prof, "period_control", None)  # the drive's own velocity/position loop (ODrive), if any
     sync_world = on_sync and clock.pauses_world      # the world advances one period per SYNC (CiA 402)
     slip_sends = clock.pauses_world and not on_sync  # the world waits for a late send (WorldClock.slip)
+    tx_stamp = tx_stamper(emu._send, clock.epoch_minus_mono) if slip_sends else None  # when a frame left
+    lead = send_cost = 0.0                           # how early a send's system call starts; its mean time
     last_sync_w = -math.inf                          # world instant of the newest SYNC (sync_world)
     cycle_end = math.inf                             # its nominal successor's instant: a torque acts by then
     held: can.Message | None = None                  # a SYNC held until the pending sample is out (sync_world)
@@ -183,13 +189,13 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
         if held is not None:
             msg, held = held, None  # a SYNC that came before the previous one's sample went out: handled after it
         else:
-            timed = wake - w - spin if send_next else 0.0
+            timed = wake - w - spin - lead if send_next else 0.0
             msg = (recv(timed if timed > 0.0 else 0.0) if send_next
                    else recv(wake - w if wake > w else 0.0))
         if msg is None and send_next:
             # a sample is sent at its instant, not a timer's wake-up latency after it: woken `spin` early, the
             # remainder is spun (tens of microseconds a period)
-            t_send = mono(wake)
+            t_send = mono(wake) - lead  # (the system call starts `lead` early: its frame is on the bus on time)
             t_spin = monotonic()
             if timed > 0.0:  # a timer wait: how late it woke sets the next margin
                 spin = margin.woke(t_spin - (t_send - spin))
@@ -221,7 +227,7 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
             m += n
             emu.c.samples_skipped += n
             next_sample += n * period
-        if w >= next_sample + d_up or (force and next_sample != math.inf):
+        if w >= next_sample + d_up - lead or (force and next_sample != math.inf):
             force = False
             t_plant = next_sample - origin if host.started else 0.0
             if prepared != m:
@@ -233,17 +239,32 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
             host.m_last = m
             host.sample_world[m & 0xFF] = next_sample
             host.last_sent_world = next_sample
-            if slip_sends:
-                # the emulator's own lateness at the send (the timer, the code since, a preemption; above the
-                # threshold check() has paused the world already) is not the world's: the world waits for the frame,
-                # which is then on the bus delay_up after its sampling instant, as on a real bus
-                now = monotonic()
-                late = now - mono(next_sample + d_up)
-                if late > 0.0:
-                    clock.slip(late)
-                    w = next_sample + d_up
-                    paused_at = max(paused_at, w)  # a frame that came meanwhile arrived at the send, as across a pause
+            t_call = monotonic()
             prof.send_sample(c1, c2, m)  # the frame first, the bookkeeping after it
+            if slip_sends:
+                # the emulator's own lateness in putting the frame on the bus (the timer, the code, the system call,
+                # a preemption; above the threshold check() has paused the world already) is not the world's: the
+                # world waits for the frame, which is then on the bus delay_up after its sampling instant, as on a
+                # real bus. When it went: the kernel's transmit stamp, else (no stamps) the call's time
+                t_bus = tx_stamp() if tx_stamp is not None else None
+                # The next send starts `lead` early: the system call's own time (its mean, call -> transmit stamp),
+                # plus a pull on the slips so far, so that they average out (slips both ways, none kept): the world
+                # stays on the monotonic grid, as without slips, instead of drifting by their mean every period
+                # (measured: 26 us a period, the loop's phase then swept through the other 1 kHz loops of a shared
+                # CPU and 1.5 % of the controller's ticks met one)
+                due_send = mono(next_sample + d_up)
+                late = (t_call if t_bus is None else t_bus) - due_send
+                if late > late_s:
+                    clock.pause(due_send, late)  # descheduled in the send itself: a stall, listed as one
+                else:
+                    clock.slip(late)
+                    if t_bus is not None:
+                        send_cost += 0.05 * (t_bus - t_call - send_cost)
+                    lead = min(max(send_cost + LEAD_PULL * clock.slipped, 0.0), LEAD_MAX_S)
+                now = monotonic()
+                w = world(now)
+                if late > 0.0:
+                    paused_at = max(paused_at, next_sample + d_up)  # a frame that came meanwhile: at the send
             emu.log_truth(m, t_plant, c1, c2, int(mono(next_sample) * 1e9))
             if on_sync and w - next_sample - d_up > late_s:
                 # sent later than its SYNC asked: the emulator was descheduled (nothing is skipped on this path, so

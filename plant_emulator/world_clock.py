@@ -13,10 +13,11 @@ the drives receive: a SYNC later than a period plus the threshold after the prev
 emulator's own pauses already taken out) means the master was stalled (alone, or with the emulator in a host
 stall): the excess is a world pause too (`pause_sync`), listed apart (`sync_pauses`), since it is the master's.
 
-A send that leaves later than its instant by less than the threshold (the emulator's own send path: the timer's
-wake-up, the code before the system call, a preemption in between) is a world pause too, a `slip` (`send_slips`,
-`send_slipped_s`), counted apart and never listed: the frame is then on the bus `delay_up` after its sampling
-instant in world time, as on a real bus, instead of carrying the emulator's lateness into the loop's latency.
+A sample's frame that reached the bus off its instant by less than the threshold (the emulator's own send path: the
+timer's wake-up, the code, the system call, a preemption in between) moves the world by that much, a `slip`
+(`send_slips`, `send_slipped_s` net; late: the world waits, early: it steps on), counted apart and never listed:
+the frame is then on the bus `delay_up` after its sampling instant in world time, as on a real bus, instead of
+carrying the emulator's lateness into the loop's latency (plant_emulator.realtime keeps the slips' sum near zero).
 
 `WallClock` (threshold infinite) is the strict mode: the world runs on through a stall; the emulator then skips
 the samples it could not take (counted) and the plant integrates the elapsed time.
@@ -75,7 +76,8 @@ class WorldClock:
             self.pauses.append((start + self.epoch_minus_mono, length))
 
     def slip(self, length: float) -> None:
-        """The world waits `length` s for a send of the emulator's that is late by less than the threshold."""
+        """A send of the emulator's reached the bus `length` s after its instant (< the threshold; negative: before
+        it): the world waits that long (or steps on)."""
         self.paused += length
         self.slips += 1
         self.slipped += length
