@@ -246,7 +246,7 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
                 # a preemption; above the threshold check() has paused the world already) is not the world's: the
                 # world waits for the frame, which is then on the bus delay_up after its sampling instant, as on a
                 # real bus. When it went: the kernel's transmit stamp, else (no stamps) the call's time
-                t_bus = tx_stamp() if tx_stamp is not None else None
+                t_bus = tx_stamp(t_call) if tx_stamp is not None else None
                 # The next send starts `lead` early: the system call's own time (its mean, call -> transmit stamp),
                 # plus a pull on the slips so far, so that they average out (slips both ways, none kept): the world
                 # stays on the monotonic grid, as without slips, instead of drifting by their mean every period

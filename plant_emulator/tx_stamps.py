@@ -13,7 +13,6 @@ send, off the loop's critical path (the controller, woken by the frame, runs fir
 
 from __future__ import annotations
 
-import select
 import socket
 import struct
 from collections.abc import Callable
@@ -25,35 +24,34 @@ TX_FLAGS = (1 << 1) | (1 << 4) | (1 << 11)
 _TS = struct.Struct("@ll")  # the first of scm_timestamping's three timespecs: the software stamp
 
 
-def tx_stamper(send: object, epoch_minus_mono: float) -> Callable[[], float | None] | None:
-    """For a sender with a `socket` (can_dbc.transport.fast_sender on the udp bus): a function returning the
-    CLOCK_MONOTONIC time [s] of the newest frame it transmitted since the last call (None if none), draining every
-    stamp queued (status frames too). None when the socket or the kernel gives no transmit stamps."""
+def tx_stamper(send: object, epoch_minus_mono: float) -> Callable[[float], float | None] | None:
+    """For a sender with a `socket` (can_dbc.transport.fast_sender on the udp bus): a function `sent_since(t)`
+    returning the CLOCK_MONOTONIC time [s] of the first frame it transmitted at or after monotonic `t` (None if
+    none), dropping the older stamps queued before it (status frames sent since the last call). One system call in
+    most periods: the queue is read in order until that frame's stamp, never polled. None when the socket or the
+    kernel gives no transmit stamps."""
     sock = getattr(send, "socket", None)
     errqueue = getattr(socket, "MSG_ERRQUEUE", None)
-    if not isinstance(sock, socket.socket) or errqueue is None or not hasattr(select, "poll"):
+    if not isinstance(sock, socket.socket) or errqueue is None:
         return None
     try:
         sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPING, TX_FLAGS)
     except OSError:
         return None
-    poller = select.poll()
-    poller.register(sock, 0)  # POLLERR (a stamp queued on the error queue) is always reported
-    recvmsg, poll = sock.recvmsg, poller.poll
+    recvmsg = sock.recvmsg
 
-    def newest() -> float | None:
-        t = None
-        for _ in range(16):  # (a period queues one or two: the sample, a status frame)
-            if not poll(0):
-                break
+    def sent_since(since: float) -> float | None:
+        for _ in range(64):  # (a bound: one stamp a frame sent since the last call, a few a period)
             try:
                 _, anc, _, _ = recvmsg(0, 128, errqueue)
-            except OSError:  # (nothing queued after all, or another error of the socket: no stamp)
-                break
+            except OSError:  # nothing (more) queued: BlockingIOError, an error queue never blocks
+                return None
             for level, kind, v in anc:
                 if level == socket.SOL_SOCKET and kind == SCM_TIMESTAMPING and len(v) >= _TS.size:
                     sec, nsec = _TS.unpack_from(v)
                     t = sec + nsec * 1e-9 - epoch_minus_mono
-        return t
+                    if t >= since - 1e-6:  # (the float conversion's rounding, not a margin: an older frame left
+                        return t           # an iteration of the loop before the call at least)
+        return None
 
-    return newest
+    return sent_since

@@ -1,6 +1,6 @@
 """The emulator's send slips (plant_emulator.world_clock.WorldClock.slip) and the kernel transmit stamps that time
 them (plant_emulator.tx_stamps): a slip moves the world by its length both ways and is counted apart from the
-pauses; a stamp is the monotonic instant of the newest frame a socket transmitted, one per send, drained."""
+pauses; a stamp is the monotonic instant a frame left its socket, the first one since a given instant."""
 
 from __future__ import annotations
 
@@ -45,17 +45,19 @@ def test_the_stamp_is_the_newest_sends_instant_on_the_monotonic_clock() -> None:
     tx.setblocking(False)
     try:
         send = _Sender(tx, rx.getsockname())
-        newest = tx_stamper(send, time.time() - time.monotonic())
-        assert newest is not None
-        assert newest() is None  # nothing sent yet
+        sent_since = tx_stamper(send, time.time() - time.monotonic())
+        assert sent_since is not None
+        assert sent_since(0.0) is None  # nothing sent yet
+        send(b"status")
+        time.sleep(0.002)
         before = time.monotonic()
-        send(b"first")
-        send(b"second")
+        send(b"sample")
         after = time.monotonic()
-        t = newest()
-        assert t is not None and before - 1e-3 <= t <= after + 1e-3  # (the clocks' offset is read once)
-        assert newest() is None  # both stamps drained: the newest returned, none left
-        assert rx.recv(64) == b"first" and rx.recv(64) == b"second"  # the datagrams themselves are unchanged
+        t = sent_since(before)
+        # the sample's stamp, the status frame's (2 ms older) dropped; the clocks' offset is read once: 1 ms
+        assert t is not None and before - 1e-3 <= t <= after + 1e-3
+        assert sent_since(0.0) is None  # both read: none left
+        assert rx.recv(64) == b"status" and rx.recv(64) == b"sample"  # the datagrams themselves are unchanged
     finally:
         rx.close()
         tx.close()
