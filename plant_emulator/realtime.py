@@ -116,6 +116,7 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
     slip_sends = clock.pauses_world and not on_sync  # the world waits for a late send (WorldClock.slip)
     tx_stamp = tx_stamper(emu._send, clock.epoch_minus_mono) if slip_sends else None  # when a frame left
     lead = send_cost = 0.0                           # how early a send's system call starts; its mean time
+    slip_end, slip_len, slip_w = -math.inf, 0.0, 0.0  # the newest slip: its end (mono), length, world instant
     last_sync_w = -math.inf                          # world instant of the newest SYNC (sync_world)
     cycle_end = math.inf                             # its nominal successor's instant: a torque acts by then
     held: can.Message | None = None                  # a SYNC held until the pending sample is out (sync_world)
@@ -261,10 +262,10 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
                     if t_bus is not None:
                         send_cost += 0.05 * (t_bus - t_call - send_cost)
                     lead = min(max(send_cost + LEAD_PULL * clock.slipped, 0.0), LEAD_MAX_S)
-                now = monotonic()
+                # this iteration's world time on the new grid, at its own `now`: a stall since (even the controller
+                # woken by this frame runs first) is the next check()'s, never world time read here
                 w = world(now)
-                if late > 0.0:
-                    paused_at = max(paused_at, next_sample + d_up)  # a frame that came meanwhile: at the send
+                slip_end, slip_len, slip_w = due_send + late, late, next_sample + d_up
             emu.log_truth(m, t_plant, c1, c2, int(mono(next_sample) * 1e9))
             if on_sync and w - next_sample - d_up > late_s:
                 # sent later than its SYNC asked: the emulator was descheduled (nothing is skipped on this path, so
@@ -292,7 +293,11 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
         if msg is not None:
             if msg.arbitration_id == ENABLE_ID and not supervised:
                 supervised = not msg.is_extended_id
-            arrival = max(w - (now - clock.arrival_mono(msg.timestamp, now)), paused_at)
+            a_mono = clock.arrival_mono(msg.timestamp, now)
+            arrival = w - (now - a_mono)
+            if a_mono < slip_end:  # it came before the newest send was on the bus: before or within that slip
+                arrival = min(arrival + slip_len, slip_w)
+            arrival = max(arrival, paused_at)
             code = frame(msg, w, now)
             if code == TORQUE:
                 if not host.started and prof.start_ok:
