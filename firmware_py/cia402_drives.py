@@ -23,10 +23,13 @@ from __future__ import annotations
 
 import struct
 import time
+from typing import Any
+
+import can
 
 from can_dbc import cia402 as co
 from can_dbc import codec
-from firmware_py.bus_io import node_list
+from firmware_py.bus_io import Counters, node_list
 
 _WAITING, _ENABLED, _FAULT = codec.STATE_WAITING_ENCODER, codec.STATE_ENABLED, codec.STATE_FAULT
 
@@ -56,7 +59,58 @@ class Cia402Error(Exception):
 
 
 class Cia402Management:
-    """Start-up, supervision and shut-down of the drives, one per joint (see the module docstring)."""
+    """Start-up, supervision and shut-down of the drives, one per joint (see the module docstring).
+
+    The master's state both halves use is declared here, typed, and set by Cia402BusIO.__init__: compiled (mypyc,
+    docs/compiled.md), each is a C field of the one object, and the bus, the frames and the callbacks are `Any`
+    where they cross (a can.BusABC or the dry run's ListenOnlyBus; a can.Message or the reader's Frame)."""
+
+    bus: Any
+    recv: Any                 # bus.recv, or the process' faster reader of the same bus
+    send_frame: Any           # (fid, data) -> None
+    event: Any                # (text) -> None: the Firmware's event log
+    c: Counters
+    cfg: Any
+    od: Any                   # the EDS' object dictionary: {(index, sub): entry}
+    nodes: tuple[int, ...]
+    n_axes: int
+    cycle_s: float
+    dry_run: bool
+    lockstep: bool
+    started: bool
+    ready: bool
+    reanchor: bool
+    enable_wanted: bool
+    estop: bool
+    sample_index: int
+    last_counter: int
+    rated_mnm: int
+    max_permille: tuple[int, ...]
+    statusword: list[int]
+    drive_state: list[int]
+    cw: list[int]
+    last_torque: tuple[int, ...]
+    emcy: list[tuple[int, int, int]]
+    _tpdo_since_start: list[bool]
+    hb_state: list[int]
+    hb_mono: list[float]
+    hb_stalled: list[float]
+    own_stalled_s: float
+    syncs: int
+    _tpdo_n: list[int]
+    _sync0: int
+    _pair_n: int
+    _start_mono: float
+    _prev_state: int
+    _reset_allowed: bool
+    _sdo_wait: tuple[int, int, int] | None
+    _sdo_reply: bytes | None
+    _rpdo_id: tuple[int, ...]
+    _sent: dict[int, bytes]
+    _sent_nmt: set[bytes]
+
+    def handle(self, msg: Any) -> None:
+        raise NotImplementedError  # Cia402BusIO.handle: the SDO exchange reads its answers through it
 
     def service(self, state: int) -> str | None:
         """Start-up / shut-down / health of the drives; a returned reason faults the Firmware."""
@@ -136,20 +190,19 @@ class Cia402Management:
             cmd, payload = 0x40, b"\0\0\0\0"
         else:
             cmd, payload = 0x23 | ((4 - e.size) << 2), struct.pack("<" + e.fmt, value).ljust(4, b"\0")
-        self._sdo_wait, self._sdo_reply = (j, index, sub), None
+        self._expect_sdo((j, index, sub))
         try:
             self._send(co.SDO_RX_BASE + n, struct.pack("<BHB4s", cmd, index, sub, payload))
             wait = LOCKSTEP_SDO_TIMEOUT_S if self.lockstep else SDO_TIMEOUT_S
             deadline = time.monotonic() + wait
-            while self._sdo_reply is None:
+            while (reply := self._sdo_answer()) is None:
                 left = deadline - time.monotonic()
                 msg = self.recv(left) if left > 0 else None
                 if msg is None:
                     raise Cia402Error(f"cia402: node {n}: SDO {what} {name}: no answer in {wait:g} s")
                 self.handle(msg)
-            reply = self._sdo_reply
         finally:
-            self._sdo_wait = None
+            self._expect_sdo(None)
         if reply[0] == 0x80:
             code = struct.unpack_from("<I", reply, 4)[0]
             raise Cia402Error(f"cia402: node {n}: SDO {what} {name} aborted: 0x{code:08X} "
@@ -161,6 +214,14 @@ class Cia402Management:
         if reply[0] & 0xE3 != 0x43:
             raise Cia402Error(f"cia402: node {n}: SDO {what} {name}: not an expedited answer (0x{reply[0]:02X})")
         return struct.unpack_from("<" + e.fmt, reply, 4)[0]
+
+    def _expect_sdo(self, request: tuple[int, int, int] | None) -> None:
+        """The (axis, index, sub) whose answer handle() keeps (None: none). A method, not an assignment in sdo():
+        compiled, the attribute set to None there would be read back as None while handle() fills it in."""
+        self._sdo_wait, self._sdo_reply = request, None
+
+    def _sdo_answer(self) -> bytes | None:
+        return self._sdo_reply
 
     def _startup(self) -> None:
         self.ready = False
@@ -252,3 +313,18 @@ class Cia402Management:
         self.ready = False
         self.event(f"cia402: shut-down ({why}): zero torque + disable operation -> NMT pre-operational on nodes "
                    f"{', '.join(map(str, self.nodes))}")
+
+    # --- frames out (the cycle's and the management's) ----------------------------------------------------------
+    def _send_rpdo(self, *permille: int) -> None:
+        for j, p in enumerate(permille):
+            self._send(self._rpdo_id[j], co.encode_rpdo1(self.cw[j], p))
+        self.last_torque = permille
+
+    def _send(self, fid: int, data: bytes) -> None:
+        self._sent[fid] = data
+        if fid == co.NMT_ID:
+            self._sent_nmt.add(data)
+        try:
+            self.send_frame(fid, data)
+        except can.CanError:
+            self.c.send_errors += 1

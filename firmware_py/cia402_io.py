@@ -28,15 +28,12 @@ from __future__ import annotations
 import math
 import struct
 import time
-from collections.abc import Callable
 from typing import Any
-
-import can
 
 from can_dbc import cia402 as co
 from can_dbc import codec
-from can_dbc.udp_wire import fast_sender
-from firmware_py.bus_io import publish_axis_pair
+from can_dbc.transport import fast_sender
+from firmware_py.bus_io import Counters, publish_axis_pair
 from firmware_py.cia402_drives import (  # noqa: F401 - re-exported: the names a user of the master imports
     HEARTBEAT_LOST,
     HEARTBEAT_MS,
@@ -59,7 +56,12 @@ TPDO_WAIT = 0.75
 # assumes samples on the period grid (within plausibility.sample_jitter_s, 0.1 ms); a SYNC normally leaves
 # within 50 us (p99.9) of its deadline; a quarter period off (at 1 rad/s 0.25 mrad, ~5 LSB) is a host stall
 SYNC_LATE = 0.25
+_MASTER_HB_ID, _MASTER_HB = co.HEARTBEAT_BASE + co.MASTER_ID, bytes((co.NMT_OPERATIONAL,))  # sent every status
 OWN_STALL_S = 0.0005  # world clock: a wake-up later than this past its timeout is this process' own stall
+
+def _no_event(text: str) -> None:
+    """The event log of a master made without one."""
+
 
 def _mono(epoch_s: float, now: float) -> float:
     """A frame's kernel receive time (epoch s) on CLOCK_MONOTONIC (now if unknown or in the future)."""
@@ -75,18 +77,20 @@ class Cia402BusIO(Cia402Management):
     sync_master = True   # the controller produces SYNC: the loop is the bus's clock (firmware_py.loops)
     world = False        # world clock (emulation): set by firmware_py.loops.WallClockTicks(world=True)
 
-    def __init__(self, bus: can.BusABC, counters: Any, cfg: Any, event: Callable[[str], None] | None = None,
+    def __init__(self, bus: Any, counters: Counters, cfg: Any, event: Any = None,
                  dry_run: bool = False, period_s: float | None = None,
-                 torque_limit: tuple[float, ...] = (32.767, 32.767)) -> None:
+                 torque_limit: Any = (32.767, 32.767)) -> None:
         self.bus = bus
         self.recv = bus.recv
-        self.send_frame = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
+        # the project's udp bus: its datagram without can.Message, from a non-blocking duplicate of its socket (no
+        # poll() before each of the three or four sends a period); any other bus: its send
+        self.send_frame = fast_sender(bus, timeout=0.0005)
         self.c = counters
         self.cfg = cfg
-        self.period_s = period_s
-        self.cycle_s = period_s or 0.001
-        self.nodes = tuple(cfg.node_ids)
-        self.event = event or (lambda text: None)
+        self.period_s: float | None = period_s
+        self.cycle_s = float(period_s or 0.001)
+        self.nodes = tuple(int(n) for n in cfg.node_ids)
+        self.event = event or _no_event
         self.dry_run = dry_run
         self.lockstep = False  # set by firmware_py.loops.LockstepTicks
         na = self.n_axes = len(self.nodes)
@@ -112,8 +116,10 @@ class Cia402BusIO(Cia402Management):
         # udp_multicast loops our own frames back: the per-cycle ones (SYNC, RPDO1, our heartbeat) are dropped in
         # the kernel (a second master's too, there: only SocketCAN shows those); NMT and SDO requests are rare
         # from us, so they come through and a second master's are counted (our echoes are told by _sent)
-        self.OWN_IDS = () if dry_run else (co.SYNC_ID, co.HEARTBEAT_BASE + co.MASTER_ID, *self._rpdo_id)
-        self.RX_IDS = (*self._dispatch, codec.ENABLE_ID, codec.ESTOP_ID)  # SocketCAN: other masters' ids too
+        self.OWN_IDS: tuple[int, ...] = () if dry_run else (co.SYNC_ID, co.HEARTBEAT_BASE + co.MASTER_ID,
+                                                             *self._rpdo_id)
+        # SocketCAN: other masters' ids too
+        self.RX_IDS: tuple[int, ...] = (*self._dispatch, codec.ENABLE_ID, codec.ESTOP_ID)
         self._pos = [0] * na
         self._t = [0.0] * na
         self._new = [False] * na
@@ -163,7 +169,7 @@ class Cia402BusIO(Cia402Management):
         self._sent_nmt: set[bytes] = set()          # every NMT command sent (a few)
 
     # --- read() ------------------------------------------------------------------------------
-    def handle(self, msg: can.Message) -> None:
+    def handle(self, msg: Any) -> None:
         """Classify one received frame; never raises."""
         fid = msg.arbitration_id
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
@@ -230,16 +236,14 @@ class Cia402BusIO(Cia402Management):
             return
         if by_count:
             self.c.encoder_ok += 1
-            self.statusword[j] = v[0]
-            self.drive_state[j] = co.state_of(v[0])
+            self._status(j, v[0])
             self._tpdo_since_start[j] = True
             self._world_pair()
             return
         if self._new[j]:
             self.c.encoder_superseded += 1
         self.c.encoder_ok += 1
-        self.statusword[j] = v[0]
-        self.drive_state[j] = co.state_of(v[0])
+        self._status(j, v[0])
         self._tpdo_since_start[j] = True
         self._pos[j] = v[1]
         self._t[j] = t
@@ -247,6 +251,13 @@ class Cia402BusIO(Cia402Management):
         if all(self._new):
             # realtime: the pair answers our newest SYNC (sample m is SYNC m, as the drive latched it)
             publish_axis_pair(self, None if self.lockstep or self.syncs == 0 else self.syncs - 1)
+
+    def _status(self, j: int, sw: int) -> None:
+        """Drive j's statusword, and the state it shows (CiA 402 table 30) when it changed: the same word every
+        period once enabled, and the state of the initial 0 is NOT READY, as set."""
+        if sw != self.statusword[j]:
+            self.statusword[j] = sw
+            self.drive_state[j] = co.state_of(sw)
 
     def _world_pair(self) -> None:
         """World clock: the n-th TPDO1 of each drive since start-up answers our n-th SYNC since then (the emulated
@@ -256,11 +267,13 @@ class Cia402BusIO(Cia402Management):
         if n <= self._pair_n:
             return
         self._pair_n = n
-        got = [r[n & 3] for r in self._ring]
-        if any(g is None for g in got):
-            return  # a drive's answer to that SYNC was rejected (bad length): no sample
-        for j, (pos, t) in enumerate(got):
-            self._pos[j], self._t[j] = pos, t
+        for r in self._ring:
+            if r[n & 3] is None:
+                return  # a drive's answer to that SYNC was rejected (bad length): no sample
+        for j in range(self.n_axes):
+            got = self._ring[j][n & 3]
+            assert got is not None
+            self._pos[j], self._t[j] = got
             self._new[j] = True
         publish_axis_pair(self, self._sync0 + n - 1)
 
@@ -394,14 +407,9 @@ class Cia402BusIO(Cia402Management):
         if self.lockstep and self.started:
             self._send(co.SYNC_ID, b"")
 
-    def _send_rpdo(self, *permille: int) -> None:
-        for j, p in enumerate(permille):
-            self._send(self._rpdo_id[j], co.encode_rpdo1(self.cw[j], p))
-        self.last_torque = permille
-
     def send_status(self, state: int, fault_bits: int, overruns: int, missed: int) -> None:  # noqa: ARG002
         """This master's heartbeat (the drives' consumer 0x1016 watches it); no CtrlStatus on a drive bus."""
-        self._send(co.HEARTBEAT_BASE + co.MASTER_ID, bytes((co.NMT_OPERATIONAL,)))
+        self._send(_MASTER_HB_ID, _MASTER_HB)
         self.c.status_sent += 1
 
     def report(self) -> dict:
@@ -412,12 +420,3 @@ class Cia402BusIO(Cia402Management):
                 "tpdo_bad_length": self.tpdo_bad_length,
                 "statusword": [f"0x{w:04X}" for w in self.statusword],
                 "drive_state": [co.STATE_NAMES[s] for s in self.drive_state]}
-
-    def _send(self, fid: int, data: bytes) -> None:
-        self._sent[fid] = data
-        if fid == co.NMT_ID:
-            self._sent_nmt.add(data)
-        try:
-            self.send_frame(fid, data)
-        except can.CanError:
-            self.c.send_errors += 1

@@ -25,15 +25,14 @@ Profiles:
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from typing import Any
 
 import can
 
 from can_dbc import codec
 from can_dbc import odrive as od
-from can_dbc.udp_wire import fast_sender
-from firmware_py.bus_io import node_list, publish_axis_pair
+from can_dbc.transport import fast_sender
+from firmware_py.bus_io import Counters, node_list, publish_axis_pair
 from firmware_py.operator_frames import handle_operator_frame
 
 FAULT_DRIVE = codec.FAULT_DRIVE  # CtrlStatus.FaultBits: the drive left closed loop, reported an error or never came up
@@ -42,6 +41,10 @@ FAULT_DRIVE = codec.FAULT_DRIVE  # CtrlStatus.FaultBits: the drive left closed l
 _WAITING, _ENABLED = codec.STATE_WAITING_ENCODER, codec.STATE_ENABLED
 
 _ENC, _HB, _OWN, _ERR = 0, 1, 2, 3
+
+
+def _no_event(text: str) -> None:
+    """The event log of a drive IO made without one."""
 
 
 class OdriveBusIO:
@@ -67,21 +70,26 @@ class OdriveBusIO:
     burst_s = 0.0        # world clock: a pair completed sooner than this after the last one came in a burst
     bursting = 0         # consecutive pairs that came in a burst (delayed in transport, not paused)
 
-    def __init__(self, bus: can.BusABC, counters: Any, cfg: Any, event: Callable[[str], None] | None = None,
+    def __init__(self, bus: Any, counters: Counters, cfg: Any, event: Any = None,
                  dry_run: bool = False, period_s: float | None = None,
-                 absolute_position: tuple[float, float] | None = None) -> None:
-        self.bus = bus
+                 absolute_position: Any = None) -> None:
+        # (compiled, an annotation is a runtime check: the bus (a can.BusABC or the dry run's ListenOnlyBus), the
+        # frames (a can.Message or the reader's Frame) and the callbacks are Any where they cross)
+        self.bus: Any = bus
         # optional start-up step: Set_Absolute_Position to these joint angles [rad] (None: not sent); the
         # scenario's bus.absolute_position_rad unless given here
-        self.absolute_position = (absolute_position if absolute_position is not None
-                                  else getattr(cfg, "absolute_position_rad", None))
-        self.recv = bus.recv  # the process binds a faster reader of the same bus (can_dbc.transport.fast_receiver)
-        self.send_frame = fast_sender(bus)  # the project's udp bus: its datagram without can.Message
-        self.period_s = period_s  # the estimates' period: indexes a pair by its receive time (no counter here)
+        self.absolute_position: Any = (absolute_position if absolute_position is not None
+                                       else getattr(cfg, "absolute_position_rad", None))
+        # the process binds a faster reader of the same bus (can_dbc.transport.fast_receiver)
+        self.recv: Any = bus.recv
+        # the project's udp bus: its datagram without can.Message, from a non-blocking duplicate of its socket (no
+        # poll() before each send); any other bus: its send
+        self.send_frame: Any = fast_sender(bus, timeout=0.0005)
+        self.period_s: float | None = period_s  # the estimates' period: indexes a pair by its receive time
         self.c = counters
-        self.cfg = cfg
-        self.nodes = tuple(cfg.node_ids)
-        self.event = event or (lambda text: None)
+        self.cfg: Any = cfg
+        self.nodes = tuple(int(n) for n in cfg.node_ids)
+        self.event: Any = event or _no_event
         self.dry_run = dry_run
         na = self.n_axes = len(self.nodes)
         self.rad_per_rev = tuple(od.TWO_PI * cfg.direction[j] / cfg.gear_ratio[j] for j in range(na))
@@ -129,7 +137,7 @@ class OdriveBusIO:
         self.count_pairs = True
 
     # --- read() ------------------------------------------------------------------------------
-    def handle(self, msg: can.Message) -> None:
+    def handle(self, msg: Any) -> None:
         """Classify one received frame; never raises."""
         fid = msg.arbitration_id
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
@@ -160,7 +168,7 @@ class OdriveBusIO:
         if not handle_operator_frame(self, msg):
             self.c.unknown_id += 1
 
-    def _get_error(self, j: int, msg: can.Message) -> None:
+    def _get_error(self, j: int, msg: Any) -> None:
         ans = od.decode_get_error(msg.data)
         if ans is None:
             self.c.unknown_id += 1
@@ -185,7 +193,7 @@ class OdriveBusIO:
             except can.CanError:
                 self.c.send_errors += 1
 
-    def _encoder(self, j: int, msg: can.Message) -> None:
+    def _encoder(self, j: int, msg: Any) -> None:
         est = od.decode_encoder_estimates(msg.data)
         if est is None:
             self.c.encoder_bad_length += 1
@@ -325,15 +333,15 @@ class OdriveBusIO:
 class ListenOnlyBus:
     """A dry run's bus: receives as the real one, never transmits (counts what it would have sent)."""
 
-    def __init__(self, bus: can.BusABC) -> None:
-        self._bus = bus
+    def __init__(self, bus: Any) -> None:
+        self._bus: Any = bus
         self.would_send = 0
         self.last: dict[int, bytes] = {}
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
+    def recv(self, timeout: float | None = None) -> Any:
         return self._bus.recv(timeout)
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:  # noqa: ARG002
+    def send(self, msg: Any, timeout: float | None = None) -> None:  # noqa: ARG002
         self.would_send += 1
         self.last[msg.arbitration_id] = bytes(msg.data)
 

@@ -33,6 +33,11 @@ COMPILED_MODULES = (
     "firmware_py.runtime",
     "firmware_py.loops",         # its tick sources (the wait, the world clock's bookkeeping)
     "firmware_py.bus_io",        # the bsm-hil profile's drive IO (frame classification, counters, sends)
+    # the two drive profiles' IO (issue 22 item 6): interpreted, each half of the controller's CPU was the interpreter
+    # running their frame handling, SYNC cycle and sends
+    "firmware_py.profiles",      # ODrive CAN Simple
+    "firmware_py.cia402_drives",  # CiA 402: start-up, supervision, shut-down (the base of the cycle's class)
+    "firmware_py.cia402_io",     # CiA 402: the SYNC cycle, TPDO1 pairs, RPDO1
     "can_dbc.counter_window",    # the rolling-counter check of every sample and torque frame
     "can_dbc.udp_wire",          # python-can's udp datagram parsed and written without msgpack's map
     "can_dbc.frame_fast",        # the CRC, the torque frame and the encoder frame (can_dbc.codec calls them too)
