@@ -22,19 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-
-def _controller_pid(out: Path) -> int | None:
-    """The firmware process of the run writing to `out` (its command line names the output directory)."""
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            argv = Path(f"/proc/{d}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"firmware_py" in argv and any(str(out / "controller").encode() == a for a in argv):
-            return int(d)
-    return None
+from stall_probe import _pid_of  # (benchmarks/: a script's own directory is first on sys.path)
 
 
 def _run_ns(pid: int) -> int | None:
@@ -53,16 +41,12 @@ def one_run(tree: Path, config: str, duration: float, window: tuple[float, float
     cmd = [str(tree / ".venv/bin/bsm-hil"), "run", "--config", config, "--duration", str(duration), "--out",
            str(out), "--no-plots", "--quiet", "--no-fail"]
     proc = subprocess.Popen(cmd, cwd=tree, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    pid, seen, steady = None, 0.0, None
+    pid, steady = _pid_of(out / "controller", time.monotonic() + 60.0), None
+    seen = time.monotonic()
     marks: list[tuple[float, int]] = []
     while proc.poll() is None:
         time.sleep(0.05)
-        if pid is None:
-            pid = _controller_pid(out)
-            seen = time.monotonic()
-            continue
-        t = time.monotonic() - seen
-        if len(marks) < 2 and t >= window[len(marks)]:
+        if pid is not None and len(marks) < 2 and time.monotonic() - seen >= window[len(marks)]:
             ns = _run_ns(pid)
             if ns is not None:
                 marks.append((time.monotonic(), ns))
@@ -102,7 +86,8 @@ def main() -> int:
             print(f"{time.strftime('%H:%M:%S')} {name} run {i}: load {r['load']:.1f}; controller steady {steady} core "
                   f"({w0:g}-{w1:g} s), whole run {r.get('run_cpu_s', float('nan')):.3f} CPU-s "
                   f"({r.get('run_cores', float('nan')):.3f} core); {r.get('final_state', r.get('error'))}, "
-                  f"{r.get('torque_frames', '?')} torque frames", flush=True)
+                  f"{r.get('torque_frames', '?')} torque frames" + (f"; {r['stderr']}" if "error" in r else ""),
+                  flush=True)
     for name in names:
         s = [r["steady_cores"] for r in rows[name] if r["steady_cores"] is not None]
         c = [r["run_cpu_s"] for r in rows[name] if "run_cpu_s" in r]
