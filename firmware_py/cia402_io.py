@@ -392,7 +392,7 @@ class Cia402BusIO(Cia402Management):
         if self.lockstep and self.started:
             self._send(co.SYNC_ID, b"")
 
-    def send_torques(self, tau: tuple[float, ...], enabled: bool) -> None:
+    def send_torques(self, tau: Any, enabled: bool) -> None:  # (Any: the N-joint node passes a list)
         """send_torque for N joints: RPDO1 per node (zero torque when not enabled); lockstep: then SYNC."""
         if not self.started and not self.dry_run:
             return

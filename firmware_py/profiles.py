@@ -69,6 +69,7 @@ class OdriveBusIO:
     count_pairs = False  # world clock in emulation: the n-th pair is sample n (use_world_clock)
     burst_s = 0.0        # world clock: a pair completed sooner than this after the last one came in a burst
     bursting = 0         # consecutive pairs that came in a burst (delayed in transport, not paused)
+    lockstep = False     # set by the N-joint node in lockstep (firmware_py.arm_drive_node); nothing here reads it
 
     def __init__(self, bus: Any, counters: Counters, cfg: Any, event: Any = None,
                  dry_run: bool = False, period_s: float | None = None,
@@ -309,7 +310,7 @@ class OdriveBusIO:
         self.last_torque = (m1, m2)
         self.c.torque_sent += 1
 
-    def send_torques(self, tau: tuple[float, ...], enabled: bool) -> None:
+    def send_torques(self, tau: Any, enabled: bool) -> None:  # (Any: the N-joint node passes a list)
         """send_torque for N joints: one Set_Input_Torque per axis (motor side), zero when not enabled."""
         if not enabled and not self.started and not self.dry_run:
             return
