@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 # python-can is imported where a bus is opened or a frame built, not with this module: a process that only parses a
 # spec (the recorder on the udp-netns bus: tools.recording.host.listen_socket) never pays its ~0.14 CPU-s import
 
+IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # linux/in.h; Python 3.11 lacks the name
 DEFAULT_UDP_GROUP = "239.74.163.2"  # IPv4 multicast, routed to lo inside the private namespace
 
 
@@ -124,6 +125,11 @@ def send_only(bus: can.BusABC) -> None:
         req = socket.inet_pton(socket.AF_INET, mc.group) + struct.pack("@I", socket.INADDR_ANY)
         try:
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, req)
+            # leaving is not enough on Linux: a socket bound to the group's port still gets every datagram of
+            # any group another socket joined on that interface (IP_MULTICAST_ALL, on by default). Unread, that
+            # queue filled and every sender paid the kernel's copy to it (a send 6.8 µs with one member, 14.0 µs
+            # with four; docs/benchmarks.md)
+            sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
         except OSError:
             pass
         return

@@ -281,3 +281,47 @@ def test_fast_sender_writes_python_cans_own_datagram_from_the_bus_socket():
     plain = fast_sender(types.SimpleNamespace(send=lambda m, timeout: sent.append((m.arbitration_id, timeout))), 0.1)
     plain(0x123, b"x")
     assert sent == [(0x123, 0.1)]
+
+
+SEND_ONLY_SCRIPT = """
+import json, os, time, can
+from can_dbc.transport import send_only
+
+G = "239.74.163.2"
+talker = can.Bus(interface="udp_netns", channel=G)
+member = can.Bus(interface="udp_netns", channel=G)
+launcher = can.Bus(interface="udp_netns", channel=G)
+send_only(launcher)
+
+def queued(bus):
+    ino = os.fstat(bus._multicast._socket.fileno()).st_ino
+    for line in open("/proc/net/udp").read().splitlines()[1:]:
+        f = line.split()
+        if int(f[9]) == ino:
+            return int(f[4].split(":")[1], 16)
+    raise LookupError(ino)
+
+for i in range(50):
+    talker.send(can.Message(arbitration_id=0x100 + i, data=b"12345678", is_extended_id=False))
+time.sleep(0.1)
+got = 0
+while member.recv(0.05) is not None:
+    got += 1
+out = {"launcher_queued": queued(launcher), "member_got": got}
+launcher.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
+m = member.recv(0.5)
+out["launcher_heard"] = m.arbitration_id if m is not None else None
+print(json.dumps(out))
+for bus in (talker, member, launcher):
+    bus.shutdown()
+"""
+
+
+@pytest.mark.integration
+def test_a_send_only_bus_queues_nothing_of_the_others_frames_and_still_sends():
+    """send_only (the launcher's bus): the kernel queues none of the group's datagrams for it (leaving the group is
+    not enough on Linux: IP_MULTICAST_ALL), while a member hears all of them and hears what it sends."""
+    r = netns_python(SEND_ONLY_SCRIPT)
+    assert r["member_got"] == 50
+    assert r["launcher_queued"] == 0
+    assert r["launcher_heard"] == 0x7FF
