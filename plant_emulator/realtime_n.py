@@ -12,7 +12,16 @@ plant, on the world clock.
   goes out delay_up after that (plant_emulator.cia402_drive's rule).
 - A torque (Set_Input_Torque, RPDO1) acts delay_down after its frame's kernel arrival, saturated per drive; a drive
   that disarms, faults or whose watchdog trips (ODrive's axis watchdog; CiA 402: the SYNC and heartbeat watches,
-  EMCY) takes its own torque off at once, the others keep theirs.
+  EMCY) takes its own torque off at once, the others keep theirs. A frame read only after the plant has passed
+  that instant acts at once, late: counted (torques_late, torque_late_max_s).
+- ODrive: the plant is integrated toward the next sample in the loop's idle wake-ups (a receive that found the
+  socket empty), up to delay_down past that instant: every frame still to come arrives later and acts later, so
+  this is exact, and the sample's send has at most the last piece left. A watchdog trip or a disarm then takes
+  the torque off at most delay_down late. Before, the whole period was integrated at the send, after the spin
+  to it (with the sends and the log 0.9 ms at p50, 1.8 ms at p99 for the 3-DOF arm on a loaded host): the
+  sample went out late by that, unjudged, and an answer that came in meanwhile acted a period late; with the
+  work over the period the answers queued and fell tens of periods behind (the VIOLATED and MODEL_RESIDUAL runs
+  without a miss, a pause or a stale sample; tests/test_arm_world_pause.py).
 - World pauses (plant_emulator.world_clock, the two-link emulator's clock and rule; counted in world_pauses /
   world_paused_s): whenever this loop finds itself later than min(T/4, 0.5 ms) past an instant it had scheduled
   (its wake-up, the next sample's send, a drive's watchdog deadline), the excess was not world time. The
@@ -33,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 
 from can_dbc import cia402 as co
@@ -45,6 +55,8 @@ SPIN_S = 60e-6  # wake this long before a send and spin the rest
 NO_SYNC_END_S = 2.0  # CiA 402: the world is the master's SYNC; none for this long (wall) after the first: it ended
 HEARTBEAT_S = 0.05  # CiA 402: every node's heartbeat at least this often (its producer time, set by the master)
 BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
+CHUNK_S = 3e-4  # ODrive: integrate toward the next sample once this much more of it is decided (module docstring)
+LATE_TOL_S = 1e-5  # a torque this much past its instant: within the kernel stamp's epoch-to-monotonic conversion
 
 
 class RealtimeN(LockstepN):
@@ -63,9 +75,11 @@ class RealtimeN(LockstepN):
         delay_up, delay_down = sc.sensors.delay_up_s, sc.sensors.delay_down_s
         duration, pause_after = sc.run.duration_s, min(period / 4, 0.0005)
         mono = time.monotonic
-        info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "max_send_late_us": 0.0, "armed_at_s": None}
+        info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "max_send_late_us": 0.0, "armed_at_s": None,
+                "torques_late": 0, "torque_late_max_s": 0.0}
         clock = WorldClock(mono(), pause_after)  # world w = clock.world(mono()); a pause moves it back
         world = clock.world
+        pauses = PauseMarks(clock)  # ODrive: a frame's world arrival with the pauses up to its arrival only
         q0 = tuple(enc.to_counts(float(x)) for x in plant.q)
         t0 = None        # world instant of the plant's t = 0
         is_armed = synced_once = False
@@ -76,6 +90,8 @@ class RealtimeN(LockstepN):
             due = w + 0.25 * period
             if t0 is not None and not on_sync:
                 due = min(due, t0 + t_m + delay_up - SPIN_S)
+                if 0.0 < t_m and not _reached(plant, t_m):  # the world instant its next piece is decided
+                    due = min(due, t0 + min(plant.t + max(CHUNK_S, plant.h), t_m) - delay_down)
             due = min(due, world(next_status), prof.watchdog_due())
             timeout = 0.0 if due <= w else due - w
             t_call = mono()
@@ -83,9 +99,11 @@ class RealtimeN(LockstepN):
             woke = mono()
             arrival = clock.arrival_mono(msg.timestamp, woke) if msg is not None else woke
             if t0 is not None:  # woken later than asked (or than the frame came): our own (or the host's) stall
-                clock.check(woke, max(t_call, min(t_call + timeout, arrival)))
+                pauses.check(woke, max(t_call, min(t_call + timeout, arrival)))
             w = world(woke)
             synced, in_sample = False, 0.0
+            if msg is None and t0 is not None and not on_sync and 0.0 < t_m:
+                in_sample = self._ahead(w - t0 + delay_down, t_m)  # the socket is empty: integrate what is decided
             if msg is not None:
                 if on_sync and msg.arbitration_id == co.SYNC_ID:
                     last_sync = woke
@@ -96,7 +114,7 @@ class RealtimeN(LockstepN):
                     t0, synced, synced_once = 0.0, True, True
                     clock.anchor(woke, m * period)
                     w = world(woke)
-                w_arr = m * period if synced else min(w, world(arrival))
+                w_arr = m * period if synced else min(w, world(arrival) if on_sync else pauses.world_at(arrival))
                 cycles = prof.c.torque_ok
                 code = prof.frame(msg, w_arr if synced else w, w)
                 if code == SYNC and not synced:
@@ -109,12 +127,16 @@ class RealtimeN(LockstepN):
                     t_send = clock.mono(t_s + delay_up)
                     late = self._sync_sample(m, max(t_s, plant.t), t_send, info)
                     in_sample = mono() - t_in
-                    clock.check(t_send + late, t_send)  # this process was away: the world pauses (to the next SYNC)
+                    pauses.check(t_send + late, t_send)  # this process was away: the world pauses (to the next SYNC)
                     m += 1
                 elif code == TORQUE and t0 is not None:
                     # never before a torque already queued: a frame read after a world pause has an arrival
                     # earlier than the pause's end, and must not be overridden by an older one still queued
-                    last_apply = max(w_arr - t0 + delay_down, plant.t, last_apply)
+                    act = w_arr - t0 + delay_down
+                    if act < plant.t - LATE_TOL_S:  # read after the plant passed its instant: acts now, late
+                        info["torques_late"] += 1
+                        info["torque_late_max_s"] = max(info["torque_late_max_s"], plant.t - act)
+                    last_apply = max(act, plant.t, last_apply)
                     plant.schedule_torque(last_apply, prof.tau)
                     if on_sync and prof.c.torque_ok > cycles and synced_once:
                         # the cycle's last RPDO1: nothing acts on the arm before the next SYNC, world m T on the
@@ -141,14 +163,14 @@ class RealtimeN(LockstepN):
             now = mono()
             busy = now - woke - in_sample  # a wake-up's work (a frame, a send) is tens of us: longer is a stall
             if busy > BUSY_STALL_S and t0 is not None:
-                clock.pause(now - busy, busy)
+                pauses.pause(now - busy, busy)
             if t0 is not None:
                 # the two-link emulator's rule, before any watchdog is judged: later than the threshold past the
                 # next sample's send or a drive's watchdog deadline, this process was not running (a host stall
                 # in this loop's work: the sample's integration and sends, a frame): the excess was no world time
                 due_ev = prof.watchdog_due() if on_sync else min(t0 + t_m + delay_up, prof.watchdog_due())
                 if math.isfinite(due_ev):  # (no axis armed: none due)
-                    clock.check(now, clock.mono(due_ev))
+                    pauses.check(now, clock.mono(due_ev))
             w = world(now)
             check = msg is None or woke - last_check >= period
             if check:
@@ -159,7 +181,8 @@ class RealtimeN(LockstepN):
                 info["watchdog_trips"] += 1
                 plant.torque_off()
                 plant.schedule_torque(plant.t, prof.tau)
-            if t0 is not None and not on_sync and world(mono()) >= t0 + t_m + delay_up - SPIN_S:
+            if (t0 is not None and not on_sync and world(mono()) >= t0 + t_m + delay_up - SPIN_S
+                    and (t_m <= 0.0 or _reached(plant, t_m) or t_m > duration)):  # (else: frames, then the plant)
                 if t_m > duration:
                     break
                 t_send = clock.mono(t0 + t_m + delay_up)
@@ -167,7 +190,7 @@ class RealtimeN(LockstepN):
                     pass
                 late = mono() - t_send
                 info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
-                clock.check(t_send + late, t_send)  # the emulator (or the host) was away: the world pauses
+                pauses.check(t_send + late, t_send)  # the emulator (or the host) was away: the world pauses
                 if t_m > 0.0:
                     plant.advance_to(t_m)
                     counts = tuple(enc.to_counts(float(x)) for x in plant.q)
@@ -183,6 +206,19 @@ class RealtimeN(LockstepN):
         info.update(world_pauses=clock.count, world_paused_s=clock.paused, longest_world_pause_s=clock.longest,
                     world_pause_list=clock.pauses)  # (epoch at the pause's start, s): to set beside other logs
         return info
+
+    def _ahead(self, decided: float, t_next: float) -> float:
+        """ODrive: integrate the plant toward the next sample (at t_next) as far as is `decided` (delay_down past the
+        instant the socket was found empty: every frame still to come acts later), on the plant's grid, so the
+        pieces make the same RK4 steps as one; the sample itself last. Returns the time it took."""
+        plant = self.drive.plant
+        h = plant.h
+        upto = t_next if decided >= t_next else math.floor(decided / h) * h
+        if upto <= plant.t:
+            return 0.0
+        t_in = time.monotonic()
+        plant.advance_to(upto)
+        return time.monotonic() - t_in
 
     def _sync_sample(self, m: int, t_s: float, t_send: float, info: dict) -> float:
         """CiA 402: the plant at t_s latched as position actual; every node's TPDO1 at monotonic t_send (or at once
@@ -202,3 +238,41 @@ class RealtimeN(LockstepN):
         p = self.drive.plant
         info["samples_sent"] += 1
         self.rows.append([t, *p.q.tolist(), *p.dq.tolist(), *p.tau.tolist()])
+
+
+def _reached(plant: object, t: float) -> bool:
+    """The plant is at t (advance_to stops within 1e-9 of a step of its end)."""
+    return t - plant.t <= 1e-9 * plant.h  # type: ignore[attr-defined]
+
+
+class PauseMarks:
+    """The world pauses of one loop (WorldClock.check / pause through here), marked with the pause total before each,
+    so that a frame's world arrival counts only the pauses that began before it arrived (`world_at`). Why: a
+    frame read after a pause was judged had its arrival moved back by that pause too, so the torque it carried was
+    scheduled before the plant's time and acted at once, late (the rule "never before a torque already queued"
+    kept the order, not the time)."""
+
+    def __init__(self, clock: WorldClock, keep: int = 16) -> None:
+        self.clock = clock
+        self.marks: deque[tuple[float, float]] = deque(maxlen=keep)  # (monotonic start, clock.paused before it)
+
+    def check(self, now: float, due: float) -> bool:
+        before = self.clock.paused
+        if self.clock.check(now, due):
+            self.marks.append((due, before))
+            return True
+        return False
+
+    def pause(self, start: float, length: float) -> None:
+        self.marks.append((start, self.clock.paused))
+        self.clock.pause(start, length)
+
+    def world_at(self, arrival: float) -> float:
+        """World time of monotonic `arrival`, counting the pauses that began before it (one that began after it is
+        not the frame's: it arrived in the world before)."""
+        paused = self.clock.paused
+        for start, before in reversed(self.marks):
+            if arrival >= start:
+                break
+            paused = before
+        return arrival - self.clock.t0 - paused

@@ -12,6 +12,7 @@ world pause and no axis' watchdog trips; a controller that really falls silent t
 from __future__ import annotations
 
 import dataclasses
+import time
 import types
 
 import can
@@ -22,8 +23,13 @@ from tests.helpers import CONFIG
 
 pytest.importorskip("pinocchio")
 
-EPOCH = 1.7e9
+# the fake epoch is the real one's offset from CLOCK_MONOTONIC: plant_emulator.world_clock is compiled (its `time` is
+# not patched) and turns a frame's epoch stamp into the monotonic arrival with the real offset, so this one keeps the
+# scripted frames' arrivals where the script put them (with 1.7e9 every arrival was days early: each torque acted
+# the instant it was read, and the arrival + delay_down rule was not under test)
+EPOCH = time.time() - time.monotonic()
 ANSWER_S = 300e-6  # the scripted controller's Set_Input_Torque, this long after each axis' estimate
+LSB = 1.0 / 128  # puma-odrive.yaml's torque LSB: k x LSB is exact in f32
 
 
 class FakeTime:
@@ -47,8 +53,9 @@ class ScriptedController:
     samples); the host stalls `stall_s` once, at sample `stall_at`, in the frame `where` says."""
 
     def __init__(self, clock: FakeTime, stall_at: int, where: str, stall_s: float = 0.020,
-                 silent_at: int | None = None) -> None:
+                 silent_at: int | None = None, numbered: bool = False) -> None:
         self.clock, self.stall_at, self.where, self.stall_s, self.silent_at = clock, stall_at, where, stall_s, silent_at
+        self.numbered = numbered  # answer sample k with k x LSB N m (so the emulator's log names the tick acting)
         self.queue: list[tuple[float, can.Message]] = []
         self.samples = 0  # complete sets of estimates sent
         self.first_node: int | None = None
@@ -71,7 +78,8 @@ class ScriptedController:
                 self._stall()  # after the first axis' estimate, before the others' (the sample's sends)
         if self.silent_at is None or self.samples < self.silent_at:
             self.queue.append((self.clock.now + ANSWER_S, can.Message(
-                arbitration_id=od.arb_id(node, od.SET_INPUT_TORQUE), data=od.encode_set_input_torque(0.0),
+                arbitration_id=od.arb_id(node, od.SET_INPUT_TORQUE),
+                data=od.encode_set_input_torque((self.samples - 1) * LSB if self.numbered else 0.0),
                 is_extended_id=False)))
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
@@ -88,7 +96,9 @@ class ScriptedController:
         return None
 
 
-def _run(monkeypatch: pytest.MonkeyPatch, **script: object) -> dict:
+def _run(monkeypatch: pytest.MonkeyPatch, step_s: float = 0.0, rows: list | None = None, **script: object) -> dict:
+    """The loop for 0.2 s against the script; `step_s`: the fake time one RK4 step of the plant costs (the
+    emulator's integration on a loaded host); `rows`: filled with the emulator's log."""
     from hil_contracts.scenario import load_scenario
     from plant_emulator import realtime_n, world_clock
     from plant_emulator.realtime_n import RealtimeN
@@ -102,10 +112,21 @@ def _run(monkeypatch: pytest.MonkeyPatch, **script: object) -> dict:
     sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=0.2))
     bus = ScriptedController(clock, **script)
     emu = RealtimeN(sc, bus, arm=_Decoupled(sc.n))
+    if step_s:
+        plant = emu.drive.plant
+        rk4 = plant._rk4
+
+        def costly(t: float, dt: float) -> None:
+            clock.now += step_s
+            rk4(t, dt)
+
+        monkeypatch.setattr(plant, "_rk4", costly)
     for ax in emu.profile.axes:  # armed as the controller's start-up leaves them (its frames: test_arm_drives.py)
         ax.state, ax.control_mode, ax.last_feed = od.AXIS_STATE_CLOSED_LOOP_CONTROL, od.CONTROL_MODE_TORQUE, 0.0
     info = emu.run_realtime(lambda: False)
     info["trips"] = [a.trips for a in emu.profile.axes]
+    if rows is not None:
+        rows += emu.rows
     return info
 
 
@@ -126,3 +147,34 @@ def test_a_controller_that_falls_silent_trips_every_axis_watchdog(monkeypatch):
     """A real silence is not a pause: the emulator sleeps until the deadline, on time, and every axis trips."""
     info = _run(monkeypatch, stall_at=-1, where="sends", silent_at=40)
     assert info["trips"] == [1, 1, 1] and info["world_pauses"] == 0, info
+
+
+def _ticks_acting(rows: list, n: int = 3) -> list[tuple[int, ...]]:
+    """Per emulator row m (the truth at sample m and the torque acting after it): how many ticks before m-1 the
+    acting torque of each axis was computed (0: tick m-1's, the answer to the sample before, as in the sim)."""
+    return [tuple(round(m - 1 - tau / LSB) for tau in row[1 + 2 * n:]) for m, row in enumerate(rows) if m >= 2]
+
+
+@pytest.mark.parametrize("step_us", [80, 95])
+def test_every_answer_acts_before_the_next_sample_however_long_the_plant_takes(monkeypatch, step_us):
+    """The VIOLATED runs' mechanism: the emulator integrated a period's plant only at the next sample's send, after
+    the spin to it, so on a loaded host (20 RK4 steps a period at 80-95 us each: 1.6-1.9 ms of a 2 ms period) the
+    controller's answer came in while the emulator was integrating the next period and acted a period late (80 us),
+    or the answers queued faster than one frame a period was read and fell 67 periods behind in 0.2 s (95 us), with
+    no world pause, no miss and no stale sample anywhere. Now the plant is integrated in the loop's idle wake-ups,
+    up to what the frames already read decide, and every answer acts before the next sample is taken."""
+    rows: list = []
+    info = _run(monkeypatch, step_s=step_us * 1e-6, rows=rows, stall_at=-1, where="sends", numbered=True)
+    assert len(rows) >= 100 and info["trips"] == [0, 0, 0], info
+    late = [(m + 2, lag) for m, lag in enumerate(_ticks_acting(rows)) if lag != (0, 0, 0)]
+    assert late == [], late[:5]
+    assert info["torques_late"] == 0, info
+
+
+def test_a_plant_slower_than_real_time_pauses_the_world_instead_of_delaying_the_answers(monkeypatch):
+    """30 RK4 steps' cost a period (150 us each: 3 ms of work per 2 ms period): the emulator cannot keep real time;
+    its late sends are world pauses (the world runs slower than the wall clock), and the answers still act on time."""
+    rows: list = []
+    info = _run(monkeypatch, step_s=150e-6, rows=rows, stall_at=-1, where="sends", numbered=True)
+    assert info["world_pauses"] >= 10 and info["trips"] == [0, 0, 0], info
+    assert all(lag == (0, 0, 0) for lag in _ticks_acting(rows)) and info["torques_late"] == 0, info
