@@ -80,6 +80,18 @@ class PlantN:
         else:
             self._queue.append((t_apply, sat))
 
+    def snapshot(self) -> tuple:
+        """The state to come back to (restore): the realtime emulator integrates a period ahead of a frame that may
+        still come (plant_emulator.realtime_n). The arrays are replaced, never changed in place, so no copies."""
+        return self.x, self.t, self.n, self.tau, tuple(self._queue)
+
+    def restore(self, snap: tuple) -> None:
+        """Back to `snap`, with the torques scheduled since kept."""
+        before = snap[4]
+        since = [e for e in self._queue if all(e is not b for b in before)]
+        self.x, self.t, self.n, self.tau = snap[:4]
+        self._queue = deque((*before, *since))
+
     def torque_off(self) -> None:
         self._queue.clear()
         self.tau = np.zeros(self.n_joints)

@@ -14,14 +14,19 @@ plant, on the world clock.
   that disarms, faults or whose watchdog trips (ODrive's axis watchdog; CiA 402: the SYNC and heartbeat watches,
   EMCY) takes its own torque off at once, the others keep theirs. A frame read only after the plant has passed
   that instant acts at once, late: counted (torques_late, torque_late_max_s).
-- ODrive: the plant is integrated toward the next sample in the loop's idle wake-ups (a receive that found the
-  socket empty), up to delay_down past that instant: every frame still to come arrives later and acts later, so
-  this is exact, and the sample's send has at most the last piece left. A watchdog trip or a disarm then takes
-  the torque off at most delay_down late. Before, the whole period was integrated at the send, after the spin
-  to it (with the sends and the log 0.9 ms at p50, 1.8 ms at p99 for the 3-DOF arm on a loaded host): the
-  sample went out late by that, unjudged, and an answer that came in meanwhile acted a period late; with the
+- ODrive: the period up to the next sample is integrated as soon as the answer to the last one is in (the cycle's
+  last Set_Input_Torque: nothing else acts on the arm before the next sample), in one piece while the bus is idle,
+  as CiA 402 does; the plant state before it is kept, and a frame that then comes in with an earlier instant (an
+  answer late, a second command) rolls the plant back to it (rollbacks) and the period is integrated again. So
+  every answer acts at its instant, and the sample goes out on time; an integration left to the send (no answer
+  by then) makes it late, judged as any late send. Before, the whole period was integrated at the send, after
+  the spin to it (with the sends and the log 0.9 ms at p50, 1.8 ms at p99 for the 3-DOF arm on a loaded host):
+  the sample went out late by that, unjudged, and an answer that came in meanwhile acted a period late; with the
   work over the period the answers queued and fell tens of periods behind (the VIOLATED and MODEL_RESIDUAL runs
-  without a miss, a pause or a stale sample; tests/test_arm_world_pause.py).
+  without a miss, a pause or a stale sample; tests/test_arm_world_pause.py). Integrating in the idle wake-ups
+  instead (exact, no rollback) woke the loop twice as often, and at SCHED_FIFO among other jobs' realtime loops
+  every wake-up is a chance to wait for a CPU: 66-280 world pauses per 20 s run and two 45-52 ms ones, against
+  15-32 (see docs/arm.md).
 - World pauses (plant_emulator.world_clock, the two-link emulator's clock and rule; counted in world_pauses /
   world_paused_s): whenever this loop finds itself later than min(T/4, 0.5 ms) past an instant it had scheduled
   (its wake-up, the next sample's send, a drive's watchdog deadline), the excess was not world time. The
@@ -55,7 +60,6 @@ SPIN_S = 60e-6  # wake this long before a send and spin the rest
 NO_SYNC_END_S = 2.0  # CiA 402: the world is the master's SYNC; none for this long (wall) after the first: it ended
 HEARTBEAT_S = 0.05  # CiA 402: every node's heartbeat at least this often (its producer time, set by the master)
 BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
-CHUNK_S = 3e-4  # ODrive: integrate toward the next sample once this much more of it is decided (module docstring)
 LATE_TOL_S = 1e-5  # a torque this much past its instant: within the kernel stamp's epoch-to-monotonic conversion
 
 
@@ -76,7 +80,7 @@ class RealtimeN(LockstepN):
         duration, pause_after = sc.run.duration_s, min(period / 4, 0.0005)
         mono = time.monotonic
         info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "max_send_late_us": 0.0, "armed_at_s": None,
-                "torques_late": 0, "torque_late_max_s": 0.0}
+                "torques_late": 0, "torque_late_max_s": 0.0, "rollbacks": 0}
         clock = WorldClock(mono(), pause_after)  # world w = clock.world(mono()); a pause moves it back
         world = clock.world
         pauses = PauseMarks(clock)  # ODrive: a frame's world arrival with the pauses up to its arrival only
@@ -85,13 +89,12 @@ class RealtimeN(LockstepN):
         is_armed = synced_once = False
         m, t_m = 0, sched.sample_time(0)
         next_status = last_check = last_sync = last_apply = 0.0
+        ahead = None  # ODrive: the plant before the period it was integrated ahead of the next sample (module doc)
         while not stopped() and not self.stop:
             w = world(mono())
             due = w + 0.25 * period
             if t0 is not None and not on_sync:
                 due = min(due, t0 + t_m + delay_up - SPIN_S)
-                if 0.0 < t_m and not _reached(plant, t_m):  # the world instant its next piece is decided
-                    due = min(due, t0 + min(plant.t + max(CHUNK_S, plant.h), t_m) - delay_down)
             due = min(due, world(next_status), prof.watchdog_due())
             timeout = 0.0 if due <= w else due - w
             t_call = mono()
@@ -102,8 +105,6 @@ class RealtimeN(LockstepN):
                 pauses.check(woke, max(t_call, min(t_call + timeout, arrival)))
             w = world(woke)
             synced, in_sample = False, 0.0
-            if msg is None and t0 is not None and not on_sync and 0.0 < t_m:
-                in_sample = self._ahead(w - t0 + delay_down, t_m)  # the socket is empty: integrate what is decided
             if msg is not None:
                 if on_sync and msg.arbitration_id == co.SYNC_ID:
                     last_sync = woke
@@ -129,11 +130,16 @@ class RealtimeN(LockstepN):
                     in_sample = mono() - t_in
                     pauses.check(t_send + late, t_send)  # this process was away: the world pauses (to the next SYNC)
                     m += 1
-                elif code == TORQUE and t0 is not None:
+                elif code in (TORQUE, OFF) and ahead is not None and w_arr - t0 + delay_down < plant.t - LATE_TOL_S:
+                    plant.restore(ahead)  # the period was integrated before this frame: again, with it
+                    ahead = None
+                    info["rollbacks"] += 1
+                if code == TORQUE and t0 is not None and not synced:
                     # never before a torque already queued: a frame read after a world pause has an arrival
                     # earlier than the pause's end, and must not be overridden by an older one still queued
                     act = w_arr - t0 + delay_down
-                    if act < plant.t - LATE_TOL_S:  # read after the plant passed its instant: acts now, late
+                    if act < plant.t - LATE_TOL_S and w_arr >= t0:  # read after the plant passed its instant:
+                        # acts now, late (a frame from before the plant's t = 0 is not: the held arm)
                         info["torques_late"] += 1
                         info["torque_late_max_s"] = max(info["torque_late_max_s"], plant.t - act)
                     last_apply = max(act, plant.t, last_apply)
@@ -145,7 +151,13 @@ class RealtimeN(LockstepN):
                         t_in = mono()
                         plant.advance_to(max(plant.t, m * period))
                         in_sample = mono() - t_in
-                elif code == OFF:
+                    elif not on_sync and prof.c.torque_ok > cycles and ahead is None and 0.0 < t_m:
+                        # ODrive: the answer to the last sample is in: the period to the next one now (module doc)
+                        t_in = mono()
+                        ahead = plant.snapshot()
+                        plant.advance_to(t_m)
+                        in_sample = mono() - t_in
+                elif code == OFF and not synced:
                     plant.torque_off()
                     plant.schedule_torque(plant.t, prof.torque_kept())
             if t0 is not None and on_sync and woke - last_sync > NO_SYNC_END_S:  # the master stopped (a fault, a
@@ -181,21 +193,21 @@ class RealtimeN(LockstepN):
                 info["watchdog_trips"] += 1
                 plant.torque_off()
                 plant.schedule_torque(plant.t, prof.tau)
-            if (t0 is not None and not on_sync and world(mono()) >= t0 + t_m + delay_up - SPIN_S
-                    and (t_m <= 0.0 or _reached(plant, t_m) or t_m > duration)):  # (else: frames, then the plant)
+            if t0 is not None and not on_sync and world(mono()) >= t0 + t_m + delay_up - SPIN_S:
                 if t_m > duration:
                     break
                 t_send = clock.mono(t0 + t_m + delay_up)
                 while mono() < t_send:
                     pass
-                late = mono() - t_send
-                info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
-                pauses.check(t_send + late, t_send)  # the emulator (or the host) was away: the world pauses
                 if t_m > 0.0:
-                    plant.advance_to(t_m)
+                    plant.advance_to(t_m)  # (done already once the answer was in)
                     counts = tuple(enc.to_counts(float(x)) for x in plant.q)
                 else:
                     counts = q0
+                ahead = None  # the period is the sample's now
+                late = mono() - t_send  # (an integration left to the send makes it late: judged too)
+                info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
+                pauses.check(t_send + late, t_send)  # the emulator (or the host) was away: the world pauses
                 prof.send_counts(counts, m, tuple(plant.dq.tolist()))
                 self._log(max(t_m, 0.0), info)
                 # a host stall in this sample's integration and sends is judged at the next wake-up against the
@@ -206,19 +218,6 @@ class RealtimeN(LockstepN):
         info.update(world_pauses=clock.count, world_paused_s=clock.paused, longest_world_pause_s=clock.longest,
                     world_pause_list=clock.pauses)  # (epoch at the pause's start, s): to set beside other logs
         return info
-
-    def _ahead(self, decided: float, t_next: float) -> float:
-        """ODrive: integrate the plant toward the next sample (at t_next) as far as is `decided` (delay_down past the
-        instant the socket was found empty: every frame still to come acts later), on the plant's grid, so the
-        pieces make the same RK4 steps as one; the sample itself last. Returns the time it took."""
-        plant = self.drive.plant
-        h = plant.h
-        upto = t_next if decided >= t_next else math.floor(decided / h) * h
-        if upto <= plant.t:
-            return 0.0
-        t_in = time.monotonic()
-        plant.advance_to(upto)
-        return time.monotonic() - t_in
 
     def _sync_sample(self, m: int, t_s: float, t_send: float, info: dict) -> float:
         """CiA 402: the plant at t_s latched as position actual; every node's TPDO1 at monotonic t_send (or at once
@@ -238,11 +237,6 @@ class RealtimeN(LockstepN):
         p = self.drive.plant
         info["samples_sent"] += 1
         self.rows.append([t, *p.q.tolist(), *p.dq.tolist(), *p.tau.tolist()])
-
-
-def _reached(plant: object, t: float) -> bool:
-    """The plant is at t (advance_to stops within 1e-9 of a step of its end)."""
-    return t - plant.t <= 1e-9 * plant.h  # type: ignore[attr-defined]
 
 
 class PauseMarks:

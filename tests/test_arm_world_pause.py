@@ -30,6 +30,7 @@ pytest.importorskip("pinocchio")
 EPOCH = time.time() - time.monotonic()
 ANSWER_S = 300e-6  # the scripted controller's Set_Input_Torque, this long after each axis' estimate
 LSB = 1.0 / 128  # puma-odrive.yaml's torque LSB: k x LSB is exact in f32
+EXTRA_NM = 2.0  # the scripted second command (extra_at)
 
 
 class FakeTime:
@@ -53,9 +54,10 @@ class ScriptedController:
     samples); the host stalls `stall_s` once, at sample `stall_at`, in the frame `where` says."""
 
     def __init__(self, clock: FakeTime, stall_at: int, where: str, stall_s: float = 0.020,
-                 silent_at: int | None = None, numbered: bool = False) -> None:
+                 silent_at: int | None = None, numbered: bool = False, extra_at: int = -1) -> None:
         self.clock, self.stall_at, self.where, self.stall_s, self.silent_at = clock, stall_at, where, stall_s, silent_at
         self.numbered = numbered  # answer sample k with k x LSB N m (so the emulator's log names the tick acting)
+        self.extra_at = extra_at  # after sample extra_at's answer, a second command to the first axis 1 ms on
         self.queue: list[tuple[float, can.Message]] = []
         self.samples = 0  # complete sets of estimates sent
         self.first_node: int | None = None
@@ -81,6 +83,11 @@ class ScriptedController:
                 arbitration_id=od.arb_id(node, od.SET_INPUT_TORQUE),
                 data=od.encode_set_input_torque((self.samples - 1) * LSB if self.numbered else 0.0),
                 is_extended_id=False)))
+            if self.samples - 1 == self.extra_at and node == self.first_node:
+                self.queue.append((self.clock.now + 1e-3, can.Message(
+                    arbitration_id=msg.arbitration_id - od.GET_ENCODER_ESTIMATES + od.SET_INPUT_TORQUE,
+                    data=od.encode_set_input_torque(EXTRA_NM), is_extended_id=False)))
+            self.queue.sort(key=lambda e: e[0])
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         c = self.clock
@@ -178,3 +185,20 @@ def test_a_plant_slower_than_real_time_pauses_the_world_instead_of_delaying_the_
     info = _run(monkeypatch, step_s=150e-6, rows=rows, stall_at=-1, where="sends", numbered=True)
     assert info["world_pauses"] >= 10 and info["trips"] == [0, 0, 0], info
     assert all(lag == (0, 0, 0) for lag in _ticks_acting(rows)) and info["torques_late"] == 0, info
+
+
+def test_a_command_after_the_period_was_integrated_rolls_it_back_and_acts_at_its_instant(monkeypatch):
+    """The period to the next sample is integrated once the answer is in; a second command 1 ms into the period
+    (after that) must still act from its own arrival + delay_down, not from the next sample: the plant is rolled
+    back and the period integrated again. Seen in the truth: the first joint's velocity at the next sample differs
+    from the same run without the command by what 2 N m (over the answer's 0.39) gives over the rest of the period
+    (unit inertias), where acting from the next sample would leave it equal."""
+    base: list = []
+    _run(monkeypatch, rows=base, stall_at=-1, where="sends", numbered=True)
+    rows: list = []
+    info = _run(monkeypatch, rows=rows, stall_at=-1, where="sends", numbered=True, extra_at=50)
+    assert info["rollbacks"] == 1 and info["torques_late"] == 0, info
+    assert rows[50] == pytest.approx(base[50], abs=1e-6)  # (the same run up to it: the fake clock's 1 us a read)
+    d_dq = rows[51][4] - base[51][4]  # joint 1's velocity at sample 51: q'' = tau - disturbance
+    acting_s = d_dq / (EXTRA_NM - 50 * LSB)
+    assert 0.4e-3 < acting_s < 0.8e-3, acting_s  # from ~1.15 ms after sample 50's send to sample 51's instant
