@@ -113,6 +113,7 @@ def main() -> int:
               + f"), {e['watchdog_trips']} watchdog trips, "
               + (f"{e['torques_late']} torques late (max {e['torque_late_max_s'] * 1e6:.0f} us), "
                  if "torques_late" in e else "")
+              + (f"{e['rollbacks']} rollbacks, " if "rollbacks" in e else "")
               + f"{answers_late(run)}, "
               f"tick work p50 {w['median']:.0f} max {w['max']:.0f} us; worst margin per joint "
               + " ".join(f"{x:.2f}" for x in worst) + f"; {cyc_txt}", flush=True)
