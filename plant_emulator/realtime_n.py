@@ -240,33 +240,36 @@ class RealtimeN(LockstepN):
 
 
 class PauseMarks:
-    """The world pauses of one loop (WorldClock.check / pause through here), marked with the pause total before each,
-    so that a frame's world arrival counts only the pauses that began before it arrived (`world_at`). Why: a
-    frame read after a pause was judged had its arrival moved back by that pause too, so the torque it carried was
-    scheduled before the plant's time and acted at once, late (the rule "never before a torque already queued"
-    kept the order, not the time)."""
+    """The world pauses of one loop (WorldClock.check / pause go through here), each marked with its start, length
+    and the pause total before it, so that a frame's world arrival counts only what of the pauses had passed when
+    it arrived (`world_at`): one that arrived in a pause is at the pause's start in the world. Why: with the total
+    at the read, a frame read after a pause had its arrival moved back by that pause too, and the torque it
+    carried was scheduled before the plant's time and acted at once, late (the rule "never before a torque already
+    queued" kept the order, not the time)."""
 
     def __init__(self, clock: WorldClock, keep: int = 16) -> None:
         self.clock = clock
-        self.marks: deque[tuple[float, float]] = deque(maxlen=keep)  # (monotonic start, clock.paused before it)
+        self.marks: deque[tuple[float, float, float]] = deque(maxlen=keep)  # (monotonic start, length, total before)
 
     def check(self, now: float, due: float) -> bool:
         before = self.clock.paused
         if self.clock.check(now, due):
-            self.marks.append((due, before))
+            self.marks.append((due, self.clock.paused - before, before))
             return True
         return False
 
     def pause(self, start: float, length: float) -> None:
-        self.marks.append((start, self.clock.paused))
+        self.marks.append((start, length, self.clock.paused))
         self.clock.pause(start, length)
 
     def world_at(self, arrival: float) -> float:
-        """World time of monotonic `arrival`, counting the pauses that began before it (one that began after it is
-        not the frame's: it arrived in the world before)."""
+        """World time of monotonic `arrival`: the pauses before it whole, the one it arrived in up to it."""
         paused = self.clock.paused
-        for start, before in reversed(self.marks):
-            if arrival >= start:
+        for start, length, before in reversed(self.marks):
+            if arrival >= start + length:
+                break
+            if arrival > start:
+                paused = before + (arrival - start)
                 break
             paused = before
         return arrival - self.clock.t0 - paused

@@ -202,3 +202,18 @@ def test_a_command_after_the_period_was_integrated_rolls_it_back_and_acts_at_its
     d_dq = rows[51][4] - base[51][4]  # joint 1's velocity at sample 51: q'' = tau - disturbance
     acting_s = d_dq / (EXTRA_NM - 50 * LSB)
     assert 0.4e-3 < acting_s < 0.8e-3, acting_s  # from ~1.15 ms after sample 50's send to sample 51's instant
+
+
+def test_a_frames_world_arrival_counts_the_pauses_up_to_its_arrival_only():
+    """A frame read after a world pause was judged keeps the world instant it arrived at (one that arrived in the
+    pause is at its start), not its arrival moved back by the whole pause."""
+    from plant_emulator.realtime_n import PauseMarks
+    from plant_emulator.world_clock import WorldClock
+
+    marks = PauseMarks(WorldClock(0.0, 0.0005))
+    assert marks.check(10.0, 9.99)  # 10 ms late: a pause from 9.99 to 10.0 (monotonic)
+    assert marks.world_at(9.98) == pytest.approx(9.98)  # before it: untouched
+    assert marks.world_at(9.995) == pytest.approx(9.99)  # in it: the pause's start
+    assert marks.world_at(10.02) == pytest.approx(10.01)  # after it: 10 ms less
+    marks.pause(10.05, 0.002)
+    assert marks.world_at(9.98) == pytest.approx(9.98) and marks.world_at(10.06) == pytest.approx(10.048)
