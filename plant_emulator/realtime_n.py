@@ -12,7 +12,21 @@ plant, on the world clock.
   goes out delay_up after that (plant_emulator.cia402_drive's rule).
 - A torque (Set_Input_Torque, RPDO1) acts delay_down after its frame's kernel arrival, saturated per drive; a drive
   that disarms, faults or whose watchdog trips (ODrive's axis watchdog; CiA 402: the SYNC and heartbeat watches,
-  EMCY) takes its own torque off at once, the others keep theirs.
+  EMCY) takes its own torque off at once, the others keep theirs. A frame read only after the plant has passed
+  that instant acts at once, late: counted (torques_late, torque_late_max_s).
+- ODrive: the period up to the next sample is integrated as soon as the answer to the last one is in (the cycle's
+  last Set_Input_Torque: nothing else acts on the arm before the next sample), in one piece while the bus is idle,
+  as CiA 402 does; the plant state before it is kept, and a frame that then comes in with an earlier instant (an
+  answer late, a second command) rolls the plant back to it (rollbacks) and the period is integrated again. So
+  every answer acts at its instant, and the sample goes out on time; an integration left to the send (no answer
+  by then) makes it late, judged as any late send. Before, the whole period was integrated at the send, after
+  the spin to it (with the sends and the log 0.9 ms at p50, 1.8 ms at p99 for the 3-DOF arm on a loaded host):
+  the sample went out late by that, unjudged, and an answer that came in meanwhile acted a period late; with the
+  work over the period the answers queued and fell tens of periods behind (the VIOLATED and MODEL_RESIDUAL runs
+  without a miss, a pause or a stale sample; tests/test_arm_world_pause.py). Integrating in the idle wake-ups
+  instead (exact, no rollback) woke the loop twice as often, and at SCHED_FIFO among other jobs' realtime loops
+  every wake-up is a chance to wait for a CPU: 66-280 world pauses per 20 s run and two 45-52 ms ones, against
+  15-32 (see docs/arm.md).
 - World pauses (plant_emulator.world_clock, the two-link emulator's clock and rule; counted in world_pauses /
   world_paused_s): whenever this loop finds itself later than min(T/4, 0.5 ms) past an instant it had scheduled
   (its wake-up, the next sample's send, a drive's watchdog deadline), the excess was not world time. The
@@ -33,6 +47,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 
 from can_dbc import cia402 as co
@@ -45,6 +60,7 @@ SPIN_S = 60e-6  # wake this long before a send and spin the rest
 NO_SYNC_END_S = 2.0  # CiA 402: the world is the master's SYNC; none for this long (wall) after the first: it ended
 HEARTBEAT_S = 0.05  # CiA 402: every node's heartbeat at least this often (its producer time, set by the master)
 BUSY_STALL_S = 1e-3  # a wake-up that worked longer than this (its sample apart) was descheduled: a world pause
+LATE_TOL_S = 1e-5  # a torque this much past its instant: within the kernel stamp's epoch-to-monotonic conversion
 
 
 class RealtimeN(LockstepN):
@@ -63,14 +79,17 @@ class RealtimeN(LockstepN):
         delay_up, delay_down = sc.sensors.delay_up_s, sc.sensors.delay_down_s
         duration, pause_after = sc.run.duration_s, min(period / 4, 0.0005)
         mono = time.monotonic
-        info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "max_send_late_us": 0.0, "armed_at_s": None}
+        info = {"samples_sent": 0, "stale": 0, "watchdog_trips": 0, "max_send_late_us": 0.0, "armed_at_s": None,
+                "torques_late": 0, "torque_late_max_s": 0.0, "rollbacks": 0}
         clock = WorldClock(mono(), pause_after)  # world w = clock.world(mono()); a pause moves it back
         world = clock.world
+        pauses = PauseMarks(clock)  # ODrive: a frame's world arrival with the pauses up to its arrival only
         q0 = tuple(enc.to_counts(float(x)) for x in plant.q)
         t0 = None        # world instant of the plant's t = 0
         is_armed = synced_once = False
         m, t_m = 0, sched.sample_time(0)
         next_status = last_check = last_sync = last_apply = 0.0
+        ahead = None  # ODrive: the plant before the period it was integrated ahead of the next sample (module doc)
         while not stopped() and not self.stop:
             w = world(mono())
             due = w + 0.25 * period
@@ -83,7 +102,7 @@ class RealtimeN(LockstepN):
             woke = mono()
             arrival = clock.arrival_mono(msg.timestamp, woke) if msg is not None else woke
             if t0 is not None:  # woken later than asked (or than the frame came): our own (or the host's) stall
-                clock.check(woke, max(t_call, min(t_call + timeout, arrival)))
+                pauses.check(woke, max(t_call, min(t_call + timeout, arrival)))
             w = world(woke)
             synced, in_sample = False, 0.0
             if msg is not None:
@@ -96,7 +115,7 @@ class RealtimeN(LockstepN):
                     t0, synced, synced_once = 0.0, True, True
                     clock.anchor(woke, m * period)
                     w = world(woke)
-                w_arr = m * period if synced else min(w, world(arrival))
+                w_arr = m * period if synced else min(w, world(arrival) if on_sync else pauses.world_at(arrival))
                 cycles = prof.c.torque_ok
                 code = prof.frame(msg, w_arr if synced else w, w)
                 if code == SYNC and not synced:
@@ -109,12 +128,21 @@ class RealtimeN(LockstepN):
                     t_send = clock.mono(t_s + delay_up)
                     late = self._sync_sample(m, max(t_s, plant.t), t_send, info)
                     in_sample = mono() - t_in
-                    clock.check(t_send + late, t_send)  # this process was away: the world pauses (to the next SYNC)
+                    pauses.check(t_send + late, t_send)  # this process was away: the world pauses (to the next SYNC)
                     m += 1
-                elif code == TORQUE and t0 is not None:
+                elif code in (TORQUE, OFF) and ahead is not None and w_arr - t0 + delay_down < plant.t - LATE_TOL_S:
+                    plant.restore(ahead)  # the period was integrated before this frame: again, with it
+                    ahead = None
+                    info["rollbacks"] += 1
+                if code == TORQUE and t0 is not None and not synced:
                     # never before a torque already queued: a frame read after a world pause has an arrival
                     # earlier than the pause's end, and must not be overridden by an older one still queued
-                    last_apply = max(w_arr - t0 + delay_down, plant.t, last_apply)
+                    act = w_arr - t0 + delay_down
+                    if act < plant.t - LATE_TOL_S and w_arr >= t0:  # read after the plant passed its instant:
+                        # acts now, late (a frame from before the plant's t = 0 is not: the held arm)
+                        info["torques_late"] += 1
+                        info["torque_late_max_s"] = max(info["torque_late_max_s"], plant.t - act)
+                    last_apply = max(act, plant.t, last_apply)
                     plant.schedule_torque(last_apply, prof.tau)
                     if on_sync and prof.c.torque_ok > cycles and synced_once:
                         # the cycle's last RPDO1: nothing acts on the arm before the next SYNC, world m T on the
@@ -123,7 +151,13 @@ class RealtimeN(LockstepN):
                         t_in = mono()
                         plant.advance_to(max(plant.t, m * period))
                         in_sample = mono() - t_in
-                elif code == OFF:
+                    elif not on_sync and prof.c.torque_ok > cycles and ahead is None and 0.0 < t_m:
+                        # ODrive: the answer to the last sample is in: the period to the next one now (module doc)
+                        t_in = mono()
+                        ahead = plant.snapshot()
+                        plant.advance_to(t_m)
+                        in_sample = mono() - t_in
+                elif code == OFF and not synced:
                     plant.torque_off()
                     plant.schedule_torque(plant.t, prof.torque_kept())
             if t0 is not None and on_sync and woke - last_sync > NO_SYNC_END_S:  # the master stopped (a fault, a
@@ -141,14 +175,14 @@ class RealtimeN(LockstepN):
             now = mono()
             busy = now - woke - in_sample  # a wake-up's work (a frame, a send) is tens of us: longer is a stall
             if busy > BUSY_STALL_S and t0 is not None:
-                clock.pause(now - busy, busy)
+                pauses.pause(now - busy, busy)
             if t0 is not None:
                 # the two-link emulator's rule, before any watchdog is judged: later than the threshold past the
                 # next sample's send or a drive's watchdog deadline, this process was not running (a host stall
                 # in this loop's work: the sample's integration and sends, a frame): the excess was no world time
                 due_ev = prof.watchdog_due() if on_sync else min(t0 + t_m + delay_up, prof.watchdog_due())
                 if math.isfinite(due_ev):  # (no axis armed: none due)
-                    clock.check(now, clock.mono(due_ev))
+                    pauses.check(now, clock.mono(due_ev))
             w = world(now)
             check = msg is None or woke - last_check >= period
             if check:
@@ -165,14 +199,15 @@ class RealtimeN(LockstepN):
                 t_send = clock.mono(t0 + t_m + delay_up)
                 while mono() < t_send:
                     pass
-                late = mono() - t_send
-                info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
-                clock.check(t_send + late, t_send)  # the emulator (or the host) was away: the world pauses
                 if t_m > 0.0:
-                    plant.advance_to(t_m)
+                    plant.advance_to(t_m)  # (done already once the answer was in)
                     counts = tuple(enc.to_counts(float(x)) for x in plant.q)
                 else:
                     counts = q0
+                ahead = None  # the period is the sample's now
+                late = mono() - t_send  # (an integration left to the send makes it late: judged too)
+                info["max_send_late_us"] = max(info["max_send_late_us"], late * 1e6)
+                pauses.check(t_send + late, t_send)  # the emulator (or the host) was away: the world pauses
                 prof.send_counts(counts, m, tuple(plant.dq.tolist()))
                 self._log(max(t_m, 0.0), info)
                 # a host stall in this sample's integration and sends is judged at the next wake-up against the
@@ -202,3 +237,39 @@ class RealtimeN(LockstepN):
         p = self.drive.plant
         info["samples_sent"] += 1
         self.rows.append([t, *p.q.tolist(), *p.dq.tolist(), *p.tau.tolist()])
+
+
+class PauseMarks:
+    """The world pauses of one loop (WorldClock.check / pause go through here), each marked with its start, length
+    and the pause total before it, so that a frame's world arrival counts only what of the pauses had passed when
+    it arrived (`world_at`): one that arrived in a pause is at the pause's start in the world. Why: with the total
+    at the read, a frame read after a pause had its arrival moved back by that pause too, and the torque it
+    carried was scheduled before the plant's time and acted at once, late (the rule "never before a torque already
+    queued" kept the order, not the time)."""
+
+    def __init__(self, clock: WorldClock, keep: int = 16) -> None:
+        self.clock = clock
+        self.marks: deque[tuple[float, float, float]] = deque(maxlen=keep)  # (monotonic start, length, total before)
+
+    def check(self, now: float, due: float) -> bool:
+        before = self.clock.paused
+        if self.clock.check(now, due):
+            self.marks.append((due, self.clock.paused - before, before))
+            return True
+        return False
+
+    def pause(self, start: float, length: float) -> None:
+        self.marks.append((start, length, self.clock.paused))
+        self.clock.pause(start, length)
+
+    def world_at(self, arrival: float) -> float:
+        """World time of monotonic `arrival`: the pauses before it whole, the one it arrived in up to it."""
+        paused = self.clock.paused
+        for start, length, before in reversed(self.marks):
+            if arrival >= start + length:
+                break
+            if arrival > start:
+                paused = before + (arrival - start)
+                break
+            paused = before
+        return arrival - self.clock.t0 - paused
