@@ -144,3 +144,34 @@ def test_a_prewarmed_child_runs_one_call_later_or_none():
     assert not idle.proc.is_alive()
     with pytest.raises(ZeroDivisionError):
         Prewarmed(()).call(divmod, 1, 0)
+
+
+def test_figures_drawn_by_the_drawer_and_its_fork_are_the_figures_drawn_here(tmp_path, monkeypatch):
+    """bsm-hil sim's drawer (a child importing matplotlib from the start, forking a second drawer for two of the
+    five figures) writes the same bytes as the figures drawn in this process after the series."""
+    pytest.importorskip("matplotlib")
+    import tools.sim.report as rep
+
+    monkeypatch.setattr(rep, "parallel_ok", lambda: True)
+    sc = load_scenario(CONFIG / "digital-1k.yaml").with_overrides(duration_s=0.3)
+    drawer = rep.figures_drawer()
+    try:
+        rep.simulate_and_write(tmp_path / "drawer", sc, ["bsm", "smc"], drawer=drawer)
+    finally:
+        drawer.stop()
+    assert not drawer.proc.is_alive()
+    rep.simulate_and_write(tmp_path / "here", sc, ["bsm", "smc"])
+    names = sorted(p.name for p in (tmp_path / "here").iterdir())
+    assert sorted(p.name for p in (tmp_path / "drawer").iterdir()) == names and len(names) == 7
+    for name in names:
+        assert (tmp_path / "drawer" / name).read_bytes() == (tmp_path / "here" / name).read_bytes(), name
+
+
+def test_a_forked_child_forks_children_of_its_own():
+    """The drawer forks its second drawer: a forked child may fork (multiprocessing refuses a daemonic one)."""
+    from tools.sim.forked import Forked
+
+    def inner(x):
+        return Forked(pow, x, 2).result() + 1
+
+    assert Forked(inner, 7).result() == 50

@@ -27,17 +27,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools.sim.report import simulate_and_write
-
     if (rc := refuse("sim", out_problem(args.out, "dir"))) is not None:
         return rc
-    sc = scenario(args)
-    out = Path(args.out)
-    def bar(law: str) -> Fraction:
-        return Fraction(f"sim {sc.name} {law}", args.quiet, args.progress)
+    from tools.sim.report import figures_drawer, simulate_and_write
 
-    laws = [sc.controller.law] + (["smc" if sc.controller.law == "bsm" else "bsm"] if args.compare else [])
-    summary = simulate_and_write(out, sc, laws, plots=not args.no_plots, csv=args.csv, progress=bar)
+    # matplotlib's import (most of a figure's price) starts now in a child, beside the scenario and the loops
+    drawer = None if args.no_plots else figures_drawer()
+    try:
+        sc = scenario(args)
+        out = Path(args.out)
+
+        def bar(law: str) -> Fraction:
+            return Fraction(f"sim {sc.name} {law}", args.quiet, args.progress)
+
+        laws = [sc.controller.law] + (["smc" if sc.controller.law == "bsm" else "bsm"] if args.compare else [])
+        summary = simulate_and_write(out, sc, laws, plots=not args.no_plots, csv=args.csv, progress=bar,
+                                     drawer=drawer)
+    finally:
+        if drawer is not None:
+            drawer.stop()
     if not args.quiet:
         print(summary)
     primary = json.loads((out / "metrics.json").read_text())

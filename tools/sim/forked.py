@@ -6,6 +6,11 @@ scenario already imported and built (a few ms), where a spawned worker would imp
 pool would keep processes that one command uses once. Where fork is unavailable or there is one CPU, the call
 runs in the caller (`run_here`), so the outputs never depend on the machine: the same function, the same
 arguments, the same result.
+
+Why os.fork and not multiprocessing.Process: a child may fork children of its own (the figure drawer, once
+matplotlib is imported, forks a second drawer that inherits the import), which multiprocessing refuses a
+daemonic process, and a non-daemonic one would be joined at the parent's exit. A child that outlives a parent
+killed without stop() reads EOF on its pipe and exits, or fails to send and exits.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -24,6 +30,45 @@ def parallel_ok() -> bool:
     except (AttributeError, OSError):
         cpus = os.cpu_count() or 1
     return cpus >= 2 and "fork" in mp.get_all_start_methods()
+
+
+class _Child:
+    """A forked process running target(*args), with the subset of multiprocessing.Process the callers use
+    (is_alive, join, kill, exitcode). `close`: the parent's ends of pipes, closed in the child."""
+
+    def __init__(self, target: Callable[..., Any], args: tuple, close: tuple = ()) -> None:  # noqa: D107
+        for stream in (sys.stdout, sys.stderr):  # or the child would write the parent's buffered text again
+            stream.flush()
+        self.exitcode: int | None = None
+        self.pid = os.fork()
+        if self.pid == 0:
+            code = 1
+            try:
+                for c in close:
+                    c.close()
+                target(*args)
+                code = 0
+            finally:
+                for stream in (sys.stdout, sys.stderr):
+                    stream.flush()
+                os._exit(code)  # never the parent's atexit handlers, nor its finally blocks
+
+    def _wait(self, flags: int) -> None:
+        if self.exitcode is None:
+            pid, status = os.waitpid(self.pid, flags)
+            if pid:
+                self.exitcode = os.waitstatus_to_exitcode(status)
+
+    def is_alive(self) -> bool:
+        self._wait(os.WNOHANG)
+        return self.exitcode is None
+
+    def join(self) -> None:
+        self._wait(0)
+
+    def kill(self) -> None:
+        if self.is_alive():
+            os.kill(self.pid, signal.SIGKILL)
 
 
 def _child(conn: Any, fn: Callable[..., Any], args: tuple) -> None:
@@ -47,10 +92,8 @@ class Forked:
         if run_here:
             self._here = (fn, args)
             return
-        ctx = mp.get_context("fork")
-        self.conn, w = ctx.Pipe(duplex=False)
-        self.proc = ctx.Process(target=_child, args=(w, fn, args), daemon=True)
-        self.proc.start()
+        self.conn, w = mp.Pipe(duplex=False)
+        self.proc = _Child(_child, (w, fn, args), close=(self.conn,))
         w.close()
 
     def result(self) -> Any:
@@ -76,15 +119,17 @@ class Forked:
             self.proc.join()
 
 
-def _warm_child(conn: Any, modules: tuple[str, ...]) -> None:
+def _warm_child(conn: Any, modules: tuple[str, ...], warm: Callable[[], object] | None) -> None:
     import importlib
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for m in modules:
-        try:
+    try:
+        for m in modules:
             importlib.import_module(m)
-        except ImportError:
-            pass  # the call will say so (plotting_missing)
+        if warm is not None:
+            warm()
+    except Exception:  # noqa: BLE001, S110 - a head start only: the call does the work again and says what failed
+        pass
     try:
         fn, args = conn.recv()
     except EOFError:
@@ -95,20 +140,26 @@ def _warm_child(conn: Any, modules: tuple[str, ...]) -> None:
 class Prewarmed(Forked):
     """A forked child that imports `modules` now, beside the caller's work, and runs one call later (`call`): a
     sweep's margins.png is drawn at the end, but matplotlib's ~0.9 s import is paid while the workers run, on
-    CPU the parent would leave idle between rows. Without fork (or `run_here`) `call` runs in the caller."""
+    CPU the parent would leave idle between rows; `warm()` then runs there too (bsm-hil sim: a first figure
+    drawn, so that the fonts are loaded before the series arrive). Without fork (or `run_here`) `call` runs in
+    the caller."""
 
-    def __init__(self, modules: tuple[str, ...], run_here: bool = False) -> None:  # noqa: D107
+    def __init__(self, modules: tuple[str, ...], run_here: bool = False,  # noqa: D107
+                 warm: Callable[[], object] | None = None) -> None:
         self.proc = None
         if run_here or "fork" not in mp.get_all_start_methods():
             return
-        ctx = mp.get_context("fork")
-        self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_warm_child, args=(child, modules), daemon=True)
-        self.proc.start()
+        self.conn, child = mp.Pipe(duplex=True)
+        self.proc = _Child(_warm_child, (child, modules, warm), close=(self.conn,))
         child.close()
 
     def call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        if self.proc is None:
-            return fn(*args)
-        self.conn.send((fn, args))
+        self.send(fn, *args)
         return self.result()
+
+    def send(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Start the call in the child and return at once; `result()` waits for it."""
+        if self.proc is None:
+            self._here = (fn, args)
+        else:
+            self.conn.send((fn, args))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Collection
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -41,11 +42,39 @@ def envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tupl
     return tt, yy
 
 
-def _ref_velocity(res: SimResult) -> np.ndarray:
-    return reference_velocity(res.scenario.controller.reference, res.column("t"))
+Line = tuple[np.ndarray, np.ndarray]  # (t, y), decimated
 
 
-def _bounds(ax, t: np.ndarray, bound: float, label: str) -> None:  # noqa: ANN001
+def figure_lines(res: SimResult, primary: bool = True) -> dict[str, Line]:
+    """Every line the figures draw from one run, decimated (`envelope`), by name: computed where the series
+    lives, so a comparison law's process sends ~0.3 MB of lines instead of its 20 MB series, and the drawing
+    needs nothing but these (draw_figures). A comparison (`primary` False) draws no velocity or reference."""
+    t = res.column("t")
+    vref = reference_velocity(res.scenario.controller.reference, t)
+    lines = {}
+    for j in range(2):
+        n = str(j + 1)
+        q, dq_hat = res.column("q" + n), res.column(f"dq{n}_hat")
+        if primary:
+            if res.ground_truth:
+                lines["dq" + n] = envelope(t, res.column("dq" + n))
+            lines[f"dq{n}_hat"] = envelope(t, dq_hat)
+            lines["qd" + n] = envelope(t, res.column("qd" + n))
+        lines["q" + n] = envelope(t, q)
+        lines["s" + n] = envelope(t, res.column("s" + n))
+        lines["delta1_" + n] = envelope(t, q - res.column("qd" + n))
+        lines["delta2_" + n] = envelope(t, dq_hat - vref[:, j])
+    return lines
+
+
+def figure_spec(primary: SimResult) -> dict[str, Any]:
+    """What the figures take from the primary run besides its lines: the titles' name and law, the bounds."""
+    c = primary.scenario.controller
+    return {"name": primary.scenario.name, "law": c.law, "ks": tuple(c.ks), "kb1": tuple(c.kb1),
+            "kb2": tuple(c.kb2)}
+
+
+def _bounds(ax, bound: float, label: str) -> None:  # noqa: ANN001
     ax.axhline(bound, color="k", ls="--", lw=0.8, label=label)
     ax.axhline(-bound, color="k", ls="--", lw=0.8)
 
@@ -54,16 +83,32 @@ FIGURES = ("fig3_velocity_estimate.png", "fig4_tracking.png", "fig5_sliding_surf
            "fig7_delta2.png")
 
 
+def warm() -> None:
+    """A first text drawn on an Agg canvas: the font files loaded and the font lookups cached, in a drawer that
+    waits for the series (tools.sim.report.figures_drawer) rather than on the way to the first figure."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    f = Figure(figsize=(1, 1))
+    f.text(0.5, 0.5, "±Δ1,2 q̂' − q*'")
+    FigureCanvasAgg(f).draw()
+
+
 def write_plots(out: Path, results: dict[str, SimResult], only: Collection[str] | None = None) -> list[Path]:
     """Figures for the primary run and, where given, the comparison law (`only`: those of FIGURES). Returns the
     files."""
+    lines = {law: figure_lines(r, i == 0) for i, (law, r) in enumerate(results.items())}
+    return draw_figures(out, figure_spec(next(iter(results.values()))), lines, only)
+
+
+def draw_figures(out: Path, spec: dict[str, Any], lines: dict[str, dict[str, Line]],
+                 only: Collection[str] | None = None) -> list[Path]:
+    """The figures from decimated lines (figure_lines, by law, the primary first) and the primary's
+    figure_spec; `only`: those of FIGURES. Returns the files."""
     from matplotlib.figure import Figure  # here, not at the top: envelope() and FIGURES are used without drawing
 
     out.mkdir(parents=True, exist_ok=True)
-    primary = next(iter(results.values()))
-    c = primary.scenario.controller
-    ks = c.ks
-    vref = {law: _ref_velocity(r) for law, r in results.items()} if only is None or FIGURES[4] in only else {}
+    primary = next(iter(lines.values()))
     files = []
     # one figure for all five, its lines and legends replaced between them: the axes and their ticks (most of
     # matplotlib's cost per figure) are built once; the canvas is Agg (Figure without pyplot)
@@ -82,7 +127,7 @@ def write_plots(out: Path, results: dict[str, SimResult], only: Collection[str] 
                 line.remove()
             if (old := ax.get_legend()) is not None:
                 old.remove()
-            draw(j, ax)
+            draw(str(j + 1), ax)
             ax.relim()
             ax.autoscale_view()
             ax.legend(loc="upper right", fontsize=8)
@@ -91,48 +136,41 @@ def write_plots(out: Path, results: dict[str, SimResult], only: Collection[str] 
         f.savefig(path, dpi=110, pil_kwargs=PNG)
         files.append(path)
 
-    def velocity(j: int, ax) -> None:  # noqa: ANN001
-        n = str(j + 1)
-        t = primary.column("t")
-        if primary.ground_truth:
-            ax.plot(*envelope(t, primary.column("dq" + n)), color="k", lw=1.0, label=f"q'{n} (true)")
-        ax.plot(*envelope(t, primary.column(f"dq{n}_hat")), color="tab:orange", lw=0.8, ls="--",
-                label=f"q'{n} estimate")
+    def velocity(n: str, ax) -> None:  # noqa: ANN001
+        if "dq" + n in primary:  # the true velocity: none from a real drive
+            ax.plot(*primary["dq" + n], color="k", lw=1.0, label=f"q'{n} (true)")
+        ax.plot(*primary[f"dq{n}_hat"], color="tab:orange", lw=0.8, ls="--", label=f"q'{n} estimate")
         ax.set_ylabel(f"joint {n} velocity [rad/s]")
 
-    def tracking(j: int, ax) -> None:  # noqa: ANN001
-        n = str(j + 1)
-        t = primary.column("t")
-        ax.plot(*envelope(t, primary.column("qd" + n)), color="k", ls="--", lw=1.0, label=f"q*{n}")
-        for law, r in results.items():
-            ax.plot(*envelope(r.column("t"), r.column("q" + n)), label=law.upper(), **LAW_STYLE[law])
+    def tracking(n: str, ax) -> None:  # noqa: ANN001
+        ax.plot(*primary["qd" + n], color="k", ls="--", lw=1.0, label=f"q*{n}")
+        for law, ls in lines.items():
+            ax.plot(*ls["q" + n], label=law.upper(), **LAW_STYLE[law])
         ax.set_ylabel(f"q{n} [rad]")
 
-    def sliding(j: int, ax) -> None:  # noqa: ANN001
-        n = str(j + 1)
-        for law, r in results.items():
-            ax.plot(*envelope(r.column("t"), r.column("s" + n)), label=f"{law.upper()} s{n}", **LAW_STYLE[law])
-        _bounds(ax, primary.column("t"), ks[j], f"±Ks = {ks[j]:g}")
+    def sliding(n: str, ax) -> None:  # noqa: ANN001
+        for law, ls in lines.items():
+            ax.plot(*ls["s" + n], label=f"{law.upper()} s{n}", **LAW_STYLE[law])
+        ks = spec["ks"][int(n) - 1]
+        _bounds(ax, ks, f"±Ks = {ks:g}")
         ax.set_ylabel(f"s{n}")
 
-    def delta1(j: int, ax) -> None:  # noqa: ANN001
-        n = str(j + 1)
-        for law, r in results.items():
-            ax.plot(*envelope(r.column("t"), r.column("q" + n) - r.column("qd" + n)), label=law.upper(),
-                    **LAW_STYLE[law])
-        _bounds(ax, primary.column("t"), c.kb1[j], f"±Kb1 = {c.kb1[j]:g}")
+    def delta1(n: str, ax) -> None:  # noqa: ANN001
+        for law, ls in lines.items():
+            ax.plot(*ls["delta1_" + n], label=law.upper(), **LAW_STYLE[law])
+        kb1 = spec["kb1"][int(n) - 1]
+        _bounds(ax, kb1, f"±Kb1 = {kb1:g}")
         ax.set_ylabel(f"Δ1,{n} [rad]")
 
-    def delta2(j: int, ax) -> None:  # noqa: ANN001
-        n = str(j + 1)
-        for law, r in results.items():
-            d2 = r.column(f"dq{n}_hat") - vref[law][:, j]
-            ax.plot(*envelope(r.column("t"), d2), label=f"{law.upper()} (estimate)", **LAW_STYLE[law])
-        _bounds(ax, primary.column("t"), c.kb2[j], f"±Kb2 = {c.kb2[j]:g}")
+    def delta2(n: str, ax) -> None:  # noqa: ANN001
+        for law, ls in lines.items():
+            ax.plot(*ls["delta2_" + n], label=f"{law.upper()} (estimate)", **LAW_STYLE[law])
+        kb2 = spec["kb2"][int(n) - 1]
+        _bounds(ax, kb2, f"±Kb2 = {kb2:g}")
         ax.set_ylabel(f"Δ2,{n} [rad/s]")
 
-    name = primary.scenario.name
-    fig(FIGURES[0], f"{name}: velocity estimate vs truth ({c.law.upper()})", velocity)
+    name = spec["name"]
+    fig(FIGURES[0], f"{name}: velocity estimate vs truth ({spec['law'].upper()})", velocity)
     fig(FIGURES[1], f"{name}: tracking", tracking)
     fig(FIGURES[2], f"{name}: sliding variable s (controller's) with ±Ks", sliding)
     fig(FIGURES[3], f"{name}: position error Δ1 with ±Kb1", delta1)

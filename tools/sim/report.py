@@ -11,7 +11,7 @@ outside tools and for byte comparisons (`bsm-hil sim --csv`; `bsm-hil run` write
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Collection
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,12 +19,13 @@ import numpy as np
 
 from hil_contracts.scenario import Scenario
 from tools.optional import plotting_missing
-from tools.sim.forked import Forked, parallel_ok
+from tools.sim.forked import Forked, Prewarmed, parallel_ok
 from tools.sim.metrics import compute_metrics, settings
 from tools.sim.simulator import COLUMNS, SimResult
 from tools.sim.simulator_n import simulate_scenario  # two-link or N-joint
 
 Metrics = dict[str, Any]
+Lines = dict[str, tuple[np.ndarray, np.ndarray]]  # a run's decimated figure lines (tools.sim.plots.figure_lines)
 
 
 def write_timeseries(path: Path, res: SimResult) -> None:
@@ -59,69 +60,85 @@ def _arm_plots(out: Path, res: SimResult) -> list[str] | str:
     return [p.name for p in write_arm_plots(out, res)]
 
 
-def _law_run(sc: Scenario, law: str) -> tuple[SimResult, Metrics]:
+def _law_run(sc: Scenario, law: str, lines: bool) -> tuple[SimResult, Metrics, Lines | None]:
+    """One law's run, its metrics and (`lines`) its figures' decimated lines: what a comparison's child does."""
     res = simulate_scenario(sc.with_overrides(law=law))
-    return res, compute_metrics(res)
+    return res, compute_metrics(res), _figure_lines(res, False) if lines else None
+
+
+def _figure_lines(res: SimResult, primary: bool) -> Lines | None:
+    if hasattr(res, "joint_bounds"):  # an N-joint result: its figure (plots_arm) draws from the series
+        return None
+    from tools.sim.plots import figure_lines  # numpy only: the lines are decimated where the series is
+
+    return figure_lines(res, primary)
 
 
 def simulate_and_write(out: Path, sc: Scenario, laws: list[str], plots: bool = True, csv: bool = False,
-                       progress: Callable[[str], Callable[[float], None]] | None = None) -> str:
+                       progress: Callable[[str], Callable[[float], None]] | None = None,
+                       drawer: Prewarmed | None = None) -> str:
     """`bsm-hil sim`: the scenario under each of `laws` (the first is the primary), then the outputs. The other
-    law runs in a forked child beside the primary, its metrics computed there too; with one CPU they run one
-    after the other, with the same results."""
+    law runs in a forked child beside the primary, its metrics and its figures' lines computed there too; with
+    one CPU they run one after the other, with the same results. `drawer`: a child that has been importing
+    matplotlib since the command started (figures_drawer); it draws the figures while this process writes."""
     side = parallel_ok()
-    others = {law: Forked(_law_run, sc, law, run_here=not side) for law in laws[1:]}
+    others = {law: Forked(_law_run, sc, law, plots, run_here=not side) for law in laws[1:]}
     try:
         primary = simulate_scenario(sc.with_overrides(law=laws[0]),
                                     None if progress is None else progress(laws[0]))
-        results, metrics = {laws[0]: primary}, {}
+        results, metrics, lines = {laws[0]: primary}, {}, {}
         for law, f in others.items():
-            results[law], metrics[law] = f.result()
+            results[law], metrics[law], lines[law] = f.result()
     finally:
         for f in others.values():
             f.stop()
-    return write_sim_outputs(out, results, plots, csv, metrics, side)
+    return write_sim_outputs(out, results, plots, csv, metrics, drawer=drawer, lines=lines)
+
+
+def figures_drawer() -> Prewarmed:
+    """A child importing matplotlib from now on (and drawing a first figure: the fonts), beside the caller's
+    runs, to draw the figures later (write_sim_outputs); without two CPUs the drawing is the caller's."""
+    from tools.sim.plots import warm
+
+    return Prewarmed(("matplotlib.figure", "matplotlib.backends.backend_agg"), run_here=not parallel_ok(),
+                     warm=warm)
 
 
 def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = True, csv: bool = True,
-                      metrics: dict[str, Metrics] | None = None, side_by_side: bool = False) -> str:
-    """The first entry of `results` is the primary run; the others are comparisons (`metrics`: those already
-    computed, by law). `side_by_side`: the figures are drawn by a forked child and this process at once."""
+                      metrics: dict[str, Metrics] | None = None, drawer: Prewarmed | None = None,
+                      lines: dict[str, Lines | None] | None = None) -> str:
+    """The first entry of `results` is the primary run; the others are comparisons (`metrics`, `lines`: those
+    already computed, by law). `drawer` (figures_drawer): the figures are drawn there, in two processes, while
+    this one writes the metrics and the series; without one they are drawn here after them."""
     out.mkdir(parents=True, exist_ok=True)
     primary_law, primary = next(iter(results.items()))
     parts, files = [], ["metrics.json", "timeseries.npz"] + (["timeseries.csv"] if csv else [])
-    drawer: Forked | None = None
-    mine: Collection[str] | None = None
-    arm_plots = plots and hasattr(primary, "joint_bounds")  # an N-joint result: one panel per joint (plots_arm)
-    plots = plots and not arm_plots
-    if plots and side_by_side:  # the child finds out whether matplotlib imports (its import is the slow part)
-        from tools.sim.plots import FIGURES
-
-        mine, theirs = FIGURES[:2], FIGURES[2:]  # this process also writes the metrics and the series
-        drawer = Forked(_plots, out, results, theirs)
-    try:
-        doc = {"settings": settings(primary), **compute_metrics(primary)}
-        comparisons = {law: (metrics or {}).get(law) or compute_metrics(r) for law, r in results.items()
-                       if law != primary_law}
-        if comparisons:
-            doc["comparison"] = comparisons
-        (out / "metrics.json").write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
-        write_timeseries_npz(out / "timeseries.npz", primary)
-        if csv:
-            write_timeseries(out / "timeseries.csv", primary)
-        drawn = [_plots(out, results, mine)] if plots else []
-        if arm_plots:
-            drawn.append(_arm_plots(out, primary))
-        if drawer is not None:
-            drawn.append(drawer.result())
-    finally:
-        if drawer is not None:
-            drawer.stop()
-    for d in drawn:
-        if isinstance(d, str):  # matplotlib is missing: one line, once
-            parts += [d] if d not in parts else []
+    split = drawer is not None and drawer.proc is not None  # a drawer child: it forks a second one
+    drawer = Prewarmed((), run_here=True) if drawer is None else drawer  # or the same call, here, later
+    if plots:  # the figures start first: they are the longest part
+        if hasattr(primary, "joint_bounds"):  # an N-joint result: one panel per joint (plots_arm)
+            drawer.send(_arm_plots, out, primary)
         else:
-            files += d
+            from tools.sim.plots import figure_spec
+
+            by_law = {law: (lines or {}).get(law) or _figure_lines(r, law == primary_law)
+                      for law, r in results.items()}
+            drawer.send(_plots, out, figure_spec(primary), by_law, split)
+    doc = {"settings": settings(primary), **compute_metrics(primary)}
+    comparisons = {law: (metrics or {}).get(law) or compute_metrics(r) for law, r in results.items()
+                   if law != primary_law}
+    if comparisons:
+        doc["comparison"] = comparisons
+    (out / "metrics.json").write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
+    write_timeseries_npz(out / "timeseries.npz", primary)
+    if csv:
+        write_timeseries(out / "timeseries.csv", primary)
+    if plots:
+        drawn = drawer.result()
+        if isinstance(drawn, str):  # matplotlib is missing: the one line
+            parts.append(drawn)
+        else:
+            files += drawn
     for law, r in results.items():
         m = doc if law == primary_law else comparisons[law]
         ok = "HELD" if m["all_constraints_held"] else "VIOLATED"
@@ -136,10 +153,16 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
     return "\n".join(parts)
 
 
-def _plots(out: Path, results: dict[str, SimResult], only: Collection[str] | None) -> list[str] | str:
-    """The figures' file names, or the one line saying why there are none (matplotlib missing)."""
+def _plots(out: Path, spec: dict[str, Any], lines: dict[str, Lines], split: bool) -> list[str] | str:
+    """The figures' file names, or the one line saying why there are none (matplotlib missing). `split`: a
+    second process, forked from this one with matplotlib imported, draws the last two of the five."""
     if why := plotting_missing():
         return why
-    from tools.sim.plots import write_plots  # matplotlib only when drawing
+    from tools.sim.plots import FIGURES, draw_figures  # matplotlib only when drawing
 
-    return [p.name for p in write_plots(out, results, only)]
+    other = Forked(draw_figures, out, spec, lines, FIGURES[3:], run_here=not split)
+    try:
+        files = draw_figures(out, spec, lines, FIGURES[:3]) + other.result()
+    finally:
+        other.stop()
+    return [p.name for p in files]
