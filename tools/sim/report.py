@@ -10,6 +10,7 @@ outside tools and for byte comparisons (`bsm-hil sim --csv`; `bsm-hil run` write
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -61,9 +62,12 @@ def _arm_plots(out: Path, res: SimResult) -> list[str] | str:
 
 
 def _law_run(sc: Scenario, law: str, lines: bool) -> tuple[SimResult, Metrics, Lines | None]:
-    """One law's run, its metrics and (`lines`) its figures' decimated lines: what a comparison's child does."""
+    """One law's run, its metrics and (`lines`) its figures' decimated lines: what a comparison's child does.
+    The result goes back without its series (an empty one, the same columns): the parent writes only the
+    primary's series, and sending 20 MB through the pipe cost both processes more than the lines do."""
     res = simulate_scenario(sc.with_overrides(law=law))
-    return res, compute_metrics(res), _figure_lines(res, False) if lines else None
+    figure = _figure_lines(res, False) if lines else None
+    return dataclasses.replace(res, series=res.series[:0]), compute_metrics(res), figure
 
 
 def _figure_lines(res: SimResult, primary: bool) -> Lines | None:
