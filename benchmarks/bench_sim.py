@@ -7,7 +7,10 @@ measured in the same process (docs/benchmarks.md (timing anchors): RK4 plain flo
 step). The reference for the whole command is a plain numpy RK4 of the same two-link arm over the same 20 s at
 10 kHz (200 000 steps), timed in this process, interleaved round by round with the command run as a user runs
 it (a fresh process, both laws, figures, outputs), so both see the same machine; the ratio is per round.
-Usage: python benchmarks/bench_sim.py [--runs N] [--rounds R] [--only-command]
+`--stages` prices the command stage by stage instead (CPU-seconds, which the host's load changes less than
+wall time): each import in a fresh interpreter, then in this process one after the other the scenario, each
+law's loop, metrics, the figures' decimated lines, the writes and each figure.
+Usage: python benchmarks/bench_sim.py [--runs N] [--rounds R] [--only-command] [--stages]
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -88,12 +92,64 @@ def command_vs_numpy(rounds: int) -> None:
           f"{os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs")
 
 
+def _import_cpu(code: str, reps: int = 5) -> float:
+    """Median CPU-seconds (user + sys) of a fresh interpreter running `code`."""
+    cpu = []
+    for _ in range(reps):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+    return statistics.median(cpu)
+
+
+def stages() -> None:
+    """The whole command's parts, one after the other in this process (the command runs them on two cores)."""
+    from tools.sim import plots, report
+    from tools.sim.metrics import compute_metrics
+    from tools.sim.simulator_n import simulate_scenario
+
+    base = _import_cpu("pass")
+    numpy_ = _import_cpu("import numpy")
+    tools_ = _import_cpu("import tools.cli, tools.commands.sim, tools.sim.report")
+    mpl = _import_cpu("import numpy, matplotlib.figure, matplotlib.backends.backend_agg")
+    print(f"stages of `bsm-hil sim --config config/paper.yaml`, CPU-s (wall s), load {os.getloadavg()[0]:.2f}")
+    print(f"  interpreter start {base:.3f}; numpy import {numpy_ - base:.3f}; the command's modules "
+          f"{tools_ - numpy_:.3f} more; matplotlib (figure, Agg) {mpl - numpy_:.3f} more than numpy")
+
+    def stage(name: str, fn, *args):  # noqa: ANN001, ANN202
+        c, w = time.process_time(), time.perf_counter()
+        value = fn(*args)
+        print(f"  {name:<34}{time.process_time() - c:7.3f} ({time.perf_counter() - w:.3f})", flush=True)
+        return value
+
+    sc = stage("scenario", load_scenario, ROOT / "config" / "paper.yaml")
+    res = {law: stage(f"{law} loop", simulate_scenario, sc.with_overrides(law=law)) for law in ("bsm", "smc")}
+    for law, r in res.items():
+        stage(f"{law} metrics", compute_metrics, r)
+    lines = {law: stage(f"{law} figure lines (decimated)", plots.figure_lines, r, law == "bsm")
+             for law, r in res.items()}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        stage("timeseries.npz", report.write_timeseries_npz, out / "timeseries.npz", res["bsm"])
+        stage("timeseries.csv (--csv)", report.write_timeseries, out / "timeseries.csv", res["bsm"])
+        stage("matplotlib warm-up (a first text)", plots.warm)
+        spec = plots.figure_spec(res["bsm"])
+        for name in plots.FIGURES:
+            stage(name, plots.draw_figures, out, spec, lines, (name,))
+        stage("the five in one call (one figure)", plots.draw_figures, out, spec, lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--rounds", type=int, default=3, help="rounds of the whole command against the reference")
     ap.add_argument("--only-command", action="store_true", help="only the whole command against the reference")
+    ap.add_argument("--stages", action="store_true", help="only the command's stages, priced one by one")
     args = ap.parse_args()
+    if args.stages:
+        stages()
+        return
     command_vs_numpy(args.rounds)
     if args.only_command:
         return

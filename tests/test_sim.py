@@ -150,11 +150,15 @@ def test_figures_drawn_by_the_drawer_and_its_fork_are_the_figures_drawn_here(tmp
     """bsm-hil sim's drawer (a child importing matplotlib from the start, forking a second drawer for two of the
     five figures) writes the same bytes as the figures drawn in this process after the series."""
     pytest.importorskip("matplotlib")
+    import tools.sim.forked
     import tools.sim.report as rep
 
+    monkeypatch.setattr(tools.sim.forked, "parallel_ok", lambda: True)
     monkeypatch.setattr(rep, "parallel_ok", lambda: True)
     sc = load_scenario(CONFIG / "digital-1k.yaml").with_overrides(duration_s=0.3)
-    drawer = rep.figures_drawer()
+    from tools.sim.plots import figures_drawer
+
+    drawer = figures_drawer()
     try:
         rep.simulate_and_write(tmp_path / "drawer", sc, ["bsm", "smc"], drawer=drawer)
     finally:

@@ -29,11 +29,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if (rc := refuse("sim", out_problem(args.out, "dir"))) is not None:
         return rc
-    from tools.sim.report import figures_drawer, simulate_and_write
+    from tools.sim.plots import figures_drawer  # numpy, and nothing the drawer would import twice
 
     # matplotlib's import (most of a figure's price) starts now in a child, beside the scenario and the loops
     drawer = None if args.no_plots else figures_drawer()
     try:
+        from tools.sim.report import simulate_and_write
+
         sc = scenario(args)
         out = Path(args.out)
 

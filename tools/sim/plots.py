@@ -3,18 +3,23 @@
 Why decimated: a figure 990 px wide shows about 2000 points per line, so each line is drawn from its min/max
 envelope (every peak kept) rather than from the 200 001 ticks of a 10 kHz run; drawing them all cost most of
 `bsm-hil sim`'s time. The figures are laid out by hand (no tight_layout, which draws each figure once more) and
-written with light PNG compression."""
+written with light PNG compression.
+
+Why this module imports only numpy at its top: `bsm-hil sim` forks its figure drawer (figures_drawer) right
+after numpy is imported and before the simulator's modules, so the drawer's matplotlib import starts as early
+as it can without importing anything twice; the drawer imports this module and matplotlib, nothing else."""
 
 from __future__ import annotations
 
 from collections.abc import Collection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tools.sim.metrics import reference_velocity
-from tools.sim.simulator import SimResult
+if TYPE_CHECKING:
+    from tools.sim.forked import Prewarmed
+    from tools.sim.simulator import SimResult
 
 MAX_POINTS = 2000       # per line: about the figure's width in pixels
 PNG = {"compress_level": 3}  # zlib level: 6 (the default) costs twice the time for 10 % smaller files
@@ -49,6 +54,8 @@ def figure_lines(res: SimResult, primary: bool = True) -> dict[str, Line]:
     """Every line the figures draw from one run, decimated (`envelope`), by name: computed where the series
     lives, so a comparison law's process sends ~0.3 MB of lines instead of its 20 MB series, and the drawing
     needs nothing but these (draw_figures). A comparison (`primary` False) draws no velocity or reference."""
+    from tools.sim.metrics import reference_velocity
+
     t = res.column("t")
     vref = reference_velocity(res.scenario.controller.reference, t)
     lines = {}
@@ -81,6 +88,32 @@ def _bounds(ax, bound: float, label: str) -> None:  # noqa: ANN001
 
 FIGURES = ("fig3_velocity_estimate.png", "fig4_tracking.png", "fig5_sliding_surface.png", "fig6_delta1.png",
            "fig7_delta2.png")
+
+
+def figures_drawer() -> Prewarmed:
+    """A child importing matplotlib from now on (and drawing a first text: the fonts), beside the caller's runs,
+    to draw the figures later (`draw`, sent by tools.sim.report.write_sim_outputs); without two CPUs the
+    drawing is the caller's."""
+    from tools.sim.forked import Prewarmed, parallel_ok
+
+    return Prewarmed(("matplotlib.figure", "matplotlib.backends.backend_agg"), run_here=not parallel_ok(),
+                     warm=warm)
+
+
+def draw(out: Path, spec: dict[str, Any], lines: dict[str, dict[str, Line]], split: bool) -> list[str] | str:
+    """The figures' file names, or the one line saying why there are none (matplotlib missing). `split`: a
+    second process, forked from this one with matplotlib imported, draws the last two of the five."""
+    from tools.optional import plotting_missing
+    from tools.sim.forked import Forked
+
+    if why := plotting_missing():
+        return why
+    other = Forked(draw_figures, out, spec, lines, FIGURES[3:], run_here=not split)
+    try:
+        files = draw_figures(out, spec, lines, FIGURES[:3]) + other.result()
+    finally:
+        other.stop()
+    return [p.name for p in files]
 
 
 def warm() -> None:

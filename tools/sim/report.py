@@ -84,7 +84,8 @@ def simulate_and_write(out: Path, sc: Scenario, laws: list[str], plots: bool = T
     """`bsm-hil sim`: the scenario under each of `laws` (the first is the primary), then the outputs. The other
     law runs in a forked child beside the primary, its metrics and its figures' lines computed there too; with
     one CPU they run one after the other, with the same results. `drawer`: a child that has been importing
-    matplotlib since the command started (figures_drawer); it draws the figures while this process writes."""
+    matplotlib since the command started (tools.sim.plots.figures_drawer); it draws the figures while this
+    process writes."""
     side = parallel_ok()
     others = {law: Forked(_law_run, sc, law, plots, run_here=not side) for law in laws[1:]}
     try:
@@ -99,21 +100,12 @@ def simulate_and_write(out: Path, sc: Scenario, laws: list[str], plots: bool = T
     return write_sim_outputs(out, results, plots, csv, metrics, drawer=drawer, lines=lines)
 
 
-def figures_drawer() -> Prewarmed:
-    """A child importing matplotlib from now on (and drawing a first figure: the fonts), beside the caller's
-    runs, to draw the figures later (write_sim_outputs); without two CPUs the drawing is the caller's."""
-    from tools.sim.plots import warm
-
-    return Prewarmed(("matplotlib.figure", "matplotlib.backends.backend_agg"), run_here=not parallel_ok(),
-                     warm=warm)
-
-
 def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = True, csv: bool = True,
                       metrics: dict[str, Metrics] | None = None, drawer: Prewarmed | None = None,
                       lines: dict[str, Lines | None] | None = None) -> str:
     """The first entry of `results` is the primary run; the others are comparisons (`metrics`, `lines`: those
-    already computed, by law). `drawer` (figures_drawer): the figures are drawn there, in two processes, while
-    this one writes the metrics and the series; without one they are drawn here after them."""
+    already computed, by law). `drawer` (tools.sim.plots.figures_drawer): the figures are drawn there, in two
+    processes, while this one writes the metrics and the series; without one they are drawn here after them."""
     out.mkdir(parents=True, exist_ok=True)
     primary_law, primary = next(iter(results.items()))
     parts, files = [], ["metrics.json", "timeseries.npz"] + (["timeseries.csv"] if csv else [])
@@ -123,11 +115,11 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
         if hasattr(primary, "joint_bounds"):  # an N-joint result: one panel per joint (plots_arm)
             drawer.send(_arm_plots, out, primary)
         else:
-            from tools.sim.plots import figure_spec
+            from tools.sim.plots import draw, figure_spec
 
             by_law = {law: (lines or {}).get(law) or _figure_lines(r, law == primary_law)
                       for law, r in results.items()}
-            drawer.send(_plots, out, figure_spec(primary), by_law, split)
+            drawer.send(draw, out, figure_spec(primary), by_law, split)
     doc = {"settings": settings(primary), **compute_metrics(primary)}
     comparisons = {law: (metrics or {}).get(law) or compute_metrics(r) for law, r in results.items()
                    if law != primary_law}
@@ -156,17 +148,3 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
     parts.append(f"wrote {', '.join(files)} to {out}")
     return "\n".join(parts)
 
-
-def _plots(out: Path, spec: dict[str, Any], lines: dict[str, Lines], split: bool) -> list[str] | str:
-    """The figures' file names, or the one line saying why there are none (matplotlib missing). `split`: a
-    second process, forked from this one with matplotlib imported, draws the last two of the five."""
-    if why := plotting_missing():
-        return why
-    from tools.sim.plots import FIGURES, draw_figures  # matplotlib only when drawing
-
-    other = Forked(draw_figures, out, spec, lines, FIGURES[3:], run_here=not split)
-    try:
-        files = draw_figures(out, spec, lines, FIGURES[:3]) + other.result()
-    finally:
-        other.stop()
-    return [p.name for p in files]
