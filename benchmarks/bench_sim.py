@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import os
 import resource
 import statistics
@@ -133,6 +134,7 @@ def stages() -> None:
         out = Path(tmp)
         stage("timeseries.npz", report.write_timeseries_npz, out / "timeseries.npz", res["bsm"])
         stage("timeseries.csv (--csv)", report.write_timeseries, out / "timeseries.csv", res["bsm"])
+        stage("matplotlib import (figure, Agg)", importlib.import_module, "matplotlib.backends.backend_agg")
         stage("matplotlib warm-up (a first text)", plots.warm)
         spec = plots.figure_spec(res["bsm"])
         for name in plots.FIGURES:
