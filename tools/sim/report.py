@@ -91,7 +91,9 @@ def simulate_and_write(out: Path, sc: Scenario, laws: list[str], plots: bool = T
     try:
         primary = simulate_scenario(sc.with_overrides(law=laws[0]),
                                     None if progress is None else progress(laws[0]))
-        results, metrics, lines = {laws[0]: primary}, {}, {}
+        results, metrics = {laws[0]: primary}, {}
+        # the primary's lines while the comparison's child still works (its metrics): the figures wait for both
+        lines = {laws[0]: _figure_lines(primary, True) if plots else None}
         for law, f in others.items():
             results[law], metrics[law], lines[law] = f.result()
     finally:
