@@ -23,13 +23,17 @@ from collections.abc import Callable
 from typing import Any
 
 
+def cpus() -> int:
+    """The CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def parallel_ok() -> bool:
     """Two CPUs for this process and the fork start method."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    return cpus >= 2 and "fork" in mp.get_all_start_methods()
+    return cpus() >= 2 and "fork" in mp.get_all_start_methods()
 
 
 class _Child:

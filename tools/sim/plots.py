@@ -100,20 +100,34 @@ def figures_drawer() -> Prewarmed:
                      warm=warm)
 
 
-def draw(out: Path, spec: dict[str, Any], lines: dict[str, dict[str, Line]], split: bool) -> list[str] | str:
-    """The figures' file names, or the one line saying why there are none (matplotlib missing). `split`: a
-    second process, forked from this one with matplotlib imported, draws the last two of the five."""
+def draw(out: Path, spec: dict[str, Any], lines: dict[str, dict[str, Line]], processes: int = 1) -> list[str] | str:
+    """The figures' file names, or the one line saying why there are none (matplotlib missing). `processes`:
+    the five figures in that many groups, the first drawn here, the others each by a process forked from this
+    one with matplotlib imported (tools.sim.report passes drawers())."""
     from tools.optional import plotting_missing
     from tools.sim.forked import Forked
 
     if why := plotting_missing():
         return why
-    other = Forked(draw_figures, out, spec, lines, FIGURES[3:], run_here=not split)
+    size = -(-len(FIGURES) // max(1, processes))
+    groups = [FIGURES[i:i + size] for i in range(0, len(FIGURES), size)]
+    others = [Forked(draw_figures, out, spec, lines, g) for g in groups[1:]]
     try:
-        files = draw_figures(out, spec, lines, FIGURES[:3]) + other.result()
+        files = draw_figures(out, spec, lines, groups[0])
+        for f in others:
+            files += f.result()
     finally:
-        other.stop()
+        for f in others:
+            f.stop()
     return [p.name for p in files]
+
+
+def drawers() -> int:
+    """How many processes draw the figures: one a CPU, at most one a figure (two here: three, one more than the
+    CPUs, measured no faster side by side on this 2-vCPU host, docs/benchmarks.md)."""
+    from tools.sim.forked import cpus, parallel_ok
+
+    return min(len(FIGURES), cpus()) if parallel_ok() else 1
 
 
 def warm() -> None:

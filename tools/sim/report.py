@@ -111,17 +111,17 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
     out.mkdir(parents=True, exist_ok=True)
     primary_law, primary = next(iter(results.items()))
     parts, files = [], ["metrics.json", "timeseries.npz"] + (["timeseries.csv"] if csv else [])
-    split = drawer is not None and drawer.proc is not None  # a drawer child: it forks a second one
+    split = drawer is not None and drawer.proc is not None  # a drawer child: it forks more of them
     drawer = Prewarmed((), run_here=True) if drawer is None else drawer  # or the same call, here, later
     if plots:  # the figures start first: they are the longest part
         if hasattr(primary, "joint_bounds"):  # an N-joint result: one panel per joint (plots_arm)
             drawer.send(_arm_plots, out, primary)
         else:
-            from tools.sim.plots import draw, figure_spec
+            from tools.sim.plots import draw, drawers, figure_spec
 
             by_law = {law: (lines or {}).get(law) or _figure_lines(r, law == primary_law)
                       for law, r in results.items()}
-            drawer.send(draw, out, figure_spec(primary), by_law, split)
+            drawer.send(draw, out, figure_spec(primary), by_law, drawers() if split else 1)
     doc = {"settings": settings(primary), **compute_metrics(primary)}
     comparisons = {law: (metrics or {}).get(law) or compute_metrics(r) for law, r in results.items()
                    if law != primary_law}
