@@ -179,3 +179,40 @@ def test_a_forked_child_forks_children_of_its_own():
         return Forked(pow, x, 2).result() + 1
 
     assert Forked(inner, 7).result() == 50
+
+
+def test_a_forked_childs_own_child_ends_with_it(tmp_path):
+    """Ctrl-C stops the figure drawer with SIGKILL: the drawer it forked must not outlive it (Linux)."""
+    import time
+    from pathlib import Path
+
+    from tools.sim.forked import Forked
+
+    if not Path("/proc/self/stat").exists():
+        pytest.skip("needs Linux /proc")
+    pid_file = tmp_path / "grandchild"
+
+    def child():
+        g = Forked(time.sleep, 60)
+        pid_file.write_text(str(g.proc.pid))
+        time.sleep(60)
+
+    f = Forked(child)
+    for _ in range(500):
+        if pid_file.exists() and pid_file.read_text():
+            break
+        time.sleep(0.02)
+    grandchild = int(pid_file.read_text())
+    f.stop()
+
+    def gone() -> bool:
+        try:
+            return Path(f"/proc/{grandchild}/stat").read_text().rsplit(")", 1)[1].split()[0] in "ZX"
+        except FileNotFoundError:
+            return True
+
+    for _ in range(500):
+        if gone():
+            break
+        time.sleep(0.02)
+    assert gone()

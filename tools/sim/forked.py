@@ -19,6 +19,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -44,10 +45,13 @@ class _Child:
         for stream in (sys.stdout, sys.stderr):  # or the child would write the parent's buffered text again
             stream.flush()
         self.exitcode: int | None = None
+        parent, main = os.getpid(), threading.current_thread() is threading.main_thread()
         self.pid = os.fork()
         if self.pid == 0:
             code = 1
             try:
+                if main:  # the kernel's signal follows the forking thread's end: only the main thread's
+                    _die_with(parent)
                 for c in close:
                     c.close()
                 target(*args)
@@ -73,6 +77,20 @@ class _Child:
     def kill(self) -> None:
         if self.is_alive():
             os.kill(self.pid, signal.SIGKILL)
+
+
+def _die_with(parent: int) -> None:
+    """Linux: SIGKILL for this child when its parent ends. Why: the figure drawer forks a drawer of its own, and
+    stop() (Ctrl-C, an error) kills the first with SIGKILL, which no handler of its could pass on: without this
+    the second would outlive the command and write its figures after it. Elsewhere, nothing."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent ended before the call
+        os._exit(1)
 
 
 def _child(conn: Any, fn: Callable[..., Any], args: tuple) -> None:
