@@ -1,7 +1,9 @@
 """Write a simulation's outputs: metrics.json, timeseries.npz (and timeseries.csv on request), figures, and a
 text summary; `simulate_and_write` is `bsm-hil sim` (a two-link or an N-joint scenario,
-tools.sim.simulator_n.simulate_scenario): the laws run side by side on the two cores, then the
-figures are drawn by two processes at once (tools.sim.forked).
+tools.sim.simulator_n.simulate_scenario): the laws run side by side on the two cores (tools.sim.forked) while a
+drawer forked at the command's start imports matplotlib; then the drawer and its own fork draw the figures from
+the decimated lines while this process writes metrics.json and the series (docs/benchmarks.md, the fourth
+session of round 3: matplotlib was imported twice, after the loops).
 
 Why .npz: one array per column, written at disk speed (20 MB for the paper's 200 001 ticks in ~30 ms, against
 ~0.7 s to format the same as text) and read back by name with numpy.load(path)["q1"]; the CSV stays for
@@ -106,8 +108,9 @@ def write_sim_outputs(out: Path, results: dict[str, SimResult], plots: bool = Tr
                       metrics: dict[str, Metrics] | None = None, drawer: Prewarmed | None = None,
                       lines: dict[str, Lines | None] | None = None) -> str:
     """The first entry of `results` is the primary run; the others are comparisons (`metrics`, `lines`: those
-    already computed, by law). `drawer` (tools.sim.plots.figures_drawer): the figures are drawn there, in two
-    processes, while this one writes the metrics and the series; without one they are drawn here after them."""
+    already computed, by law). `drawer` (tools.sim.plots.figures_drawer): the figures are drawn there, by one
+    process a CPU, while this one writes the metrics and the series; without one they are drawn here after
+    them."""
     out.mkdir(parents=True, exist_ok=True)
     primary_law, primary = next(iter(results.items()))
     parts, files = [], ["metrics.json", "timeseries.npz"] + (["timeseries.csv"] if csv else [])
