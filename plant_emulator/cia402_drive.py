@@ -19,19 +19,18 @@ RPDO1 from both nodes advances the plant one period.
 from __future__ import annotations
 
 import math
-
-import can
+from typing import Any
 
 from can_dbc import cia402 as co
 from can_dbc import codec
 from plant_emulator.cia402_inject import Cia402Injector
 from plant_emulator.cia402_node import Cia402Node
-from plant_emulator.drive_host import NONE, OFF, SYNC, TORQUE, DriveHost, paired_torques, start_state
+from plant_emulator.drive_host import NONE, OFF, SYNC, TORQUE, DriveHost, DriveState, paired_torques
 
 _MODE_DISPLAY = (0x6061, 0)  # modes of operation display: the dictionary's key, read on every frame
 
 
-class Cia402Drive:
+class Cia402Drive(DriveState):
     status_every_s = math.inf   # heartbeats come from the nodes' own watches (watchdog_due / check_watchdog)
     samples_on_sync = True      # realtime: a sample is taken on each SYNC (frame() -> SYNC), not on a schedule
     lockstep_status_every = 100
@@ -54,7 +53,7 @@ class Cia402Drive:
         self._own = frozenset(own)
         self.RX_IDS = (co.NMT_ID, co.SYNC_ID, co.HEARTBEAT_BASE + co.MASTER_ID, *self._of, codec.ENABLE_ID,
                        codec.ESTOP_ID)
-        start_state(self, n_axes)
+        super().__init__(n_axes)
         self.injector: Cia402Injector | None = None  # cia-* fault injection (set_injections)
         for node in self.nodes:
             node.boot(0.0)
@@ -72,7 +71,7 @@ class Cia402Drive:
         k = self.joint_per_permille
         return tuple([n.torque_permille * n.rated_torque_nm * k[j] for j, n in enumerate(self.nodes)])
 
-    def handle(self, msg: can.Message, now: float) -> int:
+    def handle(self, msg: Any, now: float) -> int:
         """Route one frame to its node(s); the axis of an accepted RPDO1, -2 for SYNC, else -1."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.c.unknown_id += 1
@@ -103,7 +102,7 @@ class Cia402Drive:
             self.c.unknown_id += 1
         return -1
 
-    def frame(self, msg: can.Message, w: float, now: float) -> int:  # noqa: ARG002
+    def frame(self, msg: Any, w: float, now: float) -> int:  # noqa: ARG002
         """Each node is an independent drive: its RPDO1 sets its own joint's torque as soon as that node is enabled,
         whatever the other node does (a disabled node contributes zero); a node leaving OPERATION ENABLED takes its
         torque off at once (OFF), the other keeps its own (`torque_kept`).
@@ -197,7 +196,7 @@ class Cia402Drive:
         self.c.status_sent += 1
 
     # --- lockstep ----------------------------------------------------------------------------
-    def lockstep_armed(self, msg: can.Message | None) -> bool:
+    def lockstep_armed(self, msg: Any) -> bool:
         if msg is not None and self.handle(msg, 0.0) == -2:
             self.answer_sync()
         armed = all(self.enabled())  # lockstep pairs the nodes' RPDO1s: every node must be enabled
@@ -205,7 +204,7 @@ class Cia402Drive:
             self.host.event("every node OPERATION ENABLED in CST: lockstep starts")
         return armed
 
-    def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, ...] | None:
+    def lockstep_frame(self, msg: Any, k: int) -> tuple[float, ...] | None:
         j = self.handle(msg, k * self.host.period)
         if j == -2:
             self.answer_sync()

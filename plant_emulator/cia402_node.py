@@ -37,8 +37,12 @@ class Cia402Node:
         self.send = send
         self.event = event or (lambda text: None)
         self.sync_loss_cycles = sync_loss_cycles
+        # a drive whose state machine is stuck (its controlwords are taken, never acted on), and a master-heartbeat
+        # watch switched off whatever 0x1016 says: set by tests (a compiled class has no methods to replace)
+        self.controlwords_ignored = False
+        self.master_watch = True
         self.od = co.load_eds(node_id)
-        self.value = {k: e.default for k, e in self.od.items()}
+        self.value: dict[tuple[int, int], int] = {k: e.default for k, e in self.od.items()}
         self._watch_params()
         self.nmt = co.NMT_BOOTUP
         self.state = co.NOT_READY
@@ -74,6 +78,8 @@ class Cia402Node:
         self.sync_period = self.get(0x1006) * 1e-6
         consumer = self.get(0x1016, 1)
         self.master_id, self.hb_consumer_s = (consumer >> 16) & 0x7F, (consumer & 0xFFFF) * 1e-3
+        if not self.master_watch:
+            self.hb_consumer_s = 0.0
 
     @property
     def torque_permille(self) -> int:
@@ -198,6 +204,8 @@ class Cia402Node:
 
     # --- CiA 402 state machine -----------------------------------------------------------------
     def on_controlword(self, cw: int) -> None:
+        if self.controlwords_ignored:
+            return
         was, s = self.state, self.state
         rising_reset = cw & co.CW_FAULT_RESET and not self._cw & co.CW_FAULT_RESET
         self._cw = cw

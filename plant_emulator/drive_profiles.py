@@ -29,15 +29,16 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import can
 
 from can_dbc import codec
 from can_dbc.counter_window import OUT_OF_WINDOW, REPEAT, CounterWindow
-from plant_emulator.drive_host import NONE, OFF, SYNC, TORQUE, DriveHost, paired_torques, start_state
+from plant_emulator.drive_host import NONE, OFF, SYNC, TORQUE, DriveHost, DriveState, paired_torques
 from plant_emulator.injection import flip_bit
 
-__all__ = ["NONE", "OFF", "SYNC", "TORQUE", "BsmHilDrive", "paired_torques", "start_state"]
+__all__ = ["NONE", "OFF", "SYNC", "TORQUE", "BsmHilDrive", "DriveState", "paired_torques"]
 
 
 STALE_SAMPLES = 2  # a torque answering a sample this many periods older than the newest sent is not applied
@@ -55,20 +56,20 @@ class BsmHilDrive:
         self.host, self.c = host, host.c
         self.watchdog_s = watchdog_s
         self.status_every_s = status_every_s
-        self.watchdog = codec.WATCHDOG_WAITING
+        self.watchdog: int = codec.WATCHDOG_WAITING
         self.enabled_seen = False
         self.estopped = False
         self.window = CounterWindow()
         self.applied_counter = 0
         self.last_valid: float | None = None   # world time of the last valid command
         self._status_counter = 0
-        self.tau = (0.0, 0.0)
+        self.tau: tuple[float, ...] = (0.0, 0.0)
         self.start_ok = False
         self.ref_instant = 0.0
         self.applied_index = -1
 
     # --- frames in --------------------------------------------------------------------------
-    def classify(self, msg: can.Message) -> tuple[float, float, int, int] | None:
+    def classify(self, msg: Any) -> tuple[float, float, int, int] | None:
         """A valid enabled torque command as (tau1, tau2, counter, echo), or None (counted)."""
         fid = msg.arbitration_id
         c = self.c
@@ -80,7 +81,7 @@ class BsmHilDrive:
             if status == codec.FrameError.BAD_LENGTH:
                 c.torque_bad_length += 1
                 return None
-            if status != codec.FrameError.OK:
+            if status != codec.FrameError.OK or value is None:
                 c.torque_bad_crc += 1
                 return None
             tau1, tau2, counter, echo, flags = value
@@ -115,7 +116,7 @@ class BsmHilDrive:
             c.unknown_id += 1
         return None
 
-    def classify_received(self, msg: can.Message, now: float) -> tuple[float, float, int, int] | None:
+    def classify_received(self, msg: Any, now: float) -> tuple[float, float, int, int] | None:
         """classify(), after the torque-direction injections (realtime): the last valid command, or None."""
         ti = self.host.torque_injector
         if ti is None or msg.arbitration_id != codec.TORQUE_ID or msg.is_extended_id or msg.is_error_frame:
@@ -128,7 +129,7 @@ class BsmHilDrive:
                 cmd = c
         return cmd
 
-    def frame(self, msg: can.Message, w: float, now: float) -> int:
+    def frame(self, msg: Any, w: float, now: float) -> int:
         cmd = self.classify_received(msg, now)
         host = self.host
         if self.estopped:
@@ -206,12 +207,12 @@ class BsmHilDrive:
         c.status_sent += 1
 
     # --- lockstep ----------------------------------------------------------------------------
-    def lockstep_armed(self, msg: can.Message | None) -> bool:
+    def lockstep_armed(self, msg: Any) -> bool:
         if msg is not None:
             self.classify(msg)
         return self.enabled_seen
 
-    def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, float] | None:
+    def lockstep_frame(self, msg: Any, k: int) -> tuple[float, float] | None:
         cmd = self.classify(msg)
         if cmd is None or cmd[3] < 0:
             return None  # not enabled: lockstep waits for the controller's enabled command

@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import math
 import time
-
-import can
+from typing import Any
 
 from can_dbc import codec
 from can_dbc import odrive as od
-from plant_emulator.drive_host import NONE, OFF, TORQUE, DriveHost, paired_torques, start_state
+from plant_emulator.drive_host import NONE, OFF, TORQUE, DriveHost, DriveState, paired_torques
 from plant_emulator.odrive_axis import OdriveAxis
 
 # odrive-cansimple: what the emulated axes answer to an RTR, and what they say about themselves
@@ -28,7 +27,7 @@ AXIS_COMMANDS = (od.ESTOP, od.SET_AXIS_STATE, od.SET_CONTROLLER_MODE, od.SET_INP
                  od.SET_INPUT_POS, od.CLEAR_ERRORS, od.SET_ABSOLUTE_POSITION, od.ADDRESS)
 
 
-class OdriveDrive:
+class OdriveDrive(DriveState):
     """Two emulated ODrive axes (CAN Simple 0.6.x, one per joint) around the same plant.
 
     Per axis: Heartbeat at `bus.heartbeat_hz` (and on every state change), Get_Encoder_Estimates every control
@@ -56,11 +55,11 @@ class OdriveDrive:
         self.joint_per_motor = tuple(b.direction[j] * b.gear_ratio[j] for j in range(n))
         self.rev_per_rad = tuple(b.direction[j] * b.gear_ratio[j] / od.TWO_PI for j in range(n))
         self._last_est = [od.encode_encoder_estimates(0.0, 0.0)] * n
-        self._last_motor = [(0.0, 0.0)] * n  # (pos rev, vel rev/s) of the last estimates sent
+        self._last_motor: list[tuple[float, float]] = [(0.0, 0.0)] * n  # (pos rev, vel rev/s) of the last sent
         self._last_counts = [0] * n
-        self.refilter = None  # set by the process: re-applies the bus' kernel filter after re-addressing
+        self.refilter: Any = None  # set by the process: re-applies the bus' kernel filter after re-addressing
         self._build_ids()
-        start_state(self, n)
+        super().__init__(n)
 
     def _build_ids(self) -> None:
         """The ids of the axes' current node ids (again after an Address frame moved one)."""
@@ -123,7 +122,7 @@ class OdriveDrive:
         """Every axis (both of a two-link arm) in closed loop."""
         return all(ax.closed_loop for ax in self.axes)
 
-    def handle(self, msg: can.Message, now: float) -> int:
+    def handle(self, msg: Any, now: float) -> int:
         """Apply one frame to its axis; returns the axis index of a Set_Input_Torque, else -1."""
         if msg.is_error_frame or msg.is_extended_id:
             self.c.unknown_id += 1
@@ -201,7 +200,7 @@ class OdriveDrive:
         self.host.send(fid, data)
         self.c.axis_commands += 1
 
-    def frame(self, msg: can.Message, w: float, now: float) -> int:  # noqa: ARG002
+    def frame(self, msg: Any, w: float, now: float) -> int:  # noqa: ARG002
         """Each axis is an independent drive: its Set_Input_Torque acts on its own joint as soon as that axis is
         in closed loop, whatever the other does; an axis leaving closed loop takes its own torque off at once
         (OFF), the other keeps its own (`torque_kept`)."""
@@ -279,7 +278,7 @@ class OdriveDrive:
             self.c.heartbeat_sent += 1
         self.c.status_sent += 1
 
-    def lockstep_armed(self, msg: can.Message | None) -> bool:
+    def lockstep_armed(self, msg: Any) -> bool:
         if msg is not None:
             self.handle(msg, time.monotonic())
         armed = self.both_closed_loop() and all(a.control_mode == od.CONTROL_MODE_TORQUE for a in self.axes)
@@ -287,7 +286,7 @@ class OdriveDrive:
             self.host.event("every axis in CLOSED_LOOP_CONTROL, torque control: lockstep starts")
         return armed
 
-    def lockstep_frame(self, msg: can.Message, k: int) -> tuple[float, ...] | None:  # noqa: ARG002
+    def lockstep_frame(self, msg: Any, k: int) -> tuple[float, ...] | None:  # noqa: ARG002
         j = self.handle(msg, time.monotonic())
         if j >= 0 and not self.axes[j].closed_loop:
             self.c.torque_disabled += 1

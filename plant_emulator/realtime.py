@@ -29,16 +29,12 @@ from __future__ import annotations
 
 import math
 import time
-from typing import TYPE_CHECKING
+from typing import Any
 
 from can_dbc.cia402 import SYNC_ID
 from can_dbc.codec import ENABLE_ID
 from plant_emulator.drive_host import OFF, SYNC, TORQUE
 from plant_emulator.world_clock import WorldClock
-
-if TYPE_CHECKING:
-    import can
-
 
 IDLE_WAKE_S = 0.01  # longest sleep with no event scheduled
 SPIN_MIN_S = 20e-6  # the least a send's wake-up comes early (SpinMargin)
@@ -72,7 +68,7 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
     """The loop of `emu` (plant_emulator.process.EmulatorProcess: not imported, it imports this module)."""
     drive, plant, prof, host = emu.drive, emu.drive.plant, emu.profile, emu.host
     s = emu.sc.sensors
-    period, d_up, d_down = emu.period, s.delay_up_s, s.delay_down_s
+    period, d_up, d_down = float(emu.period), float(s.delay_up_s), float(s.delay_down_s)  # (floats: compiled, native)
     sched = drive.schedule
     recv, mono, world = emu.recv, clock.mono, clock.world
     monotonic = time.monotonic
@@ -88,25 +84,25 @@ def run_realtime(emu, clock: WorldClock, duration_s: float | None = None) -> Non
         return sched.next_jitter() if host.started else j0
     # sample m at world (m + 1) T + j_m; on_sync: at the m-th SYNC's arrival + j_m (none pending: inf)
     next_sample = math.inf if on_sync else period + jitter()
-    next_status = prof.status_every_s
+    next_status = float(prof.status_every_s)
     origin = 0.0                                     # world instant of the plant's t = 0
     end = None if duration_s is None else duration_s
     paused_at = -math.inf                            # world instant of the newest pause
     last_apply = 0.0                                 # plant time of the newest torque scheduled
     skip = not clock.pauses_world and not on_sync
-    world_end = emu.sc.run.duration_s + 2 * period  # plant time at which the run's duration is covered
+    world_end = float(emu.sc.run.duration_s) + 2 * period  # plant time at which the run's duration is covered
     announced = False
     enc = drive.encoder
-    spin_max = emu.spin_s
+    spin_max = float(emu.spin_s)
     spin = spin_max                                  # how early the loop wakes for a send (SpinMargin below)
     margin = SpinMargin(spin_max)
-    late_s = emu.pause_threshold_s                   # a sample sent later than this past its instant + delay_up
+    late_s = float(emu.pause_threshold_s)            # a sample sent later than this past its instant + delay_up
     prepared, pc1, pc2 = -1, 0, 0                    # sample index integrated ahead, and its counts
     control = getattr(prof, "period_control", None)  # the drive's own velocity/position loop (ODrive), if any
     sync_world = on_sync and clock.pauses_world      # the world advances one period per SYNC (CiA 402)
     last_sync_w = -math.inf                          # world instant of the newest SYNC (sync_world)
     cycle_end = math.inf                             # its nominal successor's instant: a torque acts by then
-    held: can.Message | None = None                  # a SYNC held until the pending sample is out (sync_world)
+    held: Any = None                                 # a SYNC held until the pending sample is out (sync_world)
     force = False                                    # send the pending sample now
     t_worked = time.monotonic()                      # when the last receive returned (the work since is quick)
     supervised = False                               # a run's launcher enabled the run: it ends it (WORLD_DONE)

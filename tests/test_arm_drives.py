@@ -85,14 +85,6 @@ class _Decoupled:
         return np.asarray(r, dtype=float)
 
 
-def _no_master_watch(node, watch_params):  # noqa: ANN001, ANN202
-    def wrapped() -> None:
-        watch_params()
-        node.hb_consumer_s = 0.0  # (the SYNC and master-heartbeat watches are tests/test_cia402.py's)
-
-    return wrapped
-
-
 @pytest.mark.integration
 @pytest.mark.parametrize("name,j,want", [
     ("ur5-cia402", 3, "cia402: not OPERATION ENABLED 1 s after start-up: node 5 SWITCH ON DISABLED"),
@@ -117,10 +109,10 @@ def test_a_node_that_never_enables_is_named_in_one_line(tmp_path, capsys, monkey
     try:
         emu = RealtimeN(sc, emu_bus, arm=_Decoupled(sc.n))
         if sc.bus.profile == "cia402":
-            emu.profile.nodes[j].on_controlword = lambda cw: None
+            emu.profile.nodes[j].controlwords_ignored = True  # its state machine never moves
             for node in emu.profile.nodes:  # the two threads share one GIL: a gap there is not a lost master
                 node.sync_loss_cycles = 1000
-                node._watch_params = _no_master_watch(node, node._watch_params)
+                node.master_watch = False  # (the SYNC and master-heartbeat watches are tests/test_cia402.py's)
         else:
             prof = emu.profile  # its frames reach no axis (counted unknown): it stays IDLE
             prof._axis_of = {fid: hit for fid, hit in prof._axis_of.items() if hit[0] != j}

@@ -22,12 +22,20 @@ COMPILED_MODULES = (
     "plant_emulator.emulator",
     "tools.sim.simulator",
     "can_dbc.lsb",  # the bus torque LSB, called twice a tick by the simulator's loop
-    # the realtime emulator's per-frame work that is plain typed state (issue 22 item 6): the ODrive axis (two frames
-    # a period, its watchdog on every wake-up) and the world clock (asked several times a frame). Not the CiA 402
-    # node: tests replace its methods on an instance (a node that ignores its controlwords), which a compiled class
-    # refuses
+    # the realtime emulator's per-frame work (issue 22 item 6): the ODrive axis (two frames a period, its watchdog on
+    # every wake-up), the world clock (asked several times a frame), the loop itself, and every two-link drive
+    # profile with what it counts into (drive_host): the frames each profile classifies and answers, its watchdogs
+    # on every wake-up. Tests set a CiA 402 node's seams (controlwords_ignored, master_watch) instead of replacing
+    # its methods, which a compiled class refuses. The process (plant_emulator.process) stays interpreted: tests
+    # replace its send
     "plant_emulator.odrive_axis",
     "plant_emulator.world_clock",
+    "plant_emulator.realtime",
+    "plant_emulator.drive_host",
+    "plant_emulator.drive_profiles",
+    "plant_emulator.odrive_drive",
+    "plant_emulator.cia402_node",
+    "plant_emulator.cia402_drive",
     # the firmware's tick (the state machine, the checks, the tick record): not part of the pure core (it reads
     # the clock), compiled beside it so that the realtime path around the law is C too (issue 25 item 1)
     "firmware_py.runtime",
