@@ -214,3 +214,34 @@ def test_latency_chain_from_the_instants_the_emulator_logs(tmp_path):
     assert st["sample_to_applied"]["p50"] == pytest.approx(500 + lat + 10 + 20 + 30 + 150, abs=1e-3)
     assert st["sample_to_bus"]["p50"] == pytest.approx(50, abs=1e-3)
     assert st["sample_to_applied"]["n"] == s.cycles - 1  # the last torque has no later truth row to carry it
+
+
+def test_frame_selection_is_the_eager_one():
+    """Frames.select is lazy (rows kept, a column gathered when read): chained boolean masks and index arrays give
+    every column exactly as column[mask] steps would, and a mask of the wrong length is refused as numpy does."""
+    rng = np.random.default_rng(7)
+    n = 500
+    cols = [rng.integers(0, 10**12, n), rng.integers(0, 0x800, n), rng.random(n) < 0.1, rng.random(n) < 0.1,
+            rng.random(n) < 0.1, rng.random(n) < 0.1, rng.integers(0, 9, n), rng.integers(0, 9, n),
+            rng.integers(0, 256, (n, 8)).astype(np.uint8)]
+    fr = an.Frames(*cols)
+    steps = [cols[1] < 0x400, None, None]
+    a = fr.select(steps[0])
+    eager = [c[steps[0]] for c in cols]
+    assert a.length.tolist() == eager[6].tolist()  # one column read before the next step: the rest stay lazy
+    steps[1] = np.argsort(eager[0], kind="stable")
+    b = a.select(steps[1])
+    eager = [c[steps[1]] for c in eager]
+    steps[2] = eager[8][:, 3] > 100
+    c = b.select(steps[2])
+    eager = [col[steps[2]] for col in eager]
+    names = ("t_ns", "id", "is_extended", "is_rtr", "is_error", "is_fd", "length", "dlc", "data")
+    assert len(c) == len(eager[0]) > 0
+    for name, want in zip(names, eager, strict=True):
+        got = getattr(c, name)
+        assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want), name
+    assert np.array_equal(fr.select(np.array([3, 1, 3])).t_ns, cols[0][[3, 1, 3]])
+    with pytest.raises(IndexError):
+        fr.select(np.ones(n + 1, dtype=bool))
+    with pytest.raises(IndexError):
+        a.select(np.ones(len(a) + 1, dtype=bool))

@@ -18,25 +18,61 @@ FRAME_FORMATS = (".log", ".asc", ".blf")
 RESOLUTION_NS = {".log": 1_000, ".asc": 1_000, ".blf": 1}
 
 
-@dataclass
-class Frames:
-    """Frame columns: kernel receive time [ns, CLOCK_REALTIME], id, flags, length, data (N x width)."""
+FRAME_FIELDS = ("t_ns", "id", "is_extended", "is_rtr", "is_error", "is_fd", "length", "dlc", "data")
 
-    t_ns: np.ndarray
-    id: np.ndarray
-    is_extended: np.ndarray
-    is_rtr: np.ndarray
-    is_error: np.ndarray
-    is_fd: np.ndarray
-    length: np.ndarray
-    dlc: np.ndarray
-    data: np.ndarray
+
+class Frames:
+    """Frame columns: kernel receive time [ns, CLOCK_REALTIME], id, flags, length, data (N x width).
+
+    A selection (`select`) is lazy: it keeps the selected rows' indices into the columns it came from and gathers a
+    column when it is first read, once. Why: the sections select the frames of one ID two or three times over (by
+    ID, then the good CRCs, then in time order) and read two to five of the nine columns; gathering all nine at
+    every step was ~40 % of the analysis' CPU on an hour (7 M frames). A column read is exactly `column[mask]` of
+    an eager selection (the same values, dtype and shape)."""
+
+    __slots__ = ("_base", "_cols", "_n", "_rows")
+
+    def __init__(self, t_ns: np.ndarray, id: np.ndarray, is_extended: np.ndarray, is_rtr: np.ndarray,  # noqa: A002
+                 is_error: np.ndarray, is_fd: np.ndarray, length: np.ndarray, dlc: np.ndarray,
+                 data: np.ndarray) -> None:
+        self._cols: dict[str, np.ndarray] = {"t_ns": t_ns, "id": id, "is_extended": is_extended, "is_rtr": is_rtr,
+                                             "is_error": is_error, "is_fd": is_fd, "length": length, "dlc": dlc,
+                                             "data": data}
+        self._base = self._cols  # the columns the rows index (here: these very columns)
+        self._rows: np.ndarray | None = None
+        self._n = len(t_ns)
 
     def __len__(self) -> int:
-        return len(self.t_ns)
+        return self._n
+
+    def _column(self, name: str) -> np.ndarray:
+        col = self._cols.get(name)
+        if col is None:
+            col = self._cols[name] = self._base[name][self._rows]
+        return col
 
     def select(self, mask: np.ndarray) -> Frames:
-        return Frames(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+        """The frames of a boolean mask or an index array over these frames (what `column[mask]` takes)."""
+        mask = np.asarray(mask)
+        if self._rows is not None:
+            rows = self._rows[mask]
+        elif mask.dtype == bool and mask.shape == (self._n,):
+            rows = np.flatnonzero(mask)
+        else:  # an index array (or a mask numpy refuses: the same IndexError as column[mask])
+            rows = np.arange(self._n)[mask]
+        out = Frames.__new__(Frames)
+        out._base, out._rows, out._cols, out._n = self._base, rows, {}, len(rows)
+        return out
+
+    t_ns = property(lambda self: self._column("t_ns"))
+    id = property(lambda self: self._column("id"))
+    is_extended = property(lambda self: self._column("is_extended"))
+    is_rtr = property(lambda self: self._column("is_rtr"))
+    is_error = property(lambda self: self._column("is_error"))
+    is_fd = property(lambda self: self._column("is_fd"))
+    length = property(lambda self: self._column("length"))
+    dlc = property(lambda self: self._column("dlc"))
+    data = property(lambda self: self._column("data"))
 
 
 @dataclass
