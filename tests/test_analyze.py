@@ -245,3 +245,32 @@ def test_frame_selection_is_the_eager_one():
         fr.select(np.ones(n + 1, dtype=bool))
     with pytest.raises(IndexError):
         a.select(np.ones(len(a) + 1, dtype=bool))
+
+
+def test_one_long_run_split_over_two_processes_writes_the_same(runs, tmp_path, monkeypatch):
+    """tools.analysis.split (the loop and latency-chain sections and their figures in a forked child) gives the
+    report.json, the figures and report.html of the one-process path, byte for byte (timings aside)."""
+    from tools.analysis import split
+    from tools.sim.forked import parallel_ok
+
+    if not parallel_ok():
+        pytest.skip("needs fork and two CPUs")
+    d = runs[0]
+    out, calls = {}, []
+    real = split.analyze_split
+    monkeypatch.setattr("tools.analysis.run.analyze_split", lambda *a: calls.append(1) or real(*a))
+    for name, floor in (("one", 10**12), ("split", 0)):
+        monkeypatch.setattr(split, "SPLIT_MIN_FRAMES", floor)
+        an.run_analysis([str(d / "faulty.mcap")], tmp_path / name, plots=True)
+        assert len(calls) == (name == "split")
+        out[name] = tmp_path / name
+    pngs = sorted(p.name for p in out["one"].glob("*.png"))
+    assert len(pngs) >= 5 and pngs == sorted(p.name for p in out["split"].glob("*.png"))
+    for p in pngs:
+        assert (out["one"] / p).read_bytes() == (out["split"] / p).read_bytes(), p
+    docs = [json.loads((out[k] / "report.json").read_text()) for k in ("one", "split")]
+    for doc in docs:
+        doc.pop("timing_s")
+    assert list(docs[0]) == list(docs[1]) and docs[0] == docs[1]
+    html = [(out[k] / "report.html").read_text() for k in ("one", "split")]
+    assert html[0] == html[1]

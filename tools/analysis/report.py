@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import html
 import math
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,13 @@ def _label(a: Analysis, i: int) -> str:
     return f"{chr(65 + i) if i < 26 else i}: {Path(a.rd.path).name}"
 
 
-def write_plots(out: Path, runs: list[Analysis]) -> list[Path]:
+FIGURES = ("lateness_hist.png", "work_hist.png", "loop_timeline.png", "latency_chain.png", "bus_load.png",
+           "constraint_margins.png", "odrive")  # write_plots' figures in their order ("odrive": that bus' own)
+
+
+def write_plots(out: Path, runs: list[Analysis], figures: Collection[str] = FIGURES) -> list[Path]:
+    """The figures named in `figures` (all by default; tools.analysis.split draws them in two processes), in
+    FIGURES' order; the paths of those drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -41,6 +48,8 @@ def write_plots(out: Path, runs: list[Analysis]) -> list[Path]:
     # wake-up lateness and work time histograms (log x), all runs overlaid
     for key, title, name in (("lateness_hist", "wake-up lateness", "lateness_hist.png"),
                              ("work_hist", "per-tick work time", "work_hist.png")):
+        if name not in figures:
+            continue
         hists = [(a, a.report["loop"].get(key)) for a in runs]
         if not any(h and sum(h["counts"][1:]) for _, h in hists):  # nothing above 0.1 us (lockstep)
             continue
@@ -60,7 +69,7 @@ def write_plots(out: Path, runs: list[Analysis]) -> list[Path]:
     # lateness and work over time (primary run)
     a0 = runs[0]
     st = _state_rows(a0.rd)
-    if st is not None and len(st) > 1:
+    if "loop_timeline.png" in figures and st is not None and len(st) > 1:
         t = (st["mono_ns"] - st["mono_ns"][0]) / 1e9
         f, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
         rx, start = a0.chain.get("ctrl_rx"), a0.chain.get("law_start")
@@ -81,7 +90,7 @@ def write_plots(out: Path, runs: list[Analysis]) -> list[Path]:
         save(f, "loop_timeline.png")
     # latency chain: one box per stage, runs side by side
     data, labels, colors = [], [], []
-    for name, (x, y) in STAGES.items():
+    for name, (x, y) in STAGES.items() if "latency_chain.png" in figures else ():
         for i, a in enumerate(runs):
             if x in a.chain and y in a.chain:
                 d = (a.chain[y] - a.chain[x]) / 1e3
@@ -103,9 +112,9 @@ def write_plots(out: Path, runs: list[Analysis]) -> list[Path]:
         ax.grid(alpha=0.3)
         save(f, "latency_chain.png")
     # bus load over 100 ms windows
-    f, ax = plt.subplots(figsize=(9, 3.5))
+    f, ax = plt.subplots(figsize=(9, 3.5)) if "bus_load.png" in figures else (None, None)
     drew = False
-    for i, a in enumerate(runs):
+    for i, a in enumerate(runs if f is not None else ()):
         fr = a.rd.frames
         if len(fr) > 1:
             t = (fr.t_ns - fr.t_ns.min()) / 1e9
@@ -121,12 +130,12 @@ def write_plots(out: Path, runs: list[Analysis]) -> list[Path]:
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         save(f, "bus_load.png")
-    else:
+    elif f is not None:
         plt.close(f)
     # constraint margins over time (primary run)
-    c = a0.cons
-    b = a0.report["constraints"].get("bounds") if a0.report["constraints"].get("available") else None
-    if c and b and len(c.get("t", [])):
+    c, cons = a0.cons, a0.report.get("constraints", {})
+    b = cons.get("bounds") if cons.get("available") else None
+    if "constraint_margins.png" in figures and c and b and len(c.get("t", [])):
         f, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
         for j, ax in enumerate(axes, start=1):
             t = c["t"]
@@ -139,7 +148,7 @@ def write_plots(out: Path, runs: list[Analysis]) -> list[Path]:
             ax.grid(alpha=0.3)
         axes[-1].set_xlabel("t [s] (controller time)")
         save(f, "constraint_margins.png")
-    if "odrive" in a0.report:  # an ODrive bus: per-axis latency and state figures from the frames alone
+    if "odrive" in figures and "odrive" in a0.report:  # an ODrive bus: per-axis latency and state from the frames
         odrive_plots(a0.rd, a0.report["odrive"], plt, save)
     return files
 

@@ -20,6 +20,7 @@ from tools.analysis.latency import latency_chain, loop_section
 from tools.analysis.load import Analysis, RunData, load
 from tools.analysis.odrive_bus import odrive_section
 from tools.analysis.report import summary_text, write_html, write_plots
+from tools.analysis.split import analyze_split, split_ok
 from tools.optional import plotting_missing
 from tools.progress import DELAY_S, bar
 
@@ -28,29 +29,41 @@ DEFAULT_BITRATE = 1_000_000  # docs/bus.md: the rate to use for 1 kHz control
 
 def analyze(rd: RunData, bitrate: float = DEFAULT_BITRATE, config: str | None = None) -> Analysis:
     t0 = time.perf_counter()
+    secs, cons = other_sections(rd, bitrate, config)
     chain_out, chain = latency_chain(rd)
+    return Analysis(rd, report_of(rd, loop_section(rd), chain_out, secs, t0), chain, cons)
+
+
+def other_sections(rd: RunData, bitrate: float, config: str | None) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Every section but the loop and the latency chain (tools.analysis.split computes those beside these), and
+    the constraint series the figures draw."""
     cons_out, cons = constraints_section(rd, config)
+    secs = {"frames": frames_section(rd), "bus_load": bus_load_section(rd, bitrate), "constraints": cons_out,
+            "torque": torque_section(rd), "telemetry": telemetry_section(rd)}
+    odrive, cia = odrive_section(rd), cia402_section(rd, bitrate)
+    if odrive is not None:  # an ODrive CAN Simple bus: per-axis timing from frames alone
+        secs["odrive"] = odrive
+    if cia is not None:  # a CiA 402 bus: bits and timing per SYNC cycle
+        secs["cia402"] = cia
+    return secs, cons
+
+
+def report_of(rd: RunData, loop: dict[str, Any], chain_out: dict[str, Any], secs: dict[str, Any],
+              t0: float) -> dict[str, Any]:
+    """One run's report, its keys in report.json's order."""
     rep: dict[str, Any] = {
         "file": rd.path, "format": rd.kind, "library": rd.library, "truncated": rd.truncated,
         "run": {k: v for k, v in rd.run.items()},
         "versions": rd.metadata.get("versions", {}),
         "dbc_sha256": rd.metadata.get("dbc", {}).get("sha256"),
-        "loop": loop_section(rd),
+        "loop": loop,
         "latency_chain": chain_out,
-        "frames": frames_section(rd),
-        "bus_load": bus_load_section(rd, bitrate),
-        "constraints": cons_out,
-        "torque": torque_section(rd),
-        "telemetry": telemetry_section(rd),
+        **{k: secs[k] for k in ("frames", "bus_load", "constraints", "torque", "telemetry")},
         "events": rd.events[:200],
+        **{k: secs[k] for k in ("odrive", "cia402") if k in secs},
     }
-    if (odrive := odrive_section(rd)) is not None:  # an ODrive CAN Simple bus: per-axis timing from frames alone
-        rep["odrive"] = odrive
-    if (cia := cia402_section(rd, bitrate)) is not None:  # a CiA 402 bus: bits and timing per SYNC cycle
-        rep["cia402"] = cia
     rep["timing_s"] = {"load": round(rd.load_s, 3), "analysis": round(time.perf_counter() - t0, 3)}
-    return Analysis(rd, rep, chain, cons)
-
+    return rep
 
 
 def _clean(x: Any) -> Any:
@@ -73,9 +86,14 @@ def run_analysis(paths: list[str], out: Path, bitrate: float = DEFAULT_BITRATE, 
     loaded = loaded if loaded is not None else [load(p) for p in paths]
     if any(is_arm(rd) for rd in loaded):  # an N-joint arm recording: its own sections (tools/analysis/arm.py)
         return _arm_analysis(loaded, out, bitrate, plots)
-    runs = [analyze(rd, bitrate, config) for rd in loaded]
+    plots = plots and not plotting_missing()
     out.mkdir(parents=True, exist_ok=True)
-    images = write_plots(out, runs) if plots and not plotting_missing() else []
+    if len(loaded) == 1 and split_ok(loaded[0]):  # one long run: its sections and figures on two cores
+        a, images = analyze_split(loaded[0], out, bitrate, config, plots)
+        runs = [a]
+    else:
+        runs = [analyze(rd, bitrate, config) for rd in loaded]
+        images = write_plots(out, runs) if plots else []
     doc = runs[0].report if len(runs) == 1 else {"runs": [a.report for a in runs], "compare": _compare(runs)}
     doc = _clean(doc)
     (out / "report.json").write_text(json.dumps(doc, indent=1) + "\n")
