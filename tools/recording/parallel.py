@@ -24,6 +24,7 @@ import struct
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -123,6 +124,77 @@ def _compact(parts: list[np.ndarray]) -> list[np.ndarray]:
     return out
 
 
+@dataclass(frozen=True)
+class _Slot:
+    """Where one array lies in the shared file."""
+
+    offset: int
+    dtype: str
+    shape: tuple[int, ...]
+
+
+def _arrays(part: _Part, fn: Any) -> None:
+    """Every column batch of the part replaced in place by fn(batch)."""
+    for cid, (topic, seq, n, log_time, sequence, cols) in part.collectors.items():
+        part.collectors[cid] = (topic, seq, n, [fn(a) for a in log_time],
+                                None if sequence is None else [fn(a) for a in sequence],
+                                {k: [fn(a) for a in v] for k, v in cols.items()})
+
+
+def _to_shared(part: _Part, fd: int) -> _Part:
+    """In the child: the numeric batches written into the shared file, each replaced by its _Slot."""
+    pos = [0]
+
+    def put(a: np.ndarray) -> Any:
+        if a.dtype.hasobject:
+            return a  # pickled with the rest (strings: the few event texts)
+        a = np.ascontiguousarray(a)
+        off = (pos[0] + 63) & ~63
+        view = memoryview(a.reshape(-1).view(np.uint8))
+        done = 0
+        while done < a.nbytes:  # pwrite may write less than asked
+            done += os.pwrite(fd, view[done:], off + done)
+        pos[0] = off + a.nbytes
+        return _Slot(off, a.dtype.str, a.shape)
+
+    _arrays(part, put)
+    return part
+
+
+def _from_shared(part: _Part, fd: int) -> _Part:
+    """Here: the _Slots as arrays on a copy-on-write mapping of the shared file (writable, copied only where
+    written; the mapping lives as long as an array on it)."""
+    size = os.fstat(fd).st_size
+    mm = mmap.mmap(fd, size, flags=mmap.MAP_PRIVATE, prot=mmap.PROT_READ | mmap.PROT_WRITE) if size else None
+
+    def get(a: Any) -> Any:
+        if not isinstance(a, _Slot):
+            return a
+        dt = np.dtype(a.dtype)
+        count = int(np.prod(a.shape))
+        if mm is None or not count:
+            return np.zeros(a.shape, dt)
+        return np.frombuffer(mm, dt, count, a.offset).reshape(a.shape)
+
+    _arrays(part, get)
+    return part
+
+
+def _shared_file() -> Any:
+    """An unnamed file in shared memory (None: none here; the child's columns are then pickled)."""
+    import tempfile
+
+    try:
+        return tempfile.TemporaryFile(dir="/dev/shm") if os.path.isdir("/dev/shm") else None
+    except OSError:
+        return None
+
+
+def read_span_shared(path: str | Path, wanted: set[str] | None, cap: int | None, span: Span, fd: int) -> _Part:
+    """read_span in a child, its numeric columns sent through the shared file `fd`."""
+    return _to_shared(read_span(path, wanted, cap, span, True), fd)
+
+
 def read_span(path: str | Path, wanted: set[str] | None, cap: int | None, span: Span, compact: bool) -> _Part:
     log = RunLog(str(path))
     log.channels = dict(span.channels)
@@ -200,12 +272,20 @@ def read_run_parallel(path: str | Path, topics: Iterable[str] | None = None, max
     spans = plan(path, processes) if processes > 1 else None
     if spans is None:
         return read_run(path, wanted, max_decompressed)
-    children = [Forked(read_span, path, wanted, max_decompressed, s, True) for s in spans[1:]]
+    files = [_shared_file() for _ in spans[1:]]
+    children = [Forked(read_span, path, wanted, max_decompressed, s, True) if f is None else
+                Forked(read_span_shared, path, wanted, max_decompressed, s, f.fileno())
+                for s, f in zip(spans[1:], files, strict=True)]
     try:
-        parts = [read_span(path, wanted, max_decompressed, spans[0], False)] + [c.result() for c in children]
+        parts = [read_span(path, wanted, max_decompressed, spans[0], False)]
+        for c, f in zip(children, files, strict=True):
+            parts.append(c.result() if f is None else _from_shared(c.result(), f.fileno()))
     finally:
         for c in children:
             c.stop()
+        for f in files:
+            if f is not None:
+                f.close()  # the mappings stay valid; the memory goes with the last array on them
     log = _merge(path, parts)
     return read_run(path, wanted, max_decompressed) if log is None else log
 
