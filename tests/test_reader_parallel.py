@@ -4,6 +4,7 @@ truncation and stop reason, the same decompression-cap error; and analyze's repo
 
 from __future__ import annotations
 
+import os
 import shutil
 
 import pytest
@@ -45,6 +46,30 @@ def test_parallel_read_equals_the_serial_read(run_file, processes, topics):
     if not parallel_ok():
         pytest.skip("no fork or one CPU: read_run_parallel is read_run")
     _assert_same(reader.read_run(run_file, topics), parallel.read_run_parallel(run_file, topics, processes=processes))
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_the_children_columns_through_shared_memory_or_the_pipe(run_file, monkeypatch, shared):
+    """A child's numeric columns come back through /dev/shm (mapped copy-on-write: writable here) or, without it,
+    pickled through the pipe: the same tables either way."""
+    if not parallel_ok():
+        pytest.skip("no fork or one CPU: read_run_parallel is read_run")
+    if shared and not os.path.isdir("/dev/shm"):
+        pytest.skip("no /dev/shm here")
+    used = []
+    real = parallel._shared_file
+
+    def shared_file():
+        f = real() if shared else None
+        used.append(f is not None)
+        return f
+
+    monkeypatch.setattr(parallel, "_shared_file", shared_file)
+    got = parallel.read_run_parallel(run_file, TOPICS, processes=3)
+    assert used == [shared, shared]  # one file per child span (3 processes: 2 children)
+    _assert_same(reader.read_run(run_file, TOPICS), got)
+    col = got.tables["/plant/truth"]["mono_ns"]
+    col[:1] = col[:1]  # a column is writable whichever way it came
 
 
 def test_a_cut_file_and_a_damaged_chunk_stop_where_the_serial_read_stops(run_file, tmp_path):
