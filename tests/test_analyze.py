@@ -214,3 +214,63 @@ def test_latency_chain_from_the_instants_the_emulator_logs(tmp_path):
     assert st["sample_to_applied"]["p50"] == pytest.approx(500 + lat + 10 + 20 + 30 + 150, abs=1e-3)
     assert st["sample_to_bus"]["p50"] == pytest.approx(50, abs=1e-3)
     assert st["sample_to_applied"]["n"] == s.cycles - 1  # the last torque has no later truth row to carry it
+
+
+def test_frame_selection_is_the_eager_one():
+    """Frames.select is lazy (rows kept, a column gathered when read): chained boolean masks and index arrays give
+    every column exactly as column[mask] steps would, and a mask of the wrong length is refused as numpy does."""
+    rng = np.random.default_rng(7)
+    n = 500
+    cols = [rng.integers(0, 10**12, n), rng.integers(0, 0x800, n), rng.random(n) < 0.1, rng.random(n) < 0.1,
+            rng.random(n) < 0.1, rng.random(n) < 0.1, rng.integers(0, 9, n), rng.integers(0, 9, n),
+            rng.integers(0, 256, (n, 8)).astype(np.uint8)]
+    fr = an.Frames(*cols)
+    steps = [cols[1] < 0x400, None, None]
+    a = fr.select(steps[0])
+    eager = [c[steps[0]] for c in cols]
+    assert a.length.tolist() == eager[6].tolist()  # one column read before the next step: the rest stay lazy
+    steps[1] = np.argsort(eager[0], kind="stable")
+    b = a.select(steps[1])
+    eager = [c[steps[1]] for c in eager]
+    steps[2] = eager[8][:, 3] > 100
+    c = b.select(steps[2])
+    eager = [col[steps[2]] for col in eager]
+    names = ("t_ns", "id", "is_extended", "is_rtr", "is_error", "is_fd", "length", "dlc", "data")
+    assert len(c) == len(eager[0]) > 0
+    for name, want in zip(names, eager, strict=True):
+        got = getattr(c, name)
+        assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want), name
+    assert np.array_equal(fr.select(np.array([3, 1, 3])).t_ns, cols[0][[3, 1, 3]])
+    with pytest.raises(IndexError):
+        fr.select(np.ones(n + 1, dtype=bool))
+    with pytest.raises(IndexError):
+        a.select(np.ones(len(a) + 1, dtype=bool))
+
+
+def test_one_long_run_split_over_two_processes_writes_the_same(runs, tmp_path, monkeypatch):
+    """tools.analysis.split (the loop and latency-chain sections and their figures in a forked child) gives the
+    report.json, the figures and report.html of the one-process path, byte for byte (timings aside)."""
+    from tools.analysis import split
+    from tools.sim.forked import parallel_ok
+
+    if not parallel_ok():
+        pytest.skip("needs fork and two CPUs")
+    d = runs[0]
+    out, calls = {}, []
+    real = split.analyze_split
+    monkeypatch.setattr("tools.analysis.run.analyze_split", lambda *a: calls.append(1) or real(*a))
+    for name, floor in (("one", 10**12), ("split", 0)):
+        monkeypatch.setattr(split, "SPLIT_MIN_FRAMES", floor)
+        an.run_analysis([str(d / "faulty.mcap")], tmp_path / name, plots=True)
+        assert len(calls) == (name == "split")
+        out[name] = tmp_path / name
+    pngs = sorted(p.name for p in out["one"].glob("*.png"))
+    assert len(pngs) >= 5 and pngs == sorted(p.name for p in out["split"].glob("*.png"))
+    for p in pngs:
+        assert (out["one"] / p).read_bytes() == (out["split"] / p).read_bytes(), p
+    docs = [json.loads((out[k] / "report.json").read_text()) for k in ("one", "split")]
+    for doc in docs:
+        doc.pop("timing_s")
+    assert list(docs[0]) == list(docs[1]) and docs[0] == docs[1]
+    html = [(out[k] / "report.html").read_text() for k in ("one", "split")]
+    assert html[0] == html[1]
