@@ -211,12 +211,14 @@ def test_sigterm_or_sighup_of_the_launcher_stops_like_ctrl_c(tmp_path, sig):
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--no-fail",
                           "--config", str(CONFIG / "digital-1k.yaml"),
-                          "--duration", "10", "--out", str(out), "--no-plots", "--quiet"], cwd=ROOT,
+                          "--duration", "30", "--out", str(out), "--no-plots", "--quiet"], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 60
-    while not (out / "run.mcap").exists() and time.monotonic() < deadline:   # the recorder is up
+    # well into the enabled run: the recording holds a few seconds of the law's telemetry (~0.9 MB/s), however
+    # long a loaded host took to start (a fixed 3 s once fell before the first enabled tick at load 12)
+    deadline = time.monotonic() + 90
+    rec = out / "run.mcap"
+    while not (rec.exists() and rec.stat().st_size > 2_000_000) and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(3.0)  # well into the enabled run (start-up, calibration and enable take ~1-2 s)
     p.send_signal(sig)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 128 + sig, err
@@ -267,3 +269,34 @@ def test_join_logs_takes_the_last_truth_row_of_a_sample_and_skips_samples_withou
     assert list(rows[:, COLUMNS.index("t")]) == list(ctrl[[0, 2, 3, 4], ci("t")])
     assert list(rows[:, COLUMNS.index("q1")]) == list(truth[[3, 2, 0, 3], ti("q1")])
     assert list(rows[:, COLUMNS.index("s2")]) == list(ctrl[[0, 2, 3, 4], ci("s2")])
+
+
+@pytest.mark.parametrize("interrupted", [True, False])
+def test_a_run_whose_law_never_ran_still_writes_hil_json_not_judged(tmp_path, capsys, interrupted):
+    """A signal during a loaded host's start-up (or a fault before the first enabled tick): the processes' logs
+    hold no enabled tick. The report still writes hil.json, NOT JUDGED with the controller's events, and exits
+    130 when a signal stopped it (the launcher maps that to 128 + the signal), 1 otherwise."""
+    from types import SimpleNamespace
+
+    from firmware_py.runtime import TICK_COLUMNS
+    from hil_contracts.scenario import load_scenario
+    from plant_emulator.process import TRUTH_COLUMNS
+    from tools.hil.report import report
+
+    sc = load_scenario(CONFIG / "digital-1k.yaml")
+    for name, cols, info in (
+            ("controller", TICK_COLUMNS, {"counters": {}, "final_state": "DISABLED", "fault_bits": 0,
+                                          "events": [[1.0, "DISABLED -> ENABLED"]], "overruns": 0}),
+            ("emulator", TRUTH_COLUMNS, {"counters": {}, "events": [], "completed": False})):
+        d = tmp_path / name
+        d.mkdir()
+        (d / f"{name}.json").write_text(json.dumps(info))
+        np.save(d / f"{name}.npy", np.zeros((0, len(cols))))
+    args = SimpleNamespace(timing="realtime", check=False, no_fail=False)
+    rc = report(tmp_path, sc, args, parse_bus_spec("udp-netns"), interrupted)
+    hil = json.loads((tmp_path / "hil.json").read_text())
+    assert rc == (130 if interrupted else 1)
+    assert hil["verdict"] == "NOT JUDGED" and hil["ticks_with_law"] == 0 and hil["interrupted"] is interrupted
+    assert hil["controller"]["events"] == [[1.0, "DISABLED -> ENABLED"]]
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "never ran the law" in err

@@ -165,9 +165,18 @@ def report(out: Path, sc: Scenario, args: Any, spec: BusSpec, interrupted: bool,
         return 130 if interrupted else 1  # a signal during the start-up: the process it stopped wrote nothing
     if len(series) == 0:
         why = _fault_reason(cinfo)
+        # still a hil.json (a signal during the start-up on a loaded host, or a fault before the first enabled
+        # tick): what the processes did is kept, and the verdict says that nothing was judged
+        write_whole(out / "hil.json", json.dumps({
+            "bus": str(spec), "timing": args.timing, "interrupted": interrupted, "ticks_with_law": 0,
+            "verdict": "NOT JUDGED", "verdict_note": "the controller never ran the law (no enabled ticks)",
+            "controller": {"final_state": cinfo["final_state"], "fault_bits": codec.fault_names(cinfo["fault_bits"]),
+                           "events": cinfo["events"]},
+            "emulator": {"events": einfo["events"], "completed": einfo["completed"]}}, indent=1) + "\n", missing)
         print("bsm-hil: the controller never ran the law (no enabled ticks)"
-              + (f": FAULT: {why}" if why else "; see controller.json"), file=sys.stderr)
-        return 1
+              + (f": FAULT: {why}" if why else "; see controller.json")
+              + ("; interrupted during the start-up" if interrupted else ""), file=sys.stderr)
+        return 130 if interrupted else 1
     ci = {n: i for i, n in enumerate(TICK_COLUMNS)}
     lat_us = ctrl[:, ci["lateness_ns"]] / 1e3
     work_us = ctrl[:, ci["work_ns"]] / 1e3
