@@ -9,7 +9,8 @@ Each row is one short realtime `bsm-hil run` of config/digital-1k.yaml at 1 kHz 
 - reaction: the emulator's applied torque (truth rows' tau1 = tau2 = 0), truth time t mapped to epoch through
   the emulator's `plant started` event (the plant's t = 0 is at most one delay_up before it).
 The controller is pinned to CPU 1 (`--cpu 1`). A timed row whose controller faulted on its own (a host stall) before the
-injection proves nothing and is run again (up to RETRIES times); the attempts are shown.
+injection proves nothing and is run again (up to RETRIES times), as is a row that missed its detection bound
+with a stall inside its window; the attempts are shown.
 Bounds are the design bounds plus a stated host allowance (a 2-vCPU VM wakes up late by up to ~1 ms).
 Exit 0 if every row met its bounds, 1 otherwise.
 """
@@ -225,6 +226,9 @@ def measure(row: Row, out: Path, rc: int, clock: str = "world") -> dict[str, Any
                 judged -= res["own_stall_ms"]
             res["judged_ms"] = judged  # the figure held against the bound
             if judged > det_bound + HOST_MS:
+                # a stall inside the window (the world paused, or the controller stalled): the sub-threshold
+                # lateness around it is not all excluded, so the row proves nothing and is run again (RETRIES)
+                res["host_disturbed"] = bool(res.get("own_stall_ms"))
                 whose = "world pauses" if row.detect_by == "watchdog" else "the controller's own stalls"
                 miss.append(f"detection {judged:.2f} ms > {det_bound:g} + {HOST_MS:g} ms"
                             + (f" ({res['own_stall_ms']:.1f} ms of {whose} excluded)" if res.get("own_stall_ms")
@@ -330,7 +334,7 @@ def cmd_faults(args: Any) -> int:
                 rc, wall = _run(row, d, args.bus, clock)
                 r = measure(row, d, rc, clock)
                 r["wall_s"], r["attempts"] = wall, attempt
-                if not r.get("faulted_before_injection"):
+                if not (r.get("faulted_before_injection") or r.get("host_disturbed")):
                     break
             results.append((r, row))
             if not args.quiet:
